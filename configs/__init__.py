@@ -1,0 +1,1 @@
+"""Configuration files (ml_collections ConfigDicts with `get_config()`)."""

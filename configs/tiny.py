@@ -1,0 +1,102 @@
+"""Tiny MoS-VLA on the generated default dataset: the CPU configuration used by `make run` and the tests.
+
+Usage:
+  python train.py --config configs/tiny.py               # MoS-VLA (basis head + L1 coefficients)
+  python train.py --config configs/tiny.py:baseline      # same backbone, one regression head
+  python train.py --config configs/tiny.py --config.train.steps=50
+
+Every field is documented here, where it is defined. Other configs start from this one and override fields.
+"""
+
+from ml_collections import ConfigDict
+
+from configs.default_labs import default_labs
+
+METHODS = ("mos_vla", "baseline")
+
+
+def get_config(method: str = "mos_vla") -> ConfigDict:
+    """Return the tiny configuration for `method` ("mos_vla" or "baseline")."""
+    if method not in METHODS:
+        raise ValueError(f"unknown method {method!r} in configs/tiny.py:<method>; choose one of {METHODS}")
+    c = ConfigDict()
+    c.seed = 0  # seeds parameter init, batch sampling and calibration buffers
+    # "mos_vla": basis head (k x d_a) with per-dataset coefficients; "baseline": one regression head (d_a).
+    c.method = method
+    c.workdir = f"runs/tiny/{method}"  # checkpoints, TensorBoard events and eval results go here
+
+    # ---------------------------------------------------------------- data
+    c.data = ConfigDict()
+    c.data.data_dir = "data/generated"  # TFDS data_dir holding one RLDS dataset per lab
+    c.data.image_size = 64  # side of the stored RGB images of the generated dataset (pixels)
+    c.data.max_prompt_tokens = 64  # prompts are right-padded / truncated to this many tokens (bos included)
+    # Lab settings (contexts). Each entry is one RLDS dataset; see configs/default_labs.py for the fields.
+    c.data.labs = default_labs()
+    c.data.generator = ConfigDict()
+    c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs
+    c.data.generator.train_episodes = 24  # episodes per lab in the train split
+    c.data.generator.val_episodes = 6  # episodes per lab in the val split
+    c.data.generator.max_episode_steps = 40  # an episode ends when the task is done or after this many steps
+
+    # ---------------------------------------------------------------- model
+    c.model = ConfigDict()
+    c.model.image_size = 32  # images are resized to this side before the vision encoders
+    c.model.action_dim = 7  # d_a: xyz delta, rpy delta, gripper
+    c.model.dtype = "float32"  # compute dtype: "float32" or "bfloat16"
+    c.model.remat = False  # rematerialise transformer layers in the backward pass (saves memory)
+    # Vision encoders read the same image; their patch features are concatenated (Prismatic "fused" backbone).
+    c.model.vision = ConfigDict()
+    c.model.vision.dino = _vit(width=32, depth=2, heads=2, patch=8, registers=4, class_token=True,
+                               layerscale=True, mean=(0.484375, 0.455078125, 0.40625),
+                               std=(0.228515625, 0.2236328125, 0.224609375))
+    c.model.vision.siglip = _vit(width=32, depth=2, heads=2, patch=8, registers=0, class_token=False,
+                                 layerscale=False, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
+    c.model.projector_hidden = 128  # hidden width of the 3-layer GELU projector (fused features -> llm width)
+    c.model.llm = ConfigDict()
+    c.model.llm.vocab_size = 260  # byte tokenizer: 256 bytes + pad, bos, eos, unk
+    c.model.llm.width = 64
+    c.model.llm.depth = 2
+    c.model.llm.heads = 4
+    c.model.llm.kv_heads = 4  # < heads gives grouped-query attention
+    c.model.llm.mlp_dim = 128  # SwiGLU hidden width
+    c.model.llm.rope_theta = 10000.0
+    c.model.llm.norm_eps = 1e-6  # RMSNorm epsilon
+    c.model.head = ConfigDict()
+    c.model.head.num_basis = 16 if method == "mos_vla" else 1  # k; the baseline predicts one action directly
+    c.model.head.hidden = 128  # MLP-ResNet width (4096 in the paper)
+    c.model.head.num_blocks = 2  # pre-LN residual blocks
+
+    # ---------------------------------------------------------------- training
+    c.train = ConfigDict()
+    c.train.steps = 600
+    c.train.batch_size = 64  # global batch
+    c.train.learning_rate = 1e-3
+    c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
+    c.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0  # weight of sum_ij (<g_i,g_j> - delta_ij)^2
+    c.train.log_every = 50  # one metrics line every this many steps
+    c.train.checkpoint_every = 200  # orbax checkpoint every this many steps and at the end
+    c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
+
+    # ---------------------------------------------------------------- coefficient calibration
+    c.calibration = ConfigDict()
+    c.calibration.every = 16  # recompute the coefficient table every N gradient steps (and at step 0)
+    c.calibration.buffer_size = 512  # fixed training samples per dataset used for each recalibration
+    c.calibration.solver = "cvxpy"  # least-absolute-error solver, see mosvla_jax.skills
+    c.calibration.forward_batch = 512  # samples per forward pass when evaluating the basis on buffers
+
+    # ---------------------------------------------------------------- evaluation
+    c.eval = ConfigDict()
+    c.eval.num_calib = 512  # training-split samples used to fit alpha per dataset
+    c.eval.max_val_samples = 2048  # cap on val-split samples scored per dataset
+    c.eval.batch_size = 512
+    return c
+
+
+def _vit(*, width: int, depth: int, heads: int, patch: int, registers: int, class_token: bool,
+         layerscale: bool, mean: tuple[float, ...], std: tuple[float, ...]) -> ConfigDict:
+    """One ViT featurizer: features are the patch tokens after block `depth - 1` (OpenVLA's second-to-last)."""
+    return ConfigDict(dict(
+        width=width, depth=depth, heads=heads, mlp_dim=4 * width, patch_size=patch,
+        num_registers=registers, class_token=class_token, layerscale=layerscale,
+        mean=mean, std=std, norm_eps=1e-6,
+    ))

@@ -1,0 +1,1 @@
+"""MoS-VLA in JAX."""
