@@ -10,7 +10,7 @@ Every field is documented here, where it is defined. Other configs start from th
 
 from ml_collections import ConfigDict
 
-from configs.default_labs import default_labs
+from mosvla_jax.data.labs import default_labs
 
 METHODS = ("mos_vla", "baseline")
 
@@ -30,7 +30,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.data_dir = "data/generated"  # TFDS data_dir holding one RLDS dataset per lab
     c.data.image_size = 64  # side of the stored RGB images of the generated dataset (pixels)
     c.data.max_prompt_tokens = 64  # prompts are right-padded / truncated to this many tokens (bos included)
-    # Lab settings (contexts). Each entry is one RLDS dataset; see configs/default_labs.py for the fields.
+    # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/labs.py for the fields.
     c.data.labs = default_labs()
     c.data.generator = ConfigDict()
     c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs

@@ -1,0 +1,1 @@
+"""Data: RLDS reading and writing, the generated default dataset, prompts, batches, calibration buffers."""
