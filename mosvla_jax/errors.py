@@ -1,0 +1,24 @@
+"""Errors a user can fix. The CLIs print only their message (no traceback) and exit with status 2."""
+
+
+class MosVlaError(Exception):
+    """Base class for errors a user can fix; the message says what was wrong and what to do."""
+
+
+class InvalidInputError(MosVlaError, ValueError):
+    """Bad array input: NaN/inf values, wrong shapes, empty masks."""
+
+
+class DataNotFoundError(MosVlaError, FileNotFoundError):
+    """A data directory or dataset that should exist does not."""
+
+
+class UnknownDatasetError(MosVlaError, KeyError):
+    """A dataset name that no config or data directory knows."""
+
+    def __str__(self) -> str:  # KeyError would print the message quoted
+        return str(self.args[0]) if self.args else ""
+
+
+class CheckpointNotFoundError(MosVlaError, FileNotFoundError):
+    """A checkpoint directory holding no checkpoint."""
