@@ -29,13 +29,13 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data = ConfigDict()
     c.data.data_dir = "data/generated"  # TFDS data_dir holding one RLDS dataset per lab
     c.data.image_size = 64  # side of the stored RGB images of the generated dataset (pixels)
-    c.data.max_prompt_tokens = 64  # prompts are right-padded / truncated to this many tokens (bos included)
+    c.data.max_prompt_tokens = 80  # prompts are right-padded / truncated to this many tokens (bos included)
     # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/labs.py for the fields.
     c.data.labs = default_labs()
     c.data.generator = ConfigDict()
     c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs
-    c.data.generator.train_episodes = 24  # episodes per lab in the train split
-    c.data.generator.val_episodes = 6  # episodes per lab in the val split
+    c.data.generator.train_episodes = 48  # episodes per lab in the train split
+    c.data.generator.val_episodes = 8  # episodes per lab in the val split
     c.data.generator.max_episode_steps = 40  # an episode ends when the task is done or after this many steps
 
     # ---------------------------------------------------------------- model

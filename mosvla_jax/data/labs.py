@@ -28,7 +28,7 @@ _COOL = (0.8, 0.9, 1.0)
 
 def lab(*, rotation_deg: float = 0.0, mirror_x: bool = False, gain: float = 1.0,
         gripper_inverted: bool = False, tint: tuple[float, float, float] = _NEUTRAL,
-        camera_shift: tuple[int, int] = (0, 0), action_noise: float = 0.01, held_out: bool = False,
+        camera_shift: tuple[int, int] = (0, 0), action_noise: float = 0.05, held_out: bool = False,
         weight: float = 1.0) -> ConfigDict:
     """Return one lab's ConfigDict with the fields documented in this module."""
     return ConfigDict(dict(

@@ -1,0 +1,101 @@
+"""Frames: the per-step samples a model reads (image, prompt tokens, action), loaded from one RLDS dataset."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from mosvla_jax.data.prompts import ByteTokenizer, tokenize_prompts
+from mosvla_jax.data.rlds import open_builder, read_episodes
+from mosvla_jax.data.tf_setup import tf
+from mosvla_jax.errors import InvalidInputError
+
+
+@dataclasses.dataclass
+class FrameSet:
+    """All steps of one split of one dataset, ready for the model.
+
+    images (N, S, S, 3) uint8 at the model's resolution; actions (N, d_a) float32; prompt_ids (N,) int32 rows
+    of `tokens` (P, L) int32 / `token_mask` (P, L) bool; episode_ids (N,) int32 (0-based, in file order).
+    """
+
+    name: str
+    images: np.ndarray
+    actions: np.ndarray
+    prompt_ids: np.ndarray
+    episode_ids: np.ndarray
+    tokens: np.ndarray
+    token_mask: np.ndarray
+    instructions: list[str]
+
+    def __len__(self) -> int:
+        return len(self.actions)
+
+    @property
+    def num_episodes(self) -> int:
+        """Number of episodes in this split."""
+        return int(self.episode_ids.max()) + 1 if len(self) else 0
+
+    def batch(self, indices: np.ndarray, dataset_id: int | np.ndarray = 0) -> dict[str, np.ndarray]:
+        """Gather samples `indices` (B,) into a model batch.
+
+        Returns:
+          {"images": (B, S, S, 3) uint8, "tokens": (B, L) int32, "token_mask": (B, L) bool,
+           "actions": (B, d_a) float32, "dataset_id": (B,) int32}.
+        """
+        prompts = self.prompt_ids[indices]
+        return {
+            "images": self.images[indices],
+            "tokens": self.tokens[prompts],
+            "token_mask": self.token_mask[prompts],
+            "actions": self.actions[indices],
+            "dataset_id": np.broadcast_to(np.asarray(dataset_id, np.int32), (len(indices),)).copy(),
+        }
+
+
+def resize_images(images: np.ndarray, size: int) -> np.ndarray:
+    """Resize uint8 images (N, H, W, 3) to (N, size, size, 3) with Lanczos3 + antialias, as OpenVLA does."""
+    if images.shape[1:3] == (size, size):
+        return images
+    out = []
+    for start in range(0, len(images), 1024):
+        chunk = tf.image.resize(images[start:start + 1024], (size, size), method="lanczos3", antialias=True)
+        out.append(np.clip(np.round(chunk.numpy()), 0, 255).astype(np.uint8))
+    return np.concatenate(out) if out else np.zeros((0, size, size, 3), np.uint8)
+
+
+def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int, max_tokens: int,
+                tokenizer: ByteTokenizer | None = None, image_key: str = "image") -> FrameSet:
+    """Read one split of one RLDS dataset into a FrameSet.
+
+    Args:
+      data_dir: TFDS data_dir; name: dataset name; split: "train" or "val".
+      image_size: model resolution S; max_tokens: prompt length L; image_key: observation key of the image.
+    Raises:
+      DataNotFoundError for a missing dataset; InvalidInputError for NaN/inf actions or missing instructions.
+    """
+    tokenizer = tokenizer or ByteTokenizer()
+    episodes = read_episodes(open_builder(data_dir, name), split)
+    instructions: list[str] = []
+    images, actions, prompt_ids, episode_ids = [], [], [], []
+    for index, episode in enumerate(episodes):
+        instruction = episode["language_instruction"][0].decode("utf-8")
+        if not instruction:
+            raise InvalidInputError(f"dataset {name!r} split {split!r}: episode {index} has an empty instruction")
+        if instruction not in instructions:
+            instructions.append(instruction)
+        action = episode["action"].astype(np.float32)
+        if not np.isfinite(action).all():
+            raise InvalidInputError(f"dataset {name!r} split {split!r}: episode {index} has NaN/inf actions")
+        images.append(episode["observation"][image_key])
+        actions.append(action)
+        prompt_ids.append(np.full(len(action), instructions.index(instruction), np.int32))
+        episode_ids.append(np.full(len(action), index, np.int32))
+    tokens, token_mask = tokenize_prompts(instructions, tokenizer, max_tokens)
+    return FrameSet(
+        name=name, images=resize_images(np.concatenate(images), image_size), actions=np.concatenate(actions),
+        prompt_ids=np.concatenate(prompt_ids), episode_ids=np.concatenate(episode_ids), tokens=tokens,
+        token_mask=token_mask, instructions=instructions,
+    )

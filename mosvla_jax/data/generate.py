@@ -1,0 +1,157 @@
+"""Generate the embedded default dataset: one real RLDS/TFDS dataset per lab setting, train and val splits.
+
+    python -m mosvla_jax.data.generate --config configs/tiny.py
+
+The output is a pure function of `config.data.generator` and each lab's parameters. A lab whose dataset is
+already on disk with the same parameters is left alone; one whose parameters changed is rewritten. Each lab
+is written to a temporary folder and moved into place only when complete, so nothing half-written is left.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import tempfile
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+from ml_collections import ConfigDict
+from tqdm import tqdm
+
+from mosvla_jax.data.scene import ACTION_DIM, Episode, rollout
+from mosvla_jax.data.tf_setup import tfds
+
+VERSION = "1.0.0"
+FINGERPRINT_FILE = "generation.json"
+
+
+def episode_features(image_size: int) -> tfds.features.FeaturesDict:
+    """The RLDS feature spec of a generated dataset (the layout of BridgeData-style OXE datasets)."""
+    f = tfds.features
+    return f.FeaturesDict({
+        "steps": f.Dataset({
+            "observation": f.FeaturesDict({
+                "image": f.Image(shape=(image_size, image_size, 3), dtype=np.uint8, encoding_format="png",
+                                 doc="Top-down RGB camera."),
+                "state": f.Tensor(shape=(7,), dtype=np.float32,
+                                  doc="Gripper x, y, z, 3 zeros (no rotation), open (1) / closed (0)."),
+            }),
+            "action": f.Tensor(shape=(ACTION_DIM,), dtype=np.float32,
+                               doc="dx, dy, dz, droll, dpitch, dyaw, gripper, in the lab's convention."),
+            "language_instruction": f.Text(),
+            "is_first": f.Scalar(dtype=np.bool_),
+            "is_last": f.Scalar(dtype=np.bool_),
+            "is_terminal": f.Scalar(dtype=np.bool_),
+            "reward": f.Scalar(dtype=np.float32),
+            "discount": f.Scalar(dtype=np.float32),
+        }),
+        "episode_metadata": f.FeaturesDict({"episode_id": f.Scalar(dtype=np.int32), "lab": f.Text()}),
+    })
+
+
+def _rlds_episode(episode: Episode, episode_id: int, lab_name: str) -> dict:
+    """Turn an Episode into the nested dict the feature spec encodes."""
+    T = len(episode.actions)
+    steps = [{
+        "observation": {"image": episode.images[t], "state": episode.states[t]},
+        "action": episode.actions[t],
+        "language_instruction": episode.instruction,
+        "is_first": t == 0, "is_last": t == T - 1, "is_terminal": t == T - 1,
+        "reward": float(t == T - 1), "discount": 1.0,
+    } for t in range(T)]
+    return {"steps": steps, "episode_metadata": {"episode_id": episode_id, "lab": lab_name}}
+
+
+def lab_fingerprint(name: str, lab: ConfigDict, generator: ConfigDict, image_size: int) -> str:
+    """A hash of everything that determines a lab's generated data (changes => the lab is regenerated)."""
+    payload = json.dumps({"name": name, "lab": lab.to_dict(), "generator": generator.to_dict(),
+                          "image_size": image_size, "version": VERSION}, sort_keys=True, default=list)
+    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+
+def lab_episodes(name: str, lab: ConfigDict, generator: ConfigDict, image_size: int, split: str) -> list[Episode]:
+    """Roll out one split of one lab. The seed mixes the generator seed, the lab name and the split, so adding a
+    lab leaves the others' data unchanged."""
+    count = generator.train_episodes if split == "train" else generator.val_episodes
+    seed = [generator.seed, zlib.crc32(name.encode()), zlib.crc32(split.encode())]
+    rng = np.random.default_rng(seed)
+    return [rollout(rng, lab, image_size, generator.max_episode_steps) for _ in range(count)]
+
+
+def _write_lab(name: str, lab: ConfigDict, data_config: ConfigDict, fingerprint: str, data_dir: Path) -> None:
+    """Write one lab's RLDS dataset to `data_dir/name/VERSION` atomically."""
+    splits = {split: lab_episodes(name, lab, data_config.generator, data_config.image_size, split)
+              for split in ("train", "val")}
+    with tempfile.TemporaryDirectory(dir=data_dir, prefix=f".tmp_{name}_") as tmp:
+        builder = tfds.dataset_builders.AdhocBuilder(
+            name=name, version=VERSION, features=episode_features(data_config.image_size),
+            split_datasets={split: [(f"{split}_{i}", _rlds_episode(e, i, name)) for i, e in enumerate(eps)]
+                            for split, eps in splits.items()},
+            data_dir=tmp,
+            description=f"mosvla_jax generated lab '{name}': {json.dumps(lab.to_dict(), default=list)}",
+        )
+        builder.download_and_prepare()
+        built = Path(tmp) / name / VERSION
+        (built / FINGERPRINT_FILE).write_text(json.dumps({"fingerprint": fingerprint, "lab": lab.to_dict()},
+                                                         default=list, indent=1))
+        target = data_dir / name / VERSION
+        if target.exists():
+            shutil.rmtree(target)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        built.rename(target)
+
+
+def is_generated(data_dir: Path, name: str, fingerprint: str) -> bool:
+    """True if `data_dir/name` holds a complete generated dataset with this fingerprint."""
+    marker = data_dir / name / VERSION / FINGERPRINT_FILE
+    return marker.exists() and json.loads(marker.read_text()).get("fingerprint") == fingerprint
+
+
+def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | None = None) -> list[str]:
+    """Generate every lab of `data_config.labs` that is missing or stale under `data_dir`.
+
+    Args:
+      data_config: `config.data` (labs, generator, image_size, data_dir).
+      data_dir: overrides `data_config.data_dir`.
+    Returns:
+      The names of the labs that were (re)written; empty when everything was up to date.
+    """
+    root = Path(data_dir or data_config.data_dir)
+    root.mkdir(parents=True, exist_ok=True)
+    todo = []
+    for name, lab in sorted(data_config.labs.items()):
+        fingerprint = lab_fingerprint(name, lab, data_config.generator, data_config.image_size)
+        if not is_generated(root, name, fingerprint):
+            todo.append((name, lab, fingerprint))
+    for name, lab, fingerprint in tqdm(todo, desc="generating labs", unit="lab", disable=not todo):
+        _write_lab(name, lab, data_config, fingerprint, root)
+    return [name for name, _, _ in todo]
+
+
+def main() -> None:
+    """CLI: generate the default dataset of a config (`--config configs/tiny.py`)."""
+    from absl import app, flags
+    from ml_collections import config_flags
+
+    config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file with a `data` section.")
+    flags.DEFINE_string("data_dir", None, "Where to write the datasets (default: config.data.data_dir).")
+
+    def run(argv: list[str]) -> None:
+        del argv
+        config = flags.FLAGS.config
+        start = time.time()
+        written = generate_default_dataset(config.data, flags.FLAGS.data_dir)
+        root = flags.FLAGS.data_dir or config.data.data_dir
+        if written:
+            print(f"generated {len(written)} lab datasets in {root} ({time.time() - start:.1f} s)")
+        else:
+            print(f"default dataset up to date in {root}")
+
+    app.run(run)
+
+
+if __name__ == "__main__":
+    main()

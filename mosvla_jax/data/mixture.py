@@ -1,0 +1,41 @@
+"""Weighted mixture of datasets, sampled per frame as OpenVLA does (weight x size, normalised)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mosvla_jax.data.frames import FrameSet
+
+
+def mixture_probabilities(sizes: list[int], weights: list[float]) -> np.ndarray:
+    """p_i = w_i * n_i / sum_j w_j * n_j for dataset sizes n (transitions) and weights w. Returns (D,)."""
+    mass = np.asarray(weights, np.float64) * np.asarray(sizes, np.float64)
+    if mass.sum() <= 0:
+        raise ValueError("mixture weights times dataset sizes sum to zero: give some dataset a positive weight")
+    return mass / mass.sum()
+
+
+class MixtureSampler:
+    """Draws training batches from several FrameSets.
+
+    The batch of step t is a pure function of (seed, t), so the iterator position is just the step number
+    and a restored run sees exactly the batches an uninterrupted one would.
+    """
+
+    def __init__(self, frame_sets: list[FrameSet], weights: list[float], batch_size: int, seed: int):
+        self.frame_sets = frame_sets
+        self.probabilities = mixture_probabilities([len(f) for f in frame_sets], weights)
+        self.batch_size = batch_size
+        self.seed = seed
+
+    def batch(self, step: int) -> dict[str, np.ndarray]:
+        """The batch for training step `step` (see FrameSet.batch for the keys); dataset_id indexes frame_sets."""
+        rng = np.random.default_rng([self.seed, step])
+        dataset_ids = rng.choice(len(self.frame_sets), size=self.batch_size, p=self.probabilities)
+        parts = []
+        for d in np.unique(dataset_ids):
+            count = int((dataset_ids == d).sum())
+            indices = rng.integers(len(self.frame_sets[d]), size=count)
+            parts.append(self.frame_sets[d].batch(indices, int(d)))
+        order = rng.permutation(self.batch_size)
+        return {key: np.concatenate([p[key] for p in parts])[order] for key in parts[0]}

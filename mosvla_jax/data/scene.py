@@ -1,0 +1,175 @@
+"""The tabletop world of the generated default dataset: state, scripted expert, renderer, lab conventions.
+
+World: a table spanning [-1, 1]^2 in xy, heights z in [0, 1]. Three coloured blocks lie on it; a gripper
+moves above it. The image is a top-down view: blocks are coloured squares, the gripper a square whose size
+grows with its height (hollow when open, filled when closed) with a shadow marking its xy on the table. So
+the canonical expert action is a function of the image and the instruction alone, and a lab's convention
+(how it *reports* that action) is not visible in the image.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+from ml_collections import ConfigDict
+
+COLORS: dict[str, tuple[int, int, int]] = {"red": (220, 40, 40), "green": (40, 190, 60), "blue": (40, 80, 230)}
+TASKS = ("pick up the {color} block", "touch the {color} block", "move above the {color} block")
+ACTION_DIM = 7
+MAX_STEP = 0.15  # largest xyz move per step (world units); actions are reported in units of MAX_STEP
+TRAVEL_Z, TOUCH_Z, LIFT_Z = 0.8, 0.1, 0.6
+_TABLE = np.array([150, 130, 110], np.float32)
+
+
+@dataclasses.dataclass
+class WorldState:
+    """Everything the expert and renderer need.
+
+    gripper: (4,) x, y, z, open (1 open, 0 closed); blocks: (3, 3) xyz per colour in COLORS order;
+    held: index of the block held or -1; target: index of the instructed block; task: index into TASKS.
+    """
+
+    gripper: np.ndarray
+    blocks: np.ndarray
+    held: int
+    target: int
+    task: int
+
+    @property
+    def instruction(self) -> str:
+        """The natural-language instruction of this episode."""
+        return TASKS[self.task].format(color=list(COLORS)[self.target])
+
+
+def sample_world(rng: np.random.Generator) -> WorldState:
+    """Draw a random scene and task: blocks at least 0.35 apart, gripper at travel height, open."""
+    while True:
+        blocks_xy = rng.uniform(-0.75, 0.75, size=(3, 2))
+        gaps = np.linalg.norm(blocks_xy[:, None] - blocks_xy[None], axis=-1) + 10 * np.eye(3)
+        if gaps.min() >= 0.35:
+            break
+    blocks = np.concatenate([blocks_xy, np.zeros((3, 1))], axis=1)
+    gripper = np.array([*rng.uniform(-0.9, 0.9, size=2), TRAVEL_Z, 1.0])
+    return WorldState(gripper=gripper, blocks=blocks, held=-1, target=int(rng.integers(3)),
+                      task=int(rng.integers(len(TASKS))))
+
+
+def expert_action(world: WorldState) -> tuple[np.ndarray, bool]:
+    """The canonical expert: approach the target in xy, then descend / grasp / lift depending on the task.
+
+    Returns the action (7,) = (dx, dy, dz, droll, dpitch, dyaw, gripper with 1 = open), translations in units
+    of MAX_STEP so they lie in [-1, 1], and whether the task is already complete (then the action is "stay").
+    """
+    x, y, z, open_ = world.gripper
+    target = world.blocks[world.target]
+    to_target = target[:2] - np.array([x, y])
+    dist = float(np.linalg.norm(to_target))
+    action = np.zeros(ACTION_DIM)
+    action[6] = open_
+    if world.held == world.target:  # grasped: lift
+        done = z >= LIFT_Z - 1e-6
+        action[2] = 0.0 if done else min(MAX_STEP, LIFT_Z - z) / MAX_STEP
+        action[6] = 0.0
+        return action, done
+    if dist > 1e-6:  # approach in xy at constant height
+        step = min(MAX_STEP, dist)
+        action[:2] = to_target / dist * step / MAX_STEP
+        return action, False
+    task = TASKS[world.task]
+    if task.startswith("move above"):
+        return action, True
+    if z > TOUCH_Z + 1e-6:  # descend
+        action[2] = -min(MAX_STEP, z - TOUCH_Z) / MAX_STEP
+        return action, False
+    if task.startswith("touch"):
+        return action, True
+    action[6] = 0.0  # close on the block
+    return action, False
+
+
+def apply_action(world: WorldState, action: np.ndarray) -> None:
+    """Execute a canonical action (7,) in place: move the gripper, grasp or release, carry a held block."""
+    world.gripper[:3] = np.clip(world.gripper[:3] + MAX_STEP * action[:3], [-1, -1, 0], [1, 1, 1])
+    closing = action[6] < 0.5 <= world.gripper[3]
+    world.gripper[3] = float(action[6] >= 0.5)
+    if closing:
+        near = np.linalg.norm(world.blocks[:, :2] - world.gripper[:2], axis=-1)
+        candidate = int(np.argmin(near))
+        if near[candidate] < 0.05 and world.gripper[2] <= TOUCH_Z + 1e-6:
+            world.held = candidate
+    if world.gripper[3] >= 0.5:
+        world.held = -1
+    if world.held >= 0:
+        world.blocks[world.held] = [world.gripper[0], world.gripper[1], max(0.0, world.gripper[2] - TOUCH_Z)]
+
+
+def render(world: WorldState, size: int, lab: ConfigDict) -> np.ndarray:
+    """Render the top-down view as uint8 RGB (size, size, 3) with the lab's camera shift and tint."""
+    image = np.broadcast_to(_TABLE, (size, size, 3)).copy()
+    scale = size / 64.0
+
+    def to_pixel(xy: np.ndarray) -> tuple[float, float]:
+        col = (xy[0] + 1) / 2 * (size - 1) + lab.camera_shift[0] * scale
+        row = (1 - (xy[1] + 1) / 2) * (size - 1) + lab.camera_shift[1] * scale
+        return row, col
+
+    def square(center: tuple[float, float], half: float, color, hollow: bool = False) -> None:
+        r0, r1 = int(round(center[0] - half)), int(round(center[0] + half)) + 1
+        c0, c1 = int(round(center[1] - half)), int(round(center[1] + half)) + 1
+        rs, cs = slice(max(r0, 0), max(min(r1, size), 0)), slice(max(c0, 0), max(min(c1, size), 0))
+        patch = image[rs, cs]
+        if hollow and patch.shape[0] > 2 and patch.shape[1] > 2:
+            inner = patch[1:-1, 1:-1].copy()
+            patch[...] = color
+            patch[1:-1, 1:-1] = inner
+        else:
+            patch[...] = color
+
+    order = sorted(range(3), key=lambda i: world.blocks[i, 2])  # lifted blocks drawn last
+    for i in order:
+        square(to_pixel(world.blocks[i, :2]), 3.0 * scale * (1 + 0.5 * world.blocks[i, 2]), COLORS[list(COLORS)[i]])
+    x, y, z, open_ = world.gripper
+    square(to_pixel(np.array([x, y])), 1.0 * scale, (60, 50, 45))  # shadow
+    square(to_pixel(np.array([x, y])), (2.0 + 5.0 * z) * scale, (245, 245, 245), hollow=open_ >= 0.5)
+    image *= np.asarray(lab.tint, np.float32)
+    return np.clip(np.round(image), 0, 255).astype(np.uint8)
+
+
+def report_action(canonical: np.ndarray, lab: ConfigDict, rng: np.random.Generator) -> np.ndarray:
+    """Map a canonical action (7,) to the lab's reporting convention (rotation, mirror, gain, gripper)."""
+    theta = np.deg2rad(lab.rotation_deg)
+    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    action = canonical.astype(np.float64).copy()
+    action[:2] = rotation @ action[:2]
+    if lab.mirror_x:
+        action[0] = -action[0]
+    action[:3] = lab.gain * action[:3] + rng.normal(0.0, lab.action_noise, size=3)
+    if lab.gripper_inverted:
+        action[6] = 1.0 - action[6]
+    return action.astype(np.float32)
+
+
+@dataclasses.dataclass
+class Episode:
+    """One expert episode: images (T, H, W, 3) uint8, states (T, 7), actions (T, 7) in the lab's convention."""
+
+    images: np.ndarray
+    states: np.ndarray
+    actions: np.ndarray
+    instruction: str
+
+
+def rollout(rng: np.random.Generator, lab: ConfigDict, image_size: int, max_steps: int) -> Episode:
+    """Run the expert in a fresh random scene until the task is done (or `max_steps`); record every step."""
+    world = sample_world(rng)
+    images, states, actions = [], [], []
+    for _ in range(max_steps):
+        canonical, done = expert_action(world)
+        images.append(render(world, image_size, lab))
+        states.append(np.array([*world.gripper[:3], 0.0, 0.0, 0.0, world.gripper[3]], np.float32))
+        actions.append(report_action(canonical, lab, rng))
+        if done:
+            break
+        apply_action(world, canonical)
+    return Episode(np.stack(images), np.stack(states), np.stack(actions), world.instruction)

@@ -1,0 +1,14 @@
+"""Import TensorFlow for data work only: quiet logs, and never let it claim an accelerator."""
+
+import os
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+import tensorflow as tf  # noqa: E402
+import tensorflow_datasets as tfds  # noqa: E402
+
+tf.config.set_visible_devices([], "GPU")
+tf.get_logger().setLevel("ERROR")
+tfds.disable_progress_bar()
+
+__all__ = ["tf", "tfds"]
