@@ -29,7 +29,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data = ConfigDict()
     c.data.data_dir = "data/generated"  # TFDS data_dir holding one RLDS dataset per lab
     c.data.image_size = 64  # side of the stored RGB images of the generated dataset (pixels)
-    c.data.max_prompt_tokens = 80  # prompts are right-padded / truncated to this many tokens (bos included)
+    c.data.max_prompt_tokens = 80  # prompts are right-padded to this many tokens (bos included); longer is an error
     # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/labs.py for the fields.
     c.data.labs = default_labs()
     c.data.generator = ConfigDict()

@@ -1,0 +1,55 @@
+"""Shared command-line plumbing: quiet logs, and user errors printed as one line instead of a traceback."""
+
+from __future__ import annotations
+
+import os
+import re
+import sys
+from collections.abc import Callable
+
+from mosvla_jax.errors import MosVlaError
+
+
+def quiet_logs() -> None:
+    """Silence TensorFlow/XLA start-up chatter and absl INFO lines."""
+    os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+    from absl import logging
+
+    logging.set_verbosity(logging.WARNING)
+
+
+def _fail(message: str) -> None:
+    print(f"error: {message}", file=sys.stderr)
+    sys.exit(2)
+
+
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl flag parser that turns a bad `--config.*` override or config file into one clear line.
+
+    Pass as `app.run(main, flags_parser=parse_flags)`.
+    """
+    from absl import flags
+
+    try:
+        return flags.FLAGS(argv)
+    except (AttributeError, KeyError) as error:
+        key = next((a.split("=")[0].lstrip("-") for a in argv[1:] if a.startswith("--config.")), "?")
+        hint = re.findall(r'Did you mean "([^"]+)"', str(error))
+        _fail(f"unknown config key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+              + "; the fields and their meaning are listed in the config file")
+    except (ValueError, TypeError, flags.Error) as error:
+        _fail(f"bad flag or config: {str(error).splitlines()[-1].strip()}")
+    return []
+
+
+def run_main(main: Callable[[list[str]], None]) -> Callable[[list[str]], None]:
+    """Wrap an absl main so that a MosVlaError prints `error: <message>` and exits with status 2."""
+
+    def wrapped(argv: list[str]) -> None:
+        quiet_logs()
+        try:
+            main(argv)
+        except MosVlaError as error:
+            _fail(str(error))
+
+    return wrapped

@@ -1,0 +1,1 @@
+"""Training: data setup, train state and step, coefficient calibration, checkpoints, the loop."""

@@ -1,0 +1,112 @@
+"""The training loop: data, state, periodic coefficient calibration, train steps, logs and checkpoints."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from ml_collections import ConfigDict
+from tqdm import tqdm
+
+from mosvla_jax.data.buffers import calibration_indices
+from mosvla_jax.data.mixture import MixtureSampler
+from mosvla_jax.data.tf_setup import tf
+from mosvla_jax.training import checkpoints
+from mosvla_jax.training.calibration import calibrate_table
+from mosvla_jax.training.lab_data import lab_names, load_split
+from mosvla_jax.training.state import abstract_train_state, create_train_state, learning_rate_schedule
+from mosvla_jax.training.step import make_basis_fn, make_train_step
+
+
+def uses_coefficients(config: ConfigDict) -> bool:
+    """True for MoS-VLA (basis head + calibrated coefficients), False for the single-head baseline."""
+    return config.method == "mos_vla"
+
+
+def train(config: ConfigDict) -> dict[str, Any]:
+    """Train `config.method` on the config's training labs; resume from `config.workdir` if it has a checkpoint.
+
+    Returns:
+      {"workdir", "step", "final_metrics" (last logged metrics), "checkpoint_dir", "calibration_seconds",
+       "total_seconds"}.
+    """
+    start_time = time.time()
+    workdir = Path(config.workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+
+    # ------------------------------------------------------------------ data
+    names = lab_names(config.data, held_out=False)
+    frame_sets = load_split(config, names, "train")
+    sampler = MixtureSampler(frame_sets, [config.data.labs[n].weight for n in names], config.train.batch_size,
+                             config.seed)
+    buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in frame_sets]
+
+    # ------------------------------------------------------------------ state (fresh or restored)
+    manager = checkpoints.make_manager(workdir, config.train)
+    train_state = create_train_state(config)
+    step = 0
+    coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
+    if (restored_step := manager.latest_step()) is not None:
+        abstract = abstract_train_state(config)
+        state, coefficients, _ = checkpoints.restore(manager, restored_step, abstract.state)
+        train_state.state, step = state, restored_step
+        tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
+    meta = {"config": config.to_json(), "datasets": names, "method": config.method}
+
+    train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
+                                 learning_rate_schedule(config.train))
+    basis_fn = make_basis_fn(train_state.graphdef)
+    writer = tf.summary.create_file_writer(str(workdir / "tensorboard"))
+
+    def recalibrate() -> dict[str, np.ndarray]:
+        nonlocal coefficients
+        coefficients, diagnostics = calibrate_table(
+            lambda batch: basis_fn(train_state.state, batch), frame_sets, buffers,
+            solver=config.calibration.solver, batch_size=config.calibration.forward_batch)
+        return diagnostics
+
+    # ------------------------------------------------------------------ loop
+    calibration_seconds, history, logged = 0.0, [], {}
+    needs_calibration = uses_coefficients(config)  # at step 0 and right after a restore
+    bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step",
+               dynamic_ncols=True)
+    while step < config.train.steps:
+        if uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0):
+            t0 = time.time()
+            diagnostics = recalibrate()
+            calibration_seconds += time.time() - t0
+            needs_calibration = False
+            with writer.as_default(step=step):
+                for name, residual in zip(names, diagnostics["relative_residual"]):
+                    tf.summary.scalar(f"calibration_residual/{name}", float(residual))
+        t0 = time.time()
+        batch = jax.tree.map(jnp.asarray, sampler.batch(step))
+        train_state.state, metrics = train_step(train_state.state, batch, jnp.asarray(coefficients))
+        history.append(metrics)
+        step += 1
+        bar.update(1)
+        if step % config.train.log_every == 0 or step == config.train.steps:
+            logged = {k: float(np.mean([float(m[k]) for m in history])) for k in history[0]}
+            logged["step_seconds"] = time.time() - t0
+            logged["samples_per_second"] = config.train.batch_size / max(logged["step_seconds"], 1e-9)
+            logged["calibration_share"] = calibration_seconds / max(time.time() - start_time, 1e-9)
+            history = []
+            with writer.as_default(step=step):
+                for key, value in logged.items():
+                    tf.summary.scalar(key, value)
+            bar.set_postfix(loss=f"{logged['loss']:.4f}")
+            tqdm.write(f"step {step:6d} | " + " | ".join(f"{k} {v:.4g}" for k, v in logged.items()))
+        if step == config.train.steps and uses_coefficients(config):
+            recalibrate()  # the saved table then matches the saved parameters
+        if step % config.train.checkpoint_every == 0 or step == config.train.steps:
+            checkpoints.save(manager, step, train_state.state, coefficients, {**meta, "step": step})
+    bar.close()
+    manager.wait_until_finished()
+    writer.flush()
+    return {"workdir": str(workdir), "step": step, "final_metrics": logged,
+            "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
+            "calibration_seconds": calibration_seconds, "total_seconds": time.time() - start_time}

@@ -1,0 +1,62 @@
+"""The train state: model and optimizer, kept as (graphdef, state) so that jitted functions see only arrays."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import optax
+from flax import nnx
+from ml_collections import ConfigDict
+
+from mosvla_jax.models import MoSVLA, create_model
+
+
+def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
+    """Linear warm-up from 0 over `warmup_steps`, then constant `learning_rate` (the paper's schedule)."""
+    return optax.join_schedules(
+        [optax.linear_schedule(0.0, train_config.learning_rate, max(train_config.warmup_steps, 1)),
+         optax.constant_schedule(train_config.learning_rate)],
+        boundaries=[max(train_config.warmup_steps, 1)],
+    )
+
+
+def make_optimizer(model: MoSVLA, train_config: ConfigDict) -> nnx.Optimizer:
+    """Adam over every nnx.Param of `model` with the warm-up schedule."""
+    return nnx.Optimizer(model, optax.adam(learning_rate_schedule(train_config)), wrt=nnx.Param)
+
+
+@dataclasses.dataclass
+class TrainState:
+    """graphdef: static structure of (model, optimizer); state: their arrays (an nnx.State pytree)."""
+
+    graphdef: nnx.GraphDef
+    state: nnx.State
+
+    def merge(self) -> tuple[MoSVLA, nnx.Optimizer]:
+        """Rebuild live (model, optimizer) objects from the state."""
+        return nnx.merge(self.graphdef, self.state)
+
+    def params(self) -> nnx.State:
+        """The model's nnx.Param arrays."""
+        model, _ = self.merge()
+        return nnx.state(model, nnx.Param)
+
+
+def create_train_state(config: ConfigDict) -> TrainState:
+    """Initialise the model from `config.seed` and its optimizer; returns the TrainState."""
+    model = create_model(config.model, seed=config.seed)
+    optimizer = make_optimizer(model, config.train)
+    graphdef, state = nnx.split((model, optimizer))
+    return TrainState(graphdef, state)
+
+
+def abstract_train_state(config: ConfigDict) -> TrainState:
+    """The TrainState's structure with jax.ShapeDtypeStruct leaves (for restoring without initialising)."""
+    graphdef, state = nnx.split(nnx.eval_shape(lambda: _model_and_optimizer(config)))
+    return TrainState(graphdef, jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), state))
+
+
+def _model_and_optimizer(config: ConfigDict) -> tuple[MoSVLA, nnx.Optimizer]:
+    model = create_model(config.model, seed=config.seed)
+    return model, make_optimizer(model, config.train)

@@ -1,0 +1,62 @@
+"""The train step: L1 action loss of the coefficient-weighted basis plus the Gram regulariser."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import nnx
+
+from mosvla_jax.models import MoSVLA
+from mosvla_jax.skills import combine, gram_loss
+
+
+def model_inputs(batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """(images float32 in [0, 1] (B, S, S, 3), tokens (B, L), token_mask (B, L)) from a uint8 batch."""
+    return batch["images"].astype(jnp.float32) / 255.0, batch["tokens"], batch["token_mask"]
+
+
+def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Array, gram_weight: float
+               ) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """Loss for one batch.
+
+    Args:
+      model: MoSVLA; batch: see FrameSet.batch; coefficients: (n_datasets, k) frozen table (no gradient).
+      gram_weight: weight of the Gram regulariser (0 for the single-head baseline).
+    Returns:
+      (total loss, {"loss", "l1", "gram"}) scalars.
+    """
+    basis = model(*model_inputs(batch))
+    alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]
+    l1 = jnp.mean(jnp.abs(combine(alpha, basis) - batch["actions"]))
+    gram = gram_loss(basis) if gram_weight else jnp.zeros(())
+    loss = l1 + gram_weight * gram
+    return loss, {"loss": loss, "l1": l1, "gram": gram}
+
+
+def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule
+                    ) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
+    """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated."""
+
+    def step(state: nnx.State, batch: dict[str, jax.Array], coefficients: jax.Array):
+        model, optimizer = nnx.merge(graphdef, state)
+        grad_fn = nnx.value_and_grad(loss_terms, has_aux=True)
+        (_, metrics), grads = grad_fn(model, batch, coefficients, gram_weight)
+        metrics["grad_norm"] = optax.global_norm(grads)
+        metrics["learning_rate"] = schedule(optimizer.step.value)
+        optimizer.update(model, grads)
+        return nnx.state((model, optimizer)), metrics
+
+    return jax.jit(step, donate_argnums=0)
+
+
+def make_basis_fn(graphdef: nnx.GraphDef) -> Callable[[nnx.State, dict], jax.Array]:
+    """Return jit(basis)(state, batch) -> basis outputs (B, k, d_a) of the model inside a TrainState."""
+
+    def basis(state: nnx.State, batch: dict[str, jax.Array]) -> jax.Array:
+        model, _ = nnx.merge(graphdef, state)
+        return model(*model_inputs(batch))
+
+    return jax.jit(basis)
