@@ -29,7 +29,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data = ConfigDict()
     c.data.data_dir = "data/generated"  # TFDS data_dir holding one RLDS dataset per lab
     c.data.image_size = 64  # side of the stored RGB images of the generated dataset (pixels)
-    c.data.max_prompt_tokens = 80  # prompts are right-padded to this many tokens (bos included); longer is an error
+    c.data.max_prompt_tokens = 32  # prompts are right-padded to this many tokens (bos included); longer is an error
+    c.data.tokenizer = ""  # sentencepiece model file; "" = <data_dir>/tokenizer.model, written by the generator
+    c.data.tokenizer_vocab_size = 384  # vocabulary of the generated tokenizer (<= model.llm.vocab_size)
     # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/labs.py for the fields.
     c.data.labs = default_labs()
     c.data.generator = ConfigDict()
@@ -53,7 +55,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
                                  layerscale=False, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
     c.model.projector_hidden = 128  # hidden width of the 3-layer GELU projector (fused features -> llm width)
     c.model.llm = ConfigDict()
-    c.model.llm.vocab_size = 260  # byte tokenizer: 256 bytes + pad, bos, eos, unk
+    c.model.llm.vocab_size = 384  # token embedding rows; at least the tokenizer's vocabulary
     c.model.llm.width = 64
     c.model.llm.depth = 2
     c.model.llm.heads = 4

@@ -26,10 +26,11 @@ def _fail(message: str) -> None:
 def parse_flags(argv: list[str]) -> list[str]:
     """absl flag parser that turns a bad `--config.*` override or config file into one clear line.
 
-    Pass as `app.run(main, flags_parser=parse_flags)`.
+    Pass as `app.run(main, flags_parser=parse_flags)`. Flag names may be spelt with hyphens (`--one-shot`).
     """
     from absl import flags
 
+    argv = [argv[0]] + [_underscore_flag_name(a) for a in argv[1:]]
     try:
         return flags.FLAGS(argv)
     except (AttributeError, KeyError) as error:
@@ -40,6 +41,13 @@ def parse_flags(argv: list[str]) -> list[str]:
     except (ValueError, TypeError, flags.Error) as error:
         _fail(f"bad flag or config: {str(error).splitlines()[-1].strip()}")
     return []
+
+
+def _underscore_flag_name(arg: str) -> str:
+    if not arg.startswith("--") or arg.startswith("--config"):
+        return arg
+    name, sep, value = arg[2:].partition("=")
+    return "--" + name.replace("-", "_") + sep + value
 
 
 def run_main(main: Callable[[list[str]], None]) -> Callable[[list[str]], None]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mosvla_jax.data.prompts import ByteTokenizer, tokenize_prompts
+from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
 from mosvla_jax.data.rlds import open_builder, read_episodes
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
@@ -67,16 +67,16 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
 
 
 def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int, max_tokens: int,
-                tokenizer: ByteTokenizer | None = None, image_key: str = "image") -> FrameSet:
+                tokenizer: Tokenizer, image_key: str = "image") -> FrameSet:
     """Read one split of one RLDS dataset into a FrameSet.
 
     Args:
       data_dir: TFDS data_dir; name: dataset name; split: "train" or "val".
-      image_size: model resolution S; max_tokens: prompt length L; image_key: observation key of the image.
+      image_size: model resolution S; max_tokens: prompt length L; tokenizer: encodes the prompts;
+      image_key: observation key of the image.
     Raises:
       DataNotFoundError for a missing dataset; InvalidInputError for NaN/inf actions or missing instructions.
     """
-    tokenizer = tokenizer or ByteTokenizer()
     episodes = read_episodes(open_builder(data_dir, name), split)
     instructions: list[str] = []
     images, actions, prompt_ids, episode_ids = [], [], [], []

@@ -21,7 +21,8 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
 
-from mosvla_jax.data.scene import ACTION_DIM, Episode, rollout
+from mosvla_jax.data.prompts import TOKENIZER_FILE, train_prompt_tokenizer
+from mosvla_jax.data.scene import ACTION_DIM, COLORS, TASKS, Episode, rollout
 from mosvla_jax.data.tf_setup import tfds
 
 VERSION = "1.0.0"
@@ -116,6 +117,8 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
     Args:
       data_config: `config.data` (labs, generator, image_size, data_dir).
       data_dir: overrides `data_config.data_dir`.
+    Also writes the prompt tokenizer `data_dir/tokenizer.model`.
+
     Returns:
       The names of the labs that were (re)written; empty when everything was up to date.
     """
@@ -128,7 +131,19 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
             todo.append((name, lab, fingerprint))
     for name, lab, fingerprint in tqdm(todo, desc="generating labs", unit="lab", disable=not todo):
         _write_lab(name, lab, data_config, fingerprint, root)
+    write_tokenizer(root, data_config.tokenizer_vocab_size)
     return [name for name, _, _ in todo]
+
+
+def write_tokenizer(data_dir: Path, vocab_size: int) -> Path:
+    """Write `data_dir/tokenizer.model`, a BPE model of the scene's prompts, unless an identical one exists."""
+    model = train_prompt_tokenizer([t.format(color=c) for t in TASKS for c in COLORS], vocab_size)
+    path = data_dir / TOKENIZER_FILE
+    if not path.exists() or path.read_bytes() != model:
+        tmp = path.with_suffix(".tmp")
+        tmp.write_bytes(model)
+        tmp.rename(path)
+    return path
 
 
 def main() -> None:

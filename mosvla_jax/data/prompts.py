@@ -1,16 +1,20 @@
-"""Prompts and tokenisation.
+"""Prompts and tokenisation with sentencepiece (the tokenizer family of Llama-2 and so of OpenVLA).
 
-OpenVLA's prompt is `In: What action should the robot take to {instruction lowercased}?\nOut:` read by
-Llama-2's sentencepiece tokenizer. Tiny configs use a byte-level tokenizer with the same interface, so no
-vocabulary file is needed: ids 0..3 are pad, bos, eos, unk and byte b has id b + 4.
+OpenVLA's prompt is `In: What action should the robot take to {instruction lowercased}?\nOut:`. Real
+checkpoints bring Llama-2's `tokenizer.model`; the generated default dataset brings a small BPE model trained
+on its own prompts (with byte fallback, so any other text still encodes), written next to the data.
 """
 
 from __future__ import annotations
 
+import io
+from pathlib import Path
+
 import numpy as np
+import sentencepiece as spm
 
 PAD_ID, BOS_ID, EOS_ID, UNK_ID = 0, 1, 2, 3
-_BYTE_OFFSET = 4
+TOKENIZER_FILE = "tokenizer.model"
 
 
 def build_prompt(instruction: str) -> str:
@@ -18,22 +22,48 @@ def build_prompt(instruction: str) -> str:
     return f"In: What action should the robot take to {instruction.lower()}?\nOut:"
 
 
-class ByteTokenizer:
-    """UTF-8 bytes as tokens; vocabulary size 260."""
+def train_prompt_tokenizer(instructions: list[str], vocab_size: int) -> bytes:
+    """Train a BPE sentencepiece model on the prompts of `instructions`; returns the serialised model.
 
-    vocab_size = 256 + _BYTE_OFFSET
-    pad_id, bos_id, eos_id = PAD_ID, BOS_ID, EOS_ID
+    Normalisation is the identity and whitespace is kept (as Llama-2's tokenizer), so the newline in the prompt
+    survives as a byte token. Ids 0..3 are pad, bos, eos, unk, as `Tokenizer` expects.
+    """
+    prompts = [build_prompt(i) for i in sorted(set(instructions))]
+    model = io.BytesIO()
+    spm.SentencePieceTrainer.train(
+        sentence_iterator=iter(prompts * 16), model_writer=model, vocab_size=vocab_size, model_type="bpe",
+        byte_fallback=True, hard_vocab_limit=False, character_coverage=1.0, normalization_rule_name="identity",
+        remove_extra_whitespaces=False, pad_id=PAD_ID, bos_id=BOS_ID, eos_id=EOS_ID, unk_id=UNK_ID,
+        num_threads=1, minloglevel=2,
+    )
+    return model.getvalue()
+
+
+class Tokenizer:
+    """A sentencepiece tokenizer. `encode` prepends bos, as OpenVLA's Llama-2 tokenizer does."""
+
+    def __init__(self, model_path: str | Path):
+        path = Path(model_path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no tokenizer model at {str(path)!r}")
+        self._sp = spm.SentencePieceProcessor(model_file=str(path))
+        self.pad_id, self.bos_id, self.eos_id = PAD_ID, BOS_ID, EOS_ID
+
+    @property
+    def vocab_size(self) -> int:
+        """Number of token ids."""
+        return self._sp.vocab_size()
 
     def encode(self, text: str) -> list[int]:
-        """Return `[bos] + byte ids` of `text`."""
-        return [BOS_ID] + [b + _BYTE_OFFSET for b in text.encode("utf-8")]
+        """Return `[bos] + ids` of `text`."""
+        return [self.bos_id] + self._sp.encode(text)
 
     def decode(self, ids: list[int]) -> str:
         """Inverse of `encode` (special ids are dropped)."""
-        return bytes(i - _BYTE_OFFSET for i in ids if i >= _BYTE_OFFSET).decode("utf-8", errors="replace")
+        return self._sp.decode([i for i in ids if i > UNK_ID])
 
 
-def tokenize_prompts(instructions: list[str], tokenizer: ByteTokenizer, max_tokens: int
+def tokenize_prompts(instructions: list[str], tokenizer: Tokenizer, max_tokens: int
                      ) -> tuple[np.ndarray, np.ndarray]:
     """Tokenise the prompts of `instructions`, right-padded to `max_tokens`.
 

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ml_collections import ConfigDict
 
 from mosvla_jax.data.frames import FrameSet, load_frames
-from mosvla_jax.errors import UnknownDatasetError
+from mosvla_jax.data.prompts import TOKENIZER_FILE, Tokenizer
+from mosvla_jax.data.rlds import GENERATE_HINT
+from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
 
 
 def lab_names(data_config: ConfigDict, held_out: bool | None = None) -> list[str]:
@@ -21,8 +25,22 @@ def check_dataset_names(data_config: ConfigDict, names: list[str]) -> None:
         raise UnknownDatasetError(f"unknown dataset(s) {unknown}; the config's labs are {known}")
 
 
+def load_tokenizer(config: ConfigDict) -> Tokenizer:
+    """The prompt tokenizer of `config.data` (default: the generator's `<data_dir>/tokenizer.model`)."""
+    path = Path(config.data.tokenizer or Path(config.data.data_dir) / TOKENIZER_FILE)
+    if not path.is_file():
+        raise DataNotFoundError(f"no tokenizer model at {str(path)!r}; {GENERATE_HINT}, or set "
+                                "config.data.tokenizer to a sentencepiece model file")
+    tokenizer = Tokenizer(path)
+    if tokenizer.vocab_size > config.model.llm.vocab_size:
+        raise InvalidInputError(f"the tokenizer at {str(path)!r} has {tokenizer.vocab_size} ids but the model "
+                                f"embeds only model.llm.vocab_size={config.model.llm.vocab_size}; raise it")
+    return tokenizer
+
+
 def load_split(config: ConfigDict, names: list[str], split: str) -> list[FrameSet]:
     """Load `split` of each dataset in `names` at the model's image size and prompt length."""
     check_dataset_names(config.data, names)
+    tokenizer = load_tokenizer(config)
     return [load_frames(config.data.data_dir, name, split, image_size=config.model.image_size,
-                        max_tokens=config.data.max_prompt_tokens) for name in names]
+                        max_tokens=config.data.max_prompt_tokens, tokenizer=tokenizer) for name in names]

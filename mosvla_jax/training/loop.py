@@ -71,6 +71,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
 
     # ------------------------------------------------------------------ loop
     calibration_seconds, history, logged = 0.0, [], {}
+    interval_start, interval_calibration = time.time(), 0.0
     needs_calibration = uses_coefficients(config)  # at step 0 and right after a restore
     bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step",
                dynamic_ncols=True)
@@ -79,11 +80,11 @@ def train(config: ConfigDict) -> dict[str, Any]:
             t0 = time.time()
             diagnostics = recalibrate()
             calibration_seconds += time.time() - t0
+            interval_calibration += time.time() - t0
             needs_calibration = False
             with writer.as_default(step=step):
                 for name, residual in zip(names, diagnostics["relative_residual"]):
                     tf.summary.scalar(f"calibration_residual/{name}", float(residual))
-        t0 = time.time()
         batch = jax.tree.map(jnp.asarray, sampler.batch(step))
         train_state.state, metrics = train_step(train_state.state, batch, jnp.asarray(coefficients))
         history.append(metrics)
@@ -91,10 +92,10 @@ def train(config: ConfigDict) -> dict[str, Any]:
         bar.update(1)
         if step % config.train.log_every == 0 or step == config.train.steps:
             logged = {k: float(np.mean([float(m[k]) for m in history])) for k in history[0]}
-            logged["step_seconds"] = time.time() - t0
+            logged["step_seconds"] = (time.time() - interval_start - interval_calibration) / len(history)
             logged["samples_per_second"] = config.train.batch_size / max(logged["step_seconds"], 1e-9)
             logged["calibration_share"] = calibration_seconds / max(time.time() - start_time, 1e-9)
-            history = []
+            history, interval_start, interval_calibration = [], time.time(), 0.0
             with writer.as_default(step=step):
                 for key, value in logged.items():
                     tf.summary.scalar(key, value)

@@ -1,0 +1,42 @@
+# Two commands on a fresh machine:
+#   make run    set up .venv, generate the default dataset, train MoS-VLA and the baseline, evaluate both
+#   make test   set up .venv, ruff check, run the test suite
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+CONFIG ?= configs/tiny.py
+RUNS ?= runs/tiny
+export TF_CPP_MIN_LOG_LEVEL := 2
+export PYTHONUNBUFFERED := 1
+
+.PHONY: run test venv data train eval lint clean
+
+$(VENV)/.installed: pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -c "import mosvla_jax, jax, flax, tensorflow_datasets, cvxpy"
+	touch $@
+
+venv: $(VENV)/.installed
+
+data: venv
+	$(PY) -m mosvla_jax.data.generate --config $(CONFIG)
+
+train: data
+	$(PY) train.py --config $(CONFIG):mos_vla --config.workdir=$(RUNS)/mos_vla
+	$(PY) train.py --config $(CONFIG):baseline --config.workdir=$(RUNS)/baseline
+
+eval: venv
+	$(PY) eval.py --workdirs $(RUNS)/mos_vla,$(RUNS)/baseline --calibration both --output_dir $(RUNS)/eval
+
+run: train eval
+
+lint: venv
+	$(VENV)/bin/ruff check .
+
+test: lint
+	$(PY) -m pytest -q
+
+clean:
+	rm -rf $(RUNS) data/generated
