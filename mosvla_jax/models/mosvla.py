@@ -1,0 +1,150 @@
+"""MoS-VLA: the Prismatic (OpenVLA) backbone with parallel action decoding and a basis head, Flax NNX.
+
+Sequence read by the decoder, for prompt tokens (B, L) that start with bos and are right-padded:
+
+    [bos] [N image tokens] [prompt tokens 1 .. L-1, padding included] [d_a action placeholders]
+
+- image tokens: the featurizers' patch features concatenated on the feature axis, projected to the LLM width;
+- placeholders: d_a = `action_dim` tokens whose input embeddings are zero (OpenVLA-OFT parallel decoding);
+- positions count only valid tokens (cumsum of the validity mask minus one), so the placeholders continue
+  right after the last real prompt token whatever the padding;
+- attention: query i may attend key j iff key j is valid and (j <= i or i is a placeholder). The prefix is
+  causal and never sees the placeholders; the placeholders see the whole prefix and each other.
+
+The final hidden states of the placeholders (B, d_a, width) are flattened and mapped by the basis head to
+(B, k, d_a). The baseline is the same model with `head.num_basis = 1`.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+from mosvla_jax.errors import InvalidInputError
+from mosvla_jax.models.basis_head import BasisHead
+from mosvla_jax.models.llama import Llama
+from mosvla_jax.models.projector import Projector
+from mosvla_jax.models.vit import ViT
+
+
+def featurizer_names(vision_cfg: Any) -> tuple[str, ...]:
+    """Order in which featurizer outputs are concatenated: sorted by name.
+
+    Takes `config.model.vision` (a mapping of featurizer name -> ViT config) and returns the names sorted,
+    which puts "dino" before "siglip" as OpenVLA does (DINOv2 first). Sorting makes the order independent
+    of how the ConfigDict stores its keys.
+    """
+    names = tuple(sorted(vision_cfg.keys()))
+    if not names:
+        raise ValueError("config.model.vision defines no featurizer")
+    return names
+
+
+def sequence_layout(token_mask: jax.Array, num_image_tokens: int,
+                    num_actions: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Validity, placeholder flags and positions of the decoder sequence.
+
+    Takes token_mask (B, L) bool (position 0 = bos) and returns, for S = L + num_image_tokens + num_actions:
+    valid (B, S) bool, is_action (B, S) bool, positions (B, S) int32 (cumsum(valid) - 1, clipped at 0).
+    """
+    B, L = token_mask.shape
+    token_mask = token_mask.astype(bool)
+    valid = jnp.concatenate([token_mask[:, :1], jnp.ones((B, num_image_tokens), bool), token_mask[:, 1:],
+                             jnp.ones((B, num_actions), bool)], axis=1)
+    is_action = jnp.concatenate([jnp.zeros((B, L + num_image_tokens), bool),
+                                 jnp.ones((B, num_actions), bool)], axis=1)
+    positions = jnp.maximum(jnp.cumsum(valid.astype(jnp.int32), axis=1) - 1, 0)
+    return valid, is_action, positions
+
+
+def attention_mask(valid: jax.Array, is_action: jax.Array) -> jax.Array:
+    """Prefix-causal, placeholder-bidirectional mask.
+
+    Takes valid (B, S) bool and is_action (B, S) bool; returns (B, S, S) bool [query, key], True where query
+    i may attend key j: key j valid and (j <= i or query i is an action placeholder).
+    """
+    S = valid.shape[1]
+    causal = jnp.tril(jnp.ones((S, S), bool))
+    return valid[:, None, :] & (causal[None] | is_action[:, :, None])
+
+
+class MoSVLA(nnx.Module):
+    """Prismatic VLA with a basis head.
+
+    Args:
+      cfg: `config.model` (image_size, action_dim, dtype, remat, vision, projector_hidden, llm, head).
+      rngs: parameter init RNG.
+
+    Submodules: `vision` (an `nnx.Dict` of ViT featurizers, keyed as in the config), `projector`, `llm`
+    (with its unused `lm_head`), `head` (the BasisHead).
+    """
+
+    def __init__(self, cfg: Any, *, rngs: nnx.Rngs):
+        self.action_dim = int(cfg.action_dim)
+        self.image_size = int(cfg.image_size)
+        self.names = featurizer_names(cfg.vision)
+        self.vision = nnx.Dict({
+            name: ViT(cfg.vision[name], self.image_size, dtype=cfg.dtype, remat=cfg.remat, rngs=rngs)
+            for name in self.names
+        })
+        num_patches = {self.vision[n].num_patches for n in self.names}
+        if len(num_patches) != 1:
+            raise ValueError(f"featurizers {self.names} give different patch counts {sorted(num_patches)} at "
+                             f"image_size {self.image_size}; fused features need equal patch grids")
+        self.num_image_tokens = num_patches.pop()
+        vision_dim = sum(int(cfg.vision[n].width) for n in self.names)
+        width = int(cfg.llm.width)
+        self.projector = Projector(vision_dim, int(cfg.projector_hidden), width, dtype=cfg.dtype, rngs=rngs)
+        self.llm = Llama(cfg.llm, dtype=cfg.dtype, remat=cfg.remat, rngs=rngs)
+        self.head = BasisHead(self.action_dim * width, cfg.head, self.action_dim, dtype=cfg.dtype, rngs=rngs)
+
+    def image_tokens(self, images: jax.Array) -> jax.Array:
+        """Project fused patch features: images (B, S, S, 3) in [0, 1] -> (B, num_image_tokens, llm width)."""
+        feats = jnp.concatenate([self.vision[n](images) for n in self.names], axis=-1)
+        return self.projector(feats)
+
+    def action_hidden_states(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array) -> jax.Array:
+        """Final decoder hidden states at the action placeholders.
+
+        Takes images (B, S, S, 3) float32 in [0, 1] with S = cfg.image_size, tokens (B, L) int32 (bos first,
+        right-padded), token_mask (B, L) bool (True = real token). Returns (B, action_dim, llm width).
+        """
+        self._check_inputs(images, tokens, token_mask)
+        B, L = tokens.shape
+        img = self.image_tokens(images)
+        tok = self.llm.embed(tokens)
+        placeholders = jnp.zeros((B, self.action_dim, tok.shape[-1]), tok.dtype)
+        x = jnp.concatenate([tok[:, :1], img.astype(tok.dtype), tok[:, 1:], placeholders], axis=1)
+        valid, is_action, positions = sequence_layout(token_mask, self.num_image_tokens, self.action_dim)
+        hidden = self.llm(x, positions, attention_mask(valid, is_action))
+        return hidden[:, -self.action_dim:]
+
+    def __call__(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array) -> jax.Array:
+        """Basis functions for each sample.
+
+        Takes images (B, S, S, 3) float32 in [0, 1], tokens (B, L) int32, token_mask (B, L) bool (see
+        `action_hidden_states`). Returns basis (B, num_basis, action_dim) float32; row i is g_i(s).
+        """
+        h = self.action_hidden_states(images, tokens, token_mask)
+        return self.head(h.reshape(h.shape[0], -1))
+
+    def _check_inputs(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array) -> None:
+        if tokens.ndim != 2 or tokens.shape[1] < 1:
+            raise InvalidInputError(
+                f"tokens must be (B, L) with L >= 1 (bos first), got {tuple(tokens.shape)}")
+        if token_mask.shape != tokens.shape:
+            raise InvalidInputError(f"token_mask shape {tuple(token_mask.shape)} differs from tokens shape "
+                                    f"{tuple(tokens.shape)}")
+        expected = (tokens.shape[0], self.image_size, self.image_size, 3)
+        if tuple(images.shape) != expected:
+            raise InvalidInputError(
+                f"images must be {expected} (batch of tokens, config.model.image_size, RGB), got "
+                f"{tuple(images.shape)}; resize them to config.model.image_size before the model")
+
+
+def create_model(model_cfg: Any, seed: int) -> MoSVLA:
+    """Build a randomly initialised MoSVLA from `config.model` with parameter seed `seed`."""
+    return MoSVLA(model_cfg, rngs=nnx.Rngs(params=seed))
