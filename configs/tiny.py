@@ -39,6 +39,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.generator.train_episodes = 48  # episodes per lab in the train split
     c.data.generator.val_episodes = 8  # episodes per lab in the val split
     c.data.generator.max_episode_steps = 40  # an episode ends when the task is done or after this many steps
+    # Every episode of every lab draws its look from the same distribution, so the look never reveals the lab:
+    c.data.generator.tints = ((1.0, 1.0, 1.0), (1.0, 0.9, 0.8), (0.8, 0.9, 1.0))  # RGB multipliers to pick from
+    c.data.generator.max_camera_shift = 2  # camera shifted by up to this many pixels (of 64) in x and y
 
     # ---------------------------------------------------------------- model
     c.model = ConfigDict()

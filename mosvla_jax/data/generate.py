@@ -26,6 +26,7 @@ from mosvla_jax.data.scene import ACTION_DIM, COLORS, TASKS, Episode, rollout
 from mosvla_jax.data.tf_setup import tfds
 
 VERSION = "1.0.0"
+GENERATOR_REVISION = 3  # bump when a code change alters the generated data, so stale labs are rewritten
 FINGERPRINT_FILE = "generation.json"
 
 
@@ -69,7 +70,8 @@ def _rlds_episode(episode: Episode, episode_id: int, lab_name: str) -> dict:
 def lab_fingerprint(name: str, lab: ConfigDict, generator: ConfigDict, image_size: int) -> str:
     """A hash of everything that determines a lab's generated data (changes => the lab is regenerated)."""
     payload = json.dumps({"name": name, "lab": lab.to_dict(), "generator": generator.to_dict(),
-                          "image_size": image_size, "version": VERSION}, sort_keys=True, default=list)
+                          "image_size": image_size, "version": VERSION,
+                          "revision": GENERATOR_REVISION}, sort_keys=True, default=list)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
@@ -79,7 +81,7 @@ def lab_episodes(name: str, lab: ConfigDict, generator: ConfigDict, image_size: 
     count = generator.train_episodes if split == "train" else generator.val_episodes
     seed = [generator.seed, zlib.crc32(name.encode()), zlib.crc32(split.encode())]
     rng = np.random.default_rng(seed)
-    return [rollout(rng, lab, image_size, generator.max_episode_steps) for _ in range(count)]
+    return [rollout(rng, lab, generator, image_size) for _ in range(count)]
 
 
 def _write_lab(name: str, lab: ConfigDict, data_config: ConfigDict, fingerprint: str, data_dir: Path) -> None:
@@ -91,7 +93,7 @@ def _write_lab(name: str, lab: ConfigDict, data_config: ConfigDict, fingerprint:
             name=name, version=VERSION, features=episode_features(data_config.image_size),
             split_datasets={split: [(f"{split}_{i}", _rlds_episode(e, i, name)) for i, e in enumerate(eps)]
                             for split, eps in splits.items()},
-            data_dir=tmp,
+            data_dir=tmp, disable_shuffling=True,  # keep episodes in generation order
             description=f"mosvla_jax generated lab '{name}': {json.dumps(lab.to_dict(), default=list)}",
         )
         builder.download_and_prepare()

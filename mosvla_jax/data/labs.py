@@ -2,8 +2,10 @@
 
 A lab is one RLDS dataset. Its expert solves the same tasks in the same kind of scene, but reports actions in
 its own convention, so one image and instruction do not determine the action; only a demonstration does.
-The visual changes (tint, camera shift) are shared between labs with different conventions, so they do not
-reveal the convention either.
+Every episode draws its tint and camera shift from one distribution shared by all labs
+(`config.data.generator.tints` / `max_camera_shift`), so the look does not reveal the convention either. A lab's
+own `tint` / `camera_shift` are a fixed extra offset, a new camera: the training labs keep none, so they look
+alike, and a held-out lab may have one to test a visual change on top of the new convention.
 
 Fields of one lab (all required):
   held_out:          never trained on; evaluated only (one-shot or few-sample calibration).
@@ -12,8 +14,8 @@ Fields of one lab (all required):
   mirror_x:          the reported x is negated after the rotation (a reflection: outside the span of rotations).
   gain:              the xyz part of the action is multiplied by this factor.
   gripper_inverted:  the gripper is reported as 1 = closed instead of 1 = open.
-  tint:              per-channel RGB multiplier applied to the rendered image.
-  camera_shift:      (dx, dy) pixels by which the camera view is shifted.
+  tint:              extra per-channel RGB multiplier on top of the episode's tint.
+  camera_shift:      extra (dx, dy) pixels (of 64) on top of the episode's camera shift.
   action_noise:      std of Gaussian noise added to the reported xyz action (expert imperfection).
 
 Add a lab by adding an entry here or in your own config (`config.data.labs.my_lab = lab(...)`).
@@ -22,8 +24,6 @@ Add a lab by adding an entry here or in your own config (`config.data.labs.my_la
 from ml_collections import ConfigDict
 
 _NEUTRAL = (1.0, 1.0, 1.0)
-_WARM = (1.0, 0.9, 0.8)
-_COOL = (0.8, 0.9, 1.0)
 
 
 def lab(*, rotation_deg: float = 0.0, mirror_x: bool = False, gain: float = 1.0,
@@ -46,20 +46,16 @@ def default_labs() -> ConfigDict:
     (a reflection is not a combination of rotations).
     """
     return ConfigDict(dict(
-        lab_rot000_g10=lab(rotation_deg=0, gain=1.0, tint=_NEUTRAL),
-        lab_rot090_g10_inv=lab(rotation_deg=90, gain=1.0, gripper_inverted=True, tint=_WARM),
-        lab_rot180_g06=lab(rotation_deg=180, gain=0.6, tint=_COOL),
-        lab_rot270_g06_inv=lab(rotation_deg=270, gain=0.6, gripper_inverted=True, camera_shift=(2, -2)),
-        lab_rot000_g06_inv=lab(rotation_deg=0, gain=0.6, gripper_inverted=True, tint=_COOL,
-                               camera_shift=(-2, 1)),
-        lab_rot090_g06=lab(rotation_deg=90, gain=0.6, camera_shift=(1, 2)),
-        lab_rot180_g10_inv=lab(rotation_deg=180, gain=1.0, gripper_inverted=True, tint=_WARM,
-                               camera_shift=(-1, -2)),
-        lab_rot270_g10=lab(rotation_deg=270, gain=1.0, tint=_COOL, camera_shift=(2, 0)),
-        heldout_rot45=lab(rotation_deg=45, gain=0.8, tint=(0.9, 1.0, 0.9), camera_shift=(0, 1),
-                          held_out=True),
-        heldout_rot135_inverted=lab(rotation_deg=135, gain=1.0, gripper_inverted=True, tint=_WARM,
+        lab_rot000_g10=lab(rotation_deg=0, gain=1.0),
+        lab_rot090_g10_inv=lab(rotation_deg=90, gain=1.0, gripper_inverted=True),
+        lab_rot180_g06=lab(rotation_deg=180, gain=0.6),
+        lab_rot270_g06_inv=lab(rotation_deg=270, gain=0.6, gripper_inverted=True),
+        lab_rot000_g06_inv=lab(rotation_deg=0, gain=0.6, gripper_inverted=True),
+        lab_rot090_g06=lab(rotation_deg=90, gain=0.6),
+        lab_rot180_g10_inv=lab(rotation_deg=180, gain=1.0, gripper_inverted=True),
+        lab_rot270_g10=lab(rotation_deg=270, gain=1.0),
+        heldout_rot45=lab(rotation_deg=45, gain=0.8, held_out=True),
+        heldout_rot135_inverted=lab(rotation_deg=135, gain=1.0, gripper_inverted=True, tint=(0.95, 1.0, 0.9),
                                     held_out=True),
-        heldout_mirror=lab(rotation_deg=0, mirror_x=True, gain=1.0, tint=_NEUTRAL, camera_shift=(-1, 1),
-                           held_out=True),
+        heldout_mirror=lab(rotation_deg=0, mirror_x=True, gain=1.0, camera_shift=(1, -1), held_out=True),
     ))

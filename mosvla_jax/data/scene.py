@@ -104,14 +104,30 @@ def apply_action(world: WorldState, action: np.ndarray) -> None:
         world.blocks[world.held] = [world.gripper[0], world.gripper[1], max(0.0, world.gripper[2] - TOUCH_Z)]
 
 
-def render(world: WorldState, size: int, lab: ConfigDict) -> np.ndarray:
-    """Render the top-down view as uint8 RGB (size, size, 3) with the lab's camera shift and tint."""
+@dataclasses.dataclass
+class View:
+    """How one episode looks: RGB multiplier tint (3,) and camera shift (dx, dy) in pixels of a 64 px image."""
+
+    tint: np.ndarray
+    camera_shift: np.ndarray
+
+
+def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict) -> View:
+    """Per-episode look: a tint from `generator.tints` and a shift within +-`generator.max_camera_shift`, drawn
+    the same way for every lab (so the look never identifies the lab), times / plus the lab's own fixed offset."""
+    tint = np.asarray(generator.tints[int(rng.integers(len(generator.tints)))], np.float32)
+    shift = rng.integers(-generator.max_camera_shift, generator.max_camera_shift + 1, size=2)
+    return View(tint=tint * np.asarray(lab.tint, np.float32), camera_shift=shift + np.asarray(lab.camera_shift))
+
+
+def render(world: WorldState, size: int, view: View) -> np.ndarray:
+    """Render the top-down view as uint8 RGB (size, size, 3) with the episode's camera shift and tint."""
     image = np.broadcast_to(_TABLE, (size, size, 3)).copy()
     scale = size / 64.0
 
     def to_pixel(xy: np.ndarray) -> tuple[float, float]:
-        col = (xy[0] + 1) / 2 * (size - 1) + lab.camera_shift[0] * scale
-        row = (1 - (xy[1] + 1) / 2) * (size - 1) + lab.camera_shift[1] * scale
+        col = (xy[0] + 1) / 2 * (size - 1) + view.camera_shift[0] * scale
+        row = (1 - (xy[1] + 1) / 2) * (size - 1) + view.camera_shift[1] * scale
         return row, col
 
     def square(center: tuple[float, float], half: float, color, hollow: bool = False) -> None:
@@ -132,7 +148,7 @@ def render(world: WorldState, size: int, lab: ConfigDict) -> np.ndarray:
     x, y, z, open_ = world.gripper
     square(to_pixel(np.array([x, y])), 1.0 * scale, (60, 50, 45))  # shadow
     square(to_pixel(np.array([x, y])), (2.0 + 5.0 * z) * scale, (245, 245, 245), hollow=open_ >= 0.5)
-    image *= np.asarray(lab.tint, np.float32)
+    image *= view.tint
     return np.clip(np.round(image), 0, 255).astype(np.uint8)
 
 
@@ -160,13 +176,15 @@ class Episode:
     instruction: str
 
 
-def rollout(rng: np.random.Generator, lab: ConfigDict, image_size: int, max_steps: int) -> Episode:
-    """Run the expert in a fresh random scene until the task is done (or `max_steps`); record every step."""
+def rollout(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, image_size: int) -> Episode:
+    """Run the expert in a fresh random scene and view until the task is done (or
+    `generator.max_episode_steps`); record every step."""
     world = sample_world(rng)
+    view = sample_view(rng, lab, generator)
     images, states, actions = [], [], []
-    for _ in range(max_steps):
+    for _ in range(generator.max_episode_steps):
         canonical, done = expert_action(world)
-        images.append(render(world, image_size, lab))
+        images.append(render(world, image_size, view))
         states.append(np.array([*world.gripper[:3], 0.0, 0.0, 0.0, world.gripper[3]], np.float32))
         actions.append(report_action(canonical, lab, rng))
         if done:

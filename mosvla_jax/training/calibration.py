@@ -36,8 +36,9 @@ def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[Fram
     Returns:
       coefficients (D, k) float32 and diagnostics (each (D,)): "objective", "relative_residual".
     """
-    basis = np.stack([evaluate_basis(basis_fn, f, idx, batch_size) for f, (idx, _) in zip(frame_sets, buffers)])
-    targets = np.stack([f.actions[idx] for f, (idx, _) in zip(frame_sets, buffers)])
+    pairs = list(zip(frame_sets, buffers, strict=True))
+    basis = np.stack([evaluate_basis(basis_fn, f, idx, batch_size) for f, (idx, _) in pairs])
+    targets = np.stack([f.actions[idx] for f, (idx, _) in pairs])
     mask = np.stack([m for _, m in buffers])
     result = solve_coefficients(basis, targets, mask, solver=solver)
     diagnostics = {"objective": np.asarray(result.objective), "relative_residual": np.asarray(result.relative_residual)}

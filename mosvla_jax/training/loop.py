@@ -83,7 +83,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
             interval_calibration += time.time() - t0
             needs_calibration = False
             with writer.as_default(step=step):
-                for name, residual in zip(names, diagnostics["relative_residual"]):
+                for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
                     tf.summary.scalar(f"calibration_residual/{name}", float(residual))
         batch = jax.tree.map(jnp.asarray, sampler.batch(step))
         train_state.state, metrics = train_step(train_state.state, batch, jnp.asarray(coefficients))

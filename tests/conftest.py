@@ -1,0 +1,58 @@
+"""Shared fixtures: a small generated dataset and two short trained runs (MoS-VLA and the baseline)."""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+
+from pathlib import Path  # noqa: E402
+
+import pytest  # noqa: E402
+from ml_collections import ConfigDict  # noqa: E402
+
+from configs.tiny import get_config  # noqa: E402
+
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
+    """configs/tiny.py shrunk for tests: fewer episodes, short training, small buffers."""
+    config = get_config(method)
+    config.data.data_dir = str(data_dir)
+    config.data.generator.train_episodes = 16
+    config.data.generator.val_episodes = 4
+    config.workdir = str(workdir)
+    config.train.steps = 80
+    config.train.batch_size = 32
+    config.train.log_every = 20
+    config.train.checkpoint_every = 40
+    config.calibration.buffer_size = 128
+    config.calibration.forward_batch = 128
+    config.eval.num_calib = 128
+    config.eval.max_val_samples = 256
+    config.eval.batch_size = 128
+    return config
+
+
+@pytest.fixture(scope="session")
+def data_dir(tmp_path_factory) -> Path:
+    """The default labs generated once per test session (small split sizes)."""
+    from mosvla_jax.data.generate import generate_default_dataset
+
+    root = tmp_path_factory.mktemp("generated")
+    generate_default_dataset(small_config("mos_vla", root, root).data)
+    return root
+
+
+@pytest.fixture(scope="session")
+def trained_runs(data_dir, tmp_path_factory) -> dict[str, dict]:
+    """Short training runs of both methods: {"mos_vla": summary, "baseline": summary} (see training.loop.train)."""
+    from mosvla_jax.training.loop import train
+
+    runs = {}
+    for method in ("mos_vla", "baseline"):
+        workdir = tmp_path_factory.mktemp(f"run_{method}")
+        config = small_config(method, data_dir, workdir)
+        runs[method] = {"config": config, **train(config.copy_and_resolve_references())}
+    return runs

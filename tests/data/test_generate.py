@@ -1,0 +1,59 @@
+"""The generated default dataset: deterministic, real RLDS on disk, and round-trips through the reader."""
+
+import json
+
+import numpy as np
+
+from mosvla_jax.data.generate import generate_default_dataset, lab_episodes
+from mosvla_jax.data.rlds import dataset_path, open_builder, read_episodes
+from tests.conftest import small_config
+
+
+def _config(root):
+    config = small_config("mos_vla", root, root)
+    labs = config.data.labs
+    keep = ["lab_rot000_g10", "heldout_mirror"]
+    for name in list(labs.keys()):
+        if name not in keep:
+            del labs[name]
+    config.data.generator.train_episodes, config.data.generator.val_episodes = 3, 2
+    return config
+
+
+def test_generation_is_deterministic(tmp_path):
+    config = _config(tmp_path / "a")
+    generate_default_dataset(config.data)
+    generate_default_dataset(config.data, tmp_path / "b")
+    for name in config.data.labs:
+        for split in ("train", "val"):
+            files_a = sorted(dataset_path(tmp_path / "a", name).glob(f"*-{split}.tfrecord*"))
+            files_b = sorted(dataset_path(tmp_path / "b", name).glob(f"*-{split}.tfrecord*"))
+            assert files_a and [f.read_bytes() for f in files_a] == [f.read_bytes() for f in files_b]
+
+
+def test_round_trip_through_rlds_reader(tmp_path):
+    config = _config(tmp_path)
+    generate_default_dataset(config.data)
+    builder = open_builder(tmp_path, "heldout_mirror")
+    info = json.loads((dataset_path(tmp_path, "heldout_mirror") / "dataset_info.json").read_text())
+    assert {s["name"] for s in info["splits"]} == {"train", "val"}
+    expected = lab_episodes("heldout_mirror", config.data.labs.heldout_mirror, config.data.generator,
+                            config.data.image_size, "val")
+    episodes = read_episodes(builder, "val")
+    assert len(episodes) == len(expected) == 2
+    for got, want in zip(episodes, expected, strict=True):
+        np.testing.assert_array_equal(got["observation"]["image"], want.images)  # PNG is lossless
+        np.testing.assert_allclose(got["action"], want.actions)
+        assert got["language_instruction"][0].decode() == want.instruction
+        assert got["is_first"][0] and got["is_last"][-1] and not got["is_last"][:-1].any()
+
+
+def test_regenerates_only_changed_labs(tmp_path):
+    config = _config(tmp_path)
+    assert sorted(generate_default_dataset(config.data)) == sorted(config.data.labs)
+    assert generate_default_dataset(config.data) == []
+    config.data.labs.heldout_mirror.gain = 0.5
+    assert generate_default_dataset(config.data) == ["heldout_mirror"]
+    actions = read_episodes(open_builder(tmp_path, "heldout_mirror"), "train")[0]["action"]
+    assert np.abs(actions[:, :3]).max() <= 0.5 + 0.3  # gain applied (noise std 0.05)
+    assert not list(tmp_path.glob(".tmp_*")), "temporary folders must not be left behind"
