@@ -86,7 +86,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.calibration = ConfigDict()
     c.calibration.every = 16  # recompute the coefficient table every N gradient steps (and at step 0)
     c.calibration.buffer_size = 512  # fixed training samples per dataset used for each recalibration
-    c.calibration.solver = "cvxpy"  # least-absolute-error solver, see mosvla_jax.skills
+    c.calibration.solver = "highs"  # least-absolute-error solver: highs (exact), cvxpy (paper), irls, lstsq
     c.calibration.forward_batch = 512  # samples per forward pass when evaluating the basis on buffers
 
     # ---------------------------------------------------------------- evaluation

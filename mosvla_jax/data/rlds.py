@@ -12,16 +12,22 @@ from mosvla_jax.errors import DataNotFoundError
 GENERATE_HINT = "generate the default dataset with `make data` (python -m mosvla_jax.data.generate --config ...)"
 
 
+def require_data_dir(data_dir: str | Path) -> Path:
+    """Return `data_dir` as a Path; raise DataNotFoundError (saying how to fill it) if it is missing or empty."""
+    root = Path(data_dir)
+    if not root.is_dir() or not any(root.iterdir()):
+        raise DataNotFoundError(f"data directory {str(root)!r} is missing or empty; {GENERATE_HINT}, "
+                                "or point config.data.data_dir at a TFDS data_dir")
+    return root
+
+
 def dataset_path(data_dir: str | Path, name: str) -> Path:
     """Return `data_dir/name/<version>` (the highest version present).
 
     Raises:
       DataNotFoundError naming the path tried when the data_dir, the dataset or its files are missing.
     """
-    root = Path(data_dir)
-    if not root.is_dir() or not any(root.iterdir()):
-        raise DataNotFoundError(f"data directory {str(root)!r} is missing or empty; {GENERATE_HINT}, "
-                                "or point config.data.data_dir at a TFDS data_dir")
+    root = require_data_dir(data_dir)
     folder = root / name
     versions = sorted((p for p in folder.glob("*") if (p / "dataset_info.json").exists()),
                       key=lambda p: tuple(int(x) if x.isdigit() else 0 for x in p.name.split(".")))

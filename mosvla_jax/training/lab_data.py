@@ -8,7 +8,7 @@ from ml_collections import ConfigDict
 
 from mosvla_jax.data.frames import FrameSet, load_frames
 from mosvla_jax.data.prompts import TOKENIZER_FILE, Tokenizer
-from mosvla_jax.data.rlds import GENERATE_HINT
+from mosvla_jax.data.rlds import GENERATE_HINT, require_data_dir
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
 
 
@@ -41,6 +41,7 @@ def load_tokenizer(config: ConfigDict) -> Tokenizer:
 def load_split(config: ConfigDict, names: list[str], split: str) -> list[FrameSet]:
     """Load `split` of each dataset in `names` at the model's image size and prompt length."""
     check_dataset_names(config.data, names)
+    require_data_dir(config.data.data_dir)
     tokenizer = load_tokenizer(config)
     return [load_frames(config.data.data_dir, name, split, image_size=config.model.image_size,
                         max_tokens=config.data.max_prompt_tokens, tokenizer=tokenizer) for name in names]

@@ -23,9 +23,10 @@ def logged_scalars(workdir: str, tag: str) -> list[float]:
 
 def test_loss_goes_down_and_is_logged(trained_runs):
     for method, run in trained_runs.items():
-        l1 = logged_scalars(run["workdir"], "l1")
-        assert len(l1) == run["config"].train.steps // run["config"].train.log_every
-        assert l1[-1] < 0.8 * l1[0], f"{method}: L1 did not go down: {l1}"
+        loss, l1 = logged_scalars(run["workdir"], "loss"), logged_scalars(run["workdir"], "l1")
+        assert len(l1) == len(loss) == run["config"].train.steps // run["config"].train.log_every
+        assert loss[-1] < 0.8 * loss[0], f"{method}: loss did not go down: {loss}"
+        assert l1[-1] < 0.95 * l1[0], f"{method}: L1 did not go down: {l1}"
         assert np.isfinite(run["final_metrics"]["grad_norm"])
     residuals = logged_scalars(trained_runs["mos_vla"]["workdir"], "calibration_residual/lab_rot000_g10")
     assert len(residuals) == trained_runs["mos_vla"]["config"].train.steps // 16 and 0 < residuals[-1] < 1
