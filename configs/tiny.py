@@ -73,13 +73,13 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
 
     # ---------------------------------------------------------------- training
     c.train = ConfigDict()
-    c.train.steps = 600
+    c.train.steps = 500
     c.train.batch_size = 64  # global batch
     c.train.learning_rate = 1e-3
     c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
     c.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0  # weight of sum_ij (<g_i,g_j> - delta_ij)^2
     c.train.log_every = 50  # one metrics line every this many steps
-    c.train.checkpoint_every = 200  # orbax checkpoint every this many steps and at the end
+    c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
     c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
 
     # ---------------------------------------------------------------- coefficient calibration

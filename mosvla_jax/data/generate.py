@@ -9,7 +9,9 @@ is written to a temporary folder and moved into place only when complete, so not
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import io
 import json
 import shutil
 import tempfile
@@ -96,7 +98,8 @@ def _write_lab(name: str, lab: ConfigDict, data_config: ConfigDict, fingerprint:
             data_dir=tmp, disable_shuffling=True,  # keep episodes in generation order
             description=f"mosvla_jax generated lab '{name}': {json.dumps(lab.to_dict(), default=list)}",
         )
-        builder.download_and_prepare()
+        with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
+            builder.download_and_prepare()
         built = Path(tmp) / name / VERSION
         (built / FINGERPRINT_FILE).write_text(json.dumps({"fingerprint": fingerprint, "lab": lab.to_dict()},
                                                          default=list, indent=1))
@@ -153,6 +156,8 @@ def main() -> None:
     from absl import app, flags
     from ml_collections import config_flags
 
+    from mosvla_jax.cli import parse_flags, run_main
+
     config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file with a `data` section.")
     flags.DEFINE_string("data_dir", None, "Where to write the datasets (default: config.data.data_dir).")
 
@@ -167,7 +172,7 @@ def main() -> None:
         else:
             print(f"default dataset up to date in {root}")
 
-    app.run(run)
+    app.run(run_main(run), flags_parser=parse_flags)
 
 
 if __name__ == "__main__":

@@ -45,7 +45,7 @@ def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str
     if data_dir is not None:
         config.data.data_dir = data_dir
     abstract = abstract_train_state(config)
-    manager = checkpoints.make_manager(workdir, config.train, read_only=True)
+    manager = checkpoints.make_manager(workdir, config.train, create=False)
     state, coefficients, meta = checkpoints.restore(manager, int(meta["step"]), abstract.state)
     basis_fn = make_basis_fn(abstract.graphdef)
     return TrainedRun(config=config, step=int(meta["step"]), datasets=list(meta["datasets"]),

@@ -19,11 +19,9 @@ def checkpoint_dir(workdir: str | Path) -> Path:
     return (Path(workdir) / "checkpoints").absolute()
 
 
-def make_manager(workdir: str | Path, train_config: ConfigDict, *, read_only: bool = False
-                 ) -> ocp.CheckpointManager:
-    """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints."""
-    options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=not read_only,
-                                           read_only=read_only)
+def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool = True) -> ocp.CheckpointManager:
+    """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints; `create=False` for readers."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=create)
     return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
 
 
