@@ -92,6 +92,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # ---------------------------------------------------------------- evaluation
     c.eval = ConfigDict()
     c.eval.num_calib = 512  # training-split samples used to fit alpha per dataset
+    c.eval.one_shot_min_steps = 10  # the one-shot demo is a random training episode of at least this many steps
     c.eval.max_val_samples = 2048  # cap on val-split samples scored per dataset
     c.eval.batch_size = 512
     return c

@@ -23,8 +23,16 @@ def calibration_indices(frames: FrameSet, size: int, seed: int) -> tuple[np.ndar
     return indices, mask
 
 
-def one_shot_indices(frames: FrameSet, seed: int) -> np.ndarray:
-    """All step indices (T,) of one seeded random episode of `frames`: the single demonstration."""
+def one_shot_indices(frames: FrameSet, seed: int, min_steps: int = 1) -> np.ndarray:
+    """All step indices (T,) of one seeded random episode of `frames`: the single demonstration.
+
+    The episode is drawn among those with at least `min_steps` steps (all episodes if none is that long), so
+    that a demo is a whole task rather than a two-step fragment.
+    """
     rng = np.random.default_rng([seed, zlib.crc32(frames.name.encode()), 1])
-    episode = int(rng.integers(frames.num_episodes))
+    lengths = np.bincount(frames.episode_ids, minlength=frames.num_episodes)
+    candidates = np.flatnonzero(lengths >= min_steps)
+    if len(candidates) == 0:
+        candidates = np.arange(frames.num_episodes)
+    episode = int(rng.choice(candidates))
     return np.flatnonzero(frames.episode_ids == episode)

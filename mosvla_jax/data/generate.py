@@ -28,7 +28,7 @@ from mosvla_jax.data.scene import ACTION_DIM, COLORS, TASKS, Episode, rollout
 from mosvla_jax.data.tf_setup import tfds
 
 VERSION = "1.0.0"
-GENERATOR_REVISION = 3  # bump when a code change alters the generated data, so stale labs are rewritten
+GENERATOR_REVISION = 4  # bump when a code change alters the generated data, so stale labs are rewritten
 FINGERPRINT_FILE = "generation.json"
 
 

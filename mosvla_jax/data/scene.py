@@ -17,7 +17,7 @@ from ml_collections import ConfigDict
 COLORS: dict[str, tuple[int, int, int]] = {"red": (220, 40, 40), "green": (40, 190, 60), "blue": (40, 80, 230)}
 TASKS = ("pick up the {color} block", "touch the {color} block", "move above the {color} block")
 ACTION_DIM = 7
-MAX_STEP = 0.15  # largest xyz move per step (world units); actions are reported in units of MAX_STEP
+MAX_STEP = 0.1  # largest xyz move per step (world units); actions are reported in units of MAX_STEP
 TRAVEL_Z, TOUCH_Z, LIFT_Z = 0.8, 0.1, 0.6
 _TABLE = np.array([150, 130, 110], np.float32)
 

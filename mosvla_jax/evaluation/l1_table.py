@@ -29,14 +29,15 @@ class ResultRow:
 
 def fit_alpha(run: TrainedRun, frames: FrameSet, calibration: str, num_calib: int, seed: int
               ) -> tuple[np.ndarray, int]:
-    """Adapt to one dataset: fit alpha (k,) on `num_calib` random training samples or one whole trajectory.
+    """Adapt to one dataset: fit alpha (k,) on `num_calib` random training samples or one whole trajectory
+    (of at least `eval.one_shot_min_steps` steps).
 
     Returns (alpha (k,), number of samples used).
     """
     if calibration == "samples":
         indices, mask = calibration_indices(frames, num_calib, seed)
     elif calibration == "one_shot":
-        indices = one_shot_indices(frames, seed)
+        indices = one_shot_indices(frames, seed, run.config.eval.one_shot_min_steps)
         mask = np.ones(len(indices), bool)
     else:
         raise ValueError(f"unknown calibration {calibration!r}; choose one of {CALIBRATIONS}")

@@ -76,3 +76,5 @@ def test_one_shot_is_one_whole_episode(frame_sets):
     indices = one_shot_indices(frames, seed=0)
     episode = frames.episode_ids[indices[0]]
     np.testing.assert_array_equal(indices, np.flatnonzero(frames.episode_ids == episode))
+    longest = np.bincount(frames.episode_ids).max()
+    assert len(one_shot_indices(frames, seed=3, min_steps=longest)) == longest

@@ -26,5 +26,5 @@ def test_mos_vla_beats_baseline_on_in_span_held_out_labs(trained_runs, tmp_path)
         assert records and [r for r in records if r["dataset"] == name][0]["held_out"] == "true"
         assert l1[(name, "mos_vla", "samples128")] < 0.9 * l1[(name, "baseline", "none")], name
     one_shot_used = [int(r["num_calib"]) for r in records if r["calibration"] == "one_shot"]
-    assert all(0 < n <= 60 for n in one_shot_used)  # one episode, not a buffer
+    assert all(10 <= n <= 60 for n in one_shot_used)  # one whole episode, not a buffer
     assert np.isfinite([float(r["l1"]) for r in records]).all()
