@@ -22,3 +22,7 @@ class UnknownDatasetError(MosVlaError, KeyError):
 
 class CheckpointNotFoundError(MosVlaError, FileNotFoundError):
     """A checkpoint directory holding no checkpoint."""
+
+
+class SolverError(MosVlaError, RuntimeError):
+    """A numerical solver failed on valid input; the message names the dataset and another solver to try."""
