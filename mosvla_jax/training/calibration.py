@@ -26,13 +26,14 @@ def evaluate_basis(basis_fn: Callable[[dict], jax.Array], frames: FrameSet, indi
 
 
 def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[FrameSet],
-                    buffers: list[tuple[np.ndarray, np.ndarray]], *, solver: str, batch_size: int
-                    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                    buffers: list[tuple[np.ndarray, np.ndarray]], *, solver: str, batch_size: int,
+                    warm_start: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Recompute the coefficient table: one least-absolute-error fit per dataset on its buffer.
 
     Args:
       basis_fn: batch -> basis (B, k, d_a); frame_sets: D datasets; buffers: per dataset (indices (m,), mask (m,)).
       solver: a name in mosvla_jax.skills.SOLVERS; batch_size: samples per forward pass.
+      warm_start: (D, k) previous table; the on-device "irls" solver starts from it, the others ignore it.
     Returns:
       coefficients (D, k) float32 and diagnostics (each (D,)): "objective", "relative_residual".
     """
@@ -40,6 +41,6 @@ def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[Fram
     basis = np.stack([evaluate_basis(basis_fn, f, idx, batch_size) for f, (idx, _) in pairs])
     targets = np.stack([f.actions[idx] for f, (idx, _) in pairs])
     mask = np.stack([m for _, m in buffers])
-    result = solve_coefficients(basis, targets, mask, solver=solver)
+    result = solve_coefficients(basis, targets, mask, solver=solver, warm_start=warm_start)
     diagnostics = {"objective": np.asarray(result.objective), "relative_residual": np.asarray(result.relative_residual)}
     return np.asarray(result.coefficients, np.float32), diagnostics

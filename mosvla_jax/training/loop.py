@@ -55,6 +55,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
         state, coefficients, _ = checkpoints.restore(manager, restored_step, abstract.state)
         train_state.state, step = state, restored_step
         tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
+    calibrated = restored_step is not None  # the table holds a real fit (usable as a warm start)
     meta = {"config": config.to_json(), "datasets": names, "method": config.method}
 
     train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
@@ -63,10 +64,12 @@ def train(config: ConfigDict) -> dict[str, Any]:
     writer = tf.summary.create_file_writer(str(workdir / "tensorboard"))
 
     def recalibrate() -> dict[str, np.ndarray]:
-        nonlocal coefficients
+        nonlocal coefficients, calibrated
         coefficients, diagnostics = calibrate_table(
             lambda batch: basis_fn(train_state.state, batch), frame_sets, buffers,
-            solver=config.calibration.solver, batch_size=config.calibration.forward_batch)
+            solver=config.calibration.solver, batch_size=config.calibration.forward_batch,
+            warm_start=coefficients if calibrated else None)
+        calibrated = True
         return diagnostics
 
     # ------------------------------------------------------------------ loop
