@@ -81,10 +81,14 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.log_every = 50  # one metrics line every this many steps
     c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
     c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
+    # A step with a NaN/inf loss or gradient is skipped (nothing changes); more than this many in a row stop
+    # the run with the last good checkpoint intact. 0 turns the check (a device sync per step) off.
+    c.train.max_bad_steps_in_a_row = 5
 
     # ---------------------------------------------------------------- coefficient calibration
     c.calibration = ConfigDict()
     c.calibration.every = 16  # recompute the coefficient table every N gradient steps (and at step 0)
+    c.calibration.on_restore = False  # re-fit the table when resuming (False: reuse the saved one, exact resume)
     c.calibration.buffer_size = 512  # fixed training samples per dataset used for each recalibration
     c.calibration.solver = "highs"  # least-absolute-error solver: highs (exact), cvxpy (paper), irls, lstsq
     c.calibration.forward_batch = 512  # samples per forward pass when evaluating the basis on buffers

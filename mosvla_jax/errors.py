@@ -26,3 +26,7 @@ class CheckpointNotFoundError(MosVlaError, FileNotFoundError):
 
 class SolverError(MosVlaError, RuntimeError):
     """A numerical solver failed on valid input; the message names the dataset and another solver to try."""
+
+
+class TrainingDivergedError(MosVlaError, RuntimeError):
+    """Too many consecutive train steps with a non-finite loss or gradient."""

@@ -15,6 +15,7 @@ from tqdm import tqdm
 from mosvla_jax.data.buffers import calibration_indices
 from mosvla_jax.data.mixture import MixtureSampler
 from mosvla_jax.data.tf_setup import tf
+from mosvla_jax.errors import TrainingDivergedError
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.calibration import calibrate_table
 from mosvla_jax.training.lab_data import lab_names, load_split
@@ -75,7 +76,9 @@ def train(config: ConfigDict) -> dict[str, Any]:
     # ------------------------------------------------------------------ loop
     calibration_seconds, history, logged = 0.0, [], {}
     interval_start, interval_calibration = time.time(), 0.0
-    needs_calibration = uses_coefficients(config)  # at step 0 and right after a restore
+    # at step 0, and after a restore only if asked: the saved table is the one in use, so resuming is exact
+    needs_calibration = uses_coefficients(config) and (step == 0 or config.calibration.on_restore)
+    bad_in_a_row, skipped_total = 0, 0
     bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step",
                dynamic_ncols=True)
     while step < config.train.steps:
@@ -91,6 +94,17 @@ def train(config: ConfigDict) -> dict[str, Any]:
         batch = jax.tree.map(jnp.asarray, sampler.batch(step))
         train_state.state, metrics = train_step(train_state.state, batch, jnp.asarray(coefficients))
         history.append(metrics)
+        if config.train.max_bad_steps_in_a_row > 0:  # reading the flag syncs with the device, so only if guarded
+            skipped = bool(metrics["skipped"])
+            bad_in_a_row = bad_in_a_row + 1 if skipped else 0
+            skipped_total += int(skipped)
+            if bad_in_a_row > config.train.max_bad_steps_in_a_row:
+                bar.close()
+                manager.wait_until_finished()
+                raise TrainingDivergedError(
+                    f"{bad_in_a_row} steps in a row had a NaN/inf loss or gradient (at step {step}); stopped. "
+                    f"The last good checkpoint is intact in {checkpoints.checkpoint_dir(workdir)} (step "
+                    f"{manager.latest_step()}); lower train.learning_rate or check the data, then rerun to resume")
         step += 1
         bar.update(1)
         if step % config.train.log_every == 0 or step == config.train.steps:
@@ -98,6 +112,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
             logged["step_seconds"] = (time.time() - interval_start - interval_calibration) / len(history)
             logged["samples_per_second"] = config.train.batch_size / max(logged["step_seconds"], 1e-9)
             logged["calibration_share"] = calibration_seconds / max(time.time() - start_time, 1e-9)
+            logged["skipped_steps_total"] = float(skipped_total)
             history, interval_start, interval_calibration = [], time.time(), 0.0
             with writer.as_default(step=step):
                 for key, value in logged.items():

@@ -38,16 +38,24 @@ def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Arr
 
 def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule
                     ) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
-    """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated."""
+    """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
+
+    A step whose loss or gradient is not finite changes nothing (parameters, optimizer moments and step count
+    stay as they were) and reports `metrics["skipped"] = 1`.
+    """
 
     def step(state: nnx.State, batch: dict[str, jax.Array], coefficients: jax.Array):
+        previous = jax.tree.map(lambda x: x, state)  # own copy: merge shares Variables that update mutates
         model, optimizer = nnx.merge(graphdef, state)
         grad_fn = nnx.value_and_grad(loss_terms, has_aux=True)
-        (_, metrics), grads = grad_fn(model, batch, coefficients, gram_weight)
+        (loss, metrics), grads = grad_fn(model, batch, coefficients, gram_weight)
         metrics["grad_norm"] = optax.global_norm(grads)
         metrics["learning_rate"] = schedule(optimizer.step.value)
+        finite = jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"])
         optimizer.update(model, grads)
-        return nnx.state((model, optimizer)), metrics
+        updated = nnx.state((model, optimizer))
+        metrics["skipped"] = (~finite).astype(jnp.float32)
+        return jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, previous), metrics
 
     return jax.jit(step, donate_argnums=0)
 
