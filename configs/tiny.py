@@ -81,6 +81,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.log_every = 50  # one metrics line every this many steps
     c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
     c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
+    c.train.keep_every = 0  # also keep every checkpoint whose step is a multiple of this (0: none)
     # A step with a NaN/inf loss or gradient is skipped (nothing changes); more than this many in a row stop
     # the run with the last good checkpoint intact. 0 turns the check (a device sync per step) off.
     c.train.max_bad_steps_in_a_row = 5

@@ -20,8 +20,10 @@ def checkpoint_dir(workdir: str | Path) -> Path:
 
 
 def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool = True) -> ocp.CheckpointManager:
-    """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints; `create=False` for readers."""
-    options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=create)
+    """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints and every
+    `train_config.keep_every`-th step (0: none); asynchronous saves. `create=False` for readers."""
+    options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=create,
+                                           keep_period=train_config.keep_every or None)
     return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
 
 
