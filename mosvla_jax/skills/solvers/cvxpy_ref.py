@@ -6,8 +6,7 @@ import cvxpy as cp
 import numpy as np
 
 from mosvla_jax.errors import SolverError
-from mosvla_jax.skills.solvers.problem import stack_rows
-from mosvla_jax.skills.solvers.result import SolveResult, host_result
+from mosvla_jax.skills.solvers.result import SolveResult, solve_each_on_host
 
 
 def solve_one_cvxpy(G: np.ndarray, y: np.ndarray, cvxpy_solver: str | None = None) -> tuple[np.ndarray, int]:
@@ -37,12 +36,5 @@ def solve_cvxpy(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None 
     Returns:
       SolveResult of numpy arrays; coefficients (datasets, k) float64.
     """
-    G, y, rows = stack_rows(np.asarray(basis, np.float64), np.asarray(targets, np.float64), mask, np)
-    coefficients = np.zeros((G.shape[0], G.shape[2]))
-    iterations = np.zeros(G.shape[0], np.int64)
-    for d in range(G.shape[0]):
-        try:
-            coefficients[d], iterations[d] = solve_one_cvxpy(G[d][rows[d]], y[d][rows[d]], cvxpy_solver)
-        except SolverError as err:
-            raise SolverError(f"dataset {d}: {err}; try solver='highs'") from None
-    return host_result(G, y, rows, coefficients, iterations, "cvxpy")
+    return solve_each_on_host(basis, targets, mask, lambda G, y: solve_one_cvxpy(G, y, cvxpy_solver), "cvxpy",
+                              fallback="highs")

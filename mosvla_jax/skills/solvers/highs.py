@@ -13,8 +13,8 @@ import numpy as np
 from scipy.optimize import linprog
 
 from mosvla_jax.errors import SolverError
-from mosvla_jax.skills.solvers.problem import column_scales, stack_rows
-from mosvla_jax.skills.solvers.result import SolveResult, host_result
+from mosvla_jax.skills.solvers.problem import column_scales
+from mosvla_jax.skills.solvers.result import SolveResult, solve_each_on_host
 
 # Interior point with crossover (so the answer is still an exact vertex) and no presolve is ~1.5x faster than
 # the default dual simplex on the paper's problem size; the default is the fallback.
@@ -54,12 +54,4 @@ def solve_highs(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None 
     Returns:
       SolveResult of numpy arrays; coefficients (datasets, k) float64.
     """
-    G, y, rows = stack_rows(np.asarray(basis, np.float64), np.asarray(targets, np.float64), mask, np)
-    coefficients = np.zeros((G.shape[0], G.shape[2]))
-    iterations = np.zeros(G.shape[0], np.int64)
-    for d in range(G.shape[0]):
-        try:
-            coefficients[d], iterations[d] = solve_one_highs(G[d][rows[d]], y[d][rows[d]])
-        except SolverError as err:
-            raise SolverError(f"dataset {d}: {err}; try solver='cvxpy'") from None
-    return host_result(G, y, rows, coefficients, iterations, "highs")
+    return solve_each_on_host(basis, targets, mask, solve_one_highs, "highs", fallback="cvxpy")

@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from mosvla_jax.errors import SolverError
 from mosvla_jax.skills.solvers.problem import array_module, stack_rows
 
 
@@ -89,6 +91,31 @@ def host_result(G: np.ndarray, y: np.ndarray, rows: np.ndarray, coefficients: np
     return SolveResult(coefficients=coefficients, objective=objective,
                        relative_residual=relative_residual(objective, target_norm),
                        iterations=np.asarray(iterations, np.int64), solver=solver)
+
+
+def solve_each_on_host(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None,
+                       solve_one: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]], solver: str,
+                       fallback: str) -> SolveResult:
+    """Run a host solver dataset by dataset in float64 and package the result.
+
+    Args:
+      basis: (datasets, m, k, d_a); targets: (datasets, m, d_a); mask: optional (datasets, m) bool.
+      solve_one: (G (n, k), y (n,)) of one dataset's valid rows -> (alpha (k,), iterations).
+      solver: this solver's name; fallback: the solver to suggest when one dataset fails.
+    Returns:
+      SolveResult of numpy arrays; coefficients (datasets, k) float64.
+    Raises:
+      SolverError naming the failing dataset.
+    """
+    G, y, rows = stack_rows(np.asarray(basis, np.float64), np.asarray(targets, np.float64), mask, np)
+    coefficients = np.zeros((G.shape[0], G.shape[2]))
+    iterations = np.zeros(G.shape[0], np.int64)
+    for d in range(G.shape[0]):
+        try:
+            coefficients[d], iterations[d] = solve_one(G[d][rows[d]], y[d][rows[d]])
+        except SolverError as err:
+            raise SolverError(f"dataset {d}: {err}; try solver={fallback!r}") from None
+    return host_result(G, y, rows, coefficients, iterations, solver)
 
 
 def device_result(prediction: jax.Array, y: jax.Array, rows: jax.Array, coefficients: jax.Array,
