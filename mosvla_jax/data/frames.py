@@ -9,6 +9,7 @@ import numpy as np
 
 from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
 from mosvla_jax.data.rlds import open_builder, read_episodes
+from mosvla_jax.data.standardize import standardization_for
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
 
@@ -67,29 +68,30 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
 
 
 def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int, max_tokens: int,
-                tokenizer: Tokenizer, image_key: str = "image") -> FrameSet:
+                tokenizer: Tokenizer) -> FrameSet:
     """Read one split of one RLDS dataset into a FrameSet.
 
     Args:
       data_dir: TFDS data_dir; name: dataset name; split: "train" or "val".
-      image_size: model resolution S; max_tokens: prompt length L; tokenizer: encodes the prompts;
-      image_key: observation key of the image.
+      image_size: model resolution S; max_tokens: prompt length L; tokenizer: encodes the prompts.
+      Each episode goes through the dataset's standardisation (mosvla_jax.data.standardize).
     Raises:
       DataNotFoundError for a missing dataset; InvalidInputError for NaN/inf actions or missing instructions.
     """
-    episodes = read_episodes(open_builder(data_dir, name), split)
+    standardize = standardization_for(name)
+    episodes = [standardize(e, name) for e in read_episodes(open_builder(data_dir, name), split)]
     instructions: list[str] = []
     images, actions, prompt_ids, episode_ids = [], [], [], []
-    for index, episode in enumerate(episodes):
-        instruction = episode["language_instruction"][0].decode("utf-8")
+    for index, episode in enumerate(e for e in episodes if len(e["actions"])):  # standardising may empty one
+        instruction = episode["instruction"]
         if not instruction:
             raise InvalidInputError(f"dataset {name!r} split {split!r}: episode {index} has an empty instruction")
         if instruction not in instructions:
             instructions.append(instruction)
-        action = episode["action"].astype(np.float32)
+        action = np.asarray(episode["actions"], np.float32)
         if not np.isfinite(action).all():
             raise InvalidInputError(f"dataset {name!r} split {split!r}: episode {index} has NaN/inf actions")
-        images.append(episode["observation"][image_key])
+        images.append(episode["images"])
         actions.append(action)
         prompt_ids.append(np.full(len(action), instructions.index(instruction), np.int32))
         episode_ids.append(np.full(len(action), index, np.int32))
