@@ -30,6 +30,8 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.llm = ConfigDict(dict(vocab_size=32064, width=4096, depth=32, heads=32, kv_heads=32, mlp_dim=11008,
                                   rope_theta=10000.0, norm_eps=1e-6))
     c.model.head.hidden = 4096  # the paper's MLP-ResNet width
+    c.model.lora.rank = 32  # OpenVLA's recipe: LoRA r = 32, alpha = 16 on the backbone, the head fully trained
+    c.model.lora.alpha = 16.0
     c.data.image_size = 224
     c.data.max_prompt_tokens = 64
     # The paper's recipe: Adam 1e-4 with 10 warm-up steps, global batch 320, 5000 steps.

@@ -66,6 +66,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.llm.mlp_dim = 128  # SwiGLU hidden width
     c.model.llm.rope_theta = 10000.0
     c.model.llm.norm_eps = 1e-6  # RMSNorm epsilon
+    c.model.lora = ConfigDict()
+    c.model.lora.rank = 0  # LoRA rank on every backbone linear layer; 0 trains the whole model (tiny, random)
+    c.model.lora.alpha = 16.0  # LoRA output is scaled by alpha / rank (OpenVLA: rank 32, alpha 16)
     c.model.head = ConfigDict()
     c.model.head.num_basis = 16 if method == "mos_vla" else 1  # k; the baseline predicts one action directly
     c.model.head.hidden = 128  # MLP-ResNet width (4096 in the paper)

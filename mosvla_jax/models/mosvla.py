@@ -26,6 +26,7 @@ from flax import nnx
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.models.basis_head import BasisHead
 from mosvla_jax.models.llama import Llama
+from mosvla_jax.models.lora import add_lora
 from mosvla_jax.models.projector import Projector
 from mosvla_jax.models.vit import ViT
 
@@ -146,5 +147,10 @@ class MoSVLA(nnx.Module):
 
 
 def create_model(model_cfg: Any, seed: int) -> MoSVLA:
-    """Build a randomly initialised MoSVLA from `config.model` with parameter seed `seed`."""
-    return MoSVLA(model_cfg, rngs=nnx.Rngs(params=seed))
+    """Build a randomly initialised MoSVLA from `config.model` with parameter seed `seed`; with
+    `model_cfg.lora.rank > 0`, LoRA factors are added to every linear layer of the backbone (not the head)."""
+    model = MoSVLA(model_cfg, rngs=nnx.Rngs(params=seed))
+    lora = model_cfg.get("lora")
+    if lora is not None and lora.rank > 0:
+        add_lora(model, ("vision", "projector", "llm"), lora.rank, lora.alpha, seed=seed + 1)
+    return model

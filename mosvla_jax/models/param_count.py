@@ -11,18 +11,21 @@ import jax
 from flax import nnx
 from ml_collections import ConfigDict
 
+from mosvla_jax.models.lora import trainable_filter
 from mosvla_jax.models.mosvla import create_model
 
 
 def parameter_counts(model_config: ConfigDict) -> dict[str, int]:
-    """Parameters of MoSVLA(model_config) by top-level part ("vision", "projector", "llm", "head") and
-    "total", computed from abstract shapes (nothing is allocated)."""
+    """Parameters of MoSVLA(model_config) by top-level part ("vision", "projector", "llm", "head"), "total"
+    (LoRA factors excluded) and "trainable" (what the optimizer updates), from abstract shapes only."""
     abstract = nnx.eval_shape(lambda: create_model(model_config, seed=0))
     counts: dict[str, int] = {}
-    for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Param)):
+    for path, leaf in jax.tree_util.tree_leaves_with_path(nnx.state(abstract, nnx.Not(nnx.LoRAParam))):
         part = str(getattr(path[0], "key", path[0]))
         counts[part] = counts.get(part, 0) + math.prod(leaf.shape)
     counts["total"] = sum(counts.values())
+    trainable = nnx.state(abstract, trainable_filter(model_config.get("lora", {"rank": 0})["rank"]))
+    counts["trainable"] = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(trainable))
     return counts
 
 

@@ -10,6 +10,7 @@ from flax import nnx
 from ml_collections import ConfigDict
 
 from mosvla_jax.models import MoSVLA, create_model
+from mosvla_jax.models.lora import trainable_filter
 
 
 def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
@@ -21,9 +22,11 @@ def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
     )
 
 
-def make_optimizer(model: MoSVLA, train_config: ConfigDict) -> nnx.Optimizer:
-    """Adam over every nnx.Param of `model` with the warm-up schedule."""
-    return nnx.Optimizer(model, optax.adam(learning_rate_schedule(train_config)), wrt=nnx.Param)
+def make_optimizer(model: MoSVLA, config: ConfigDict) -> nnx.Optimizer:
+    """Adam with the warm-up schedule over what `config.model.lora` makes trainable: every parameter without
+    LoRA; the LoRA factors and the basis head with it (the base weights stay frozen)."""
+    wrt = trainable_filter(config.model.get("lora", {"rank": 0})["rank"])
+    return nnx.Optimizer(model, optax.adam(learning_rate_schedule(config.train)), wrt=wrt)
 
 
 @dataclasses.dataclass
@@ -46,7 +49,7 @@ class TrainState:
 def create_train_state(config: ConfigDict) -> TrainState:
     """Initialise the model from `config.seed` and its optimizer; returns the TrainState."""
     model = create_model(config.model, seed=config.seed)
-    optimizer = make_optimizer(model, config.train)
+    optimizer = make_optimizer(model, config)
     graphdef, state = nnx.split((model, optimizer))
     return TrainState(graphdef, state)
 
@@ -59,4 +62,4 @@ def abstract_train_state(config: ConfigDict) -> TrainState:
 
 def _model_and_optimizer(config: ConfigDict) -> tuple[MoSVLA, nnx.Optimizer]:
     model = create_model(config.model, seed=config.seed)
-    return model, make_optimizer(model, config.train)
+    return model, make_optimizer(model, config)

@@ -14,3 +14,5 @@ def test_openvla_7b_parameter_counts():
     assert 7_541_237_184 - 16_000_000 < backbone < 7_541_237_184
     # basis head: 28672 -> 4096, two 4096 residual blocks, 4096 -> 16 x 7, with LayerNorms
     assert counts["head"] == 151_548_016
+    # LoRA r = 32 on every backbone linear layer (about 109M factors) plus the fully trained head
+    assert 100_000_000 < counts["trainable"] - counts["head"] < 120_000_000
