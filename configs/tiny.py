@@ -89,6 +89,15 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # the run with the last good checkpoint intact. 0 turns the check (a device sync per step) off.
     c.train.max_bad_steps_in_a_row = 5
 
+    # ---------------------------------------------------------------- devices
+    # A mesh of all devices with axes ("data", "fsdp"); batches are split over both, large weights over fsdp.
+    c.mesh = ConfigDict()
+    c.mesh.data = -1  # data-parallel axis size; -1 = all devices not used by the other axis
+    c.mesh.fsdp = 1  # devices each large weight (and its optimizer moments) is split over; -1 = the rest
+    # Arrays with at least this many elements are split over fsdp on their largest axis it divides; smaller
+    # ones (biases, norms, scalars) are replicated, where splitting would cost more in messages than it saves.
+    c.mesh.min_shard_size = 2**14
+
     # ---------------------------------------------------------------- coefficient calibration
     c.calibration = ConfigDict()
     c.calibration.every = 16  # recompute the coefficient table every N gradient steps (and at step 0)

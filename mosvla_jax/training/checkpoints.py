@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
@@ -61,7 +62,16 @@ def read_meta(workdir: str | Path, step: int | None = None) -> dict[str, Any]:
 
 def restore(manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
             ) -> tuple[nnx.State, np.ndarray, dict[str, Any]]:
-    """Restore (state, coefficients (D, k), meta) of checkpoint `step` into the structure of `abstract_state`."""
+    """Restore (state, coefficients (D, k), meta) of checkpoint `step` into the structure of `abstract_state`.
+
+    Leaves of `abstract_state` (jax.ShapeDtypeStruct) that carry a sharding are restored with it; the others
+    land on the first local device, whatever mesh the checkpoint was written from.
+    """
+    local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract_state = jax.tree.map(
+        lambda x: x if getattr(x, "sharding", None) is not None else jax.ShapeDtypeStruct(x.shape, x.dtype,
+                                                                                         sharding=local),
+        abstract_state)
     restored = manager.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract_state),
         coefficients=ocp.args.StandardRestore(),

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
@@ -15,10 +14,11 @@ from tqdm import tqdm
 from mosvla_jax.data.buffers import calibration_indices
 from mosvla_jax.data.mixture import MixtureSampler
 from mosvla_jax.data.tf_setup import tf
-from mosvla_jax.errors import TrainingDivergedError
+from mosvla_jax.errors import InvalidInputError, TrainingDivergedError
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.calibration import calibrate_table
 from mosvla_jax.training.lab_data import lab_names, load_split
+from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, shard_batch, state_shardings
 from mosvla_jax.training.state import abstract_train_state, create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_train_step
 
@@ -48,20 +48,29 @@ def train(config: ConfigDict) -> dict[str, Any]:
 
     # ------------------------------------------------------------------ state (fresh or restored)
     manager = checkpoints.make_manager(workdir, config.train)
+    mesh = make_mesh(config)
+    if config.train.batch_size % mesh.size:
+        raise InvalidInputError(f"config.train.batch_size={config.train.batch_size} is not divisible by the "
+                                f"{mesh.size} devices of the mesh; use a multiple of {mesh.size}")
     train_state = create_train_state(config)
+    shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
     step = 0
     coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
     if (restored_step := manager.latest_step()) is not None:
-        abstract = abstract_train_state(config)
-        state, coefficients, _ = checkpoints.restore(manager, restored_step, abstract.state)
+        abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                                abstract_train_state(config).state, shardings)
+        state, coefficients, _ = checkpoints.restore(manager, restored_step, abstract)
         train_state.state, step = state, restored_step
         tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
+    train_state.state = jax.device_put(train_state.state, shardings)
     calibrated = restored_step is not None  # the table holds a real fit (usable as a warm start)
     meta = {"config": config.to_json(), "datasets": names, "method": config.method}
 
     train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
-                                 learning_rate_schedule(config.train))
-    basis_fn = make_basis_fn(train_state.graphdef)
+                                 learning_rate_schedule(config.train), state_shardings=shardings,
+                                 batch_sharding=batch_sharding(mesh), replicated=replicated(mesh))
+    # calibration batches (calibration.forward_batch) need not divide the device count, so they are replicated
+    basis_fn = make_basis_fn(train_state.graphdef, state_shardings=shardings, batch_sharding=replicated(mesh))
     writer = tf.summary.create_file_writer(str(workdir / "tensorboard"))
 
     def recalibrate() -> dict[str, np.ndarray]:
@@ -91,8 +100,8 @@ def train(config: ConfigDict) -> dict[str, Any]:
             with writer.as_default(step=step):
                 for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
                     tf.summary.scalar(f"calibration_residual/{name}", float(residual))
-        batch = jax.tree.map(jnp.asarray, sampler.batch(step))
-        train_state.state, metrics = train_step(train_state.state, batch, jnp.asarray(coefficients))
+        batch = shard_batch(sampler.batch(step), mesh)
+        train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
         history.append(metrics)
         if config.train.max_bad_steps_in_a_row > 0:  # reading the flag syncs with the device, so only if guarded
             skipped = bool(metrics["skipped"])

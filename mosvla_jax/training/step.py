@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -36,12 +37,18 @@ def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Arr
     return loss, {"loss": loss, "l1": l1, "gram": gram}
 
 
-def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule
+def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule, *,
+                    state_shardings: Any = None, batch_sharding: Any = None, replicated: Any = None
                     ) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
     """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
 
     A step whose loss or gradient is not finite changes nothing (parameters, optimizer moments and step count
     stay as they were) and reports `metrics["skipped"] = 1`.
+
+    Args:
+      state_shardings: pytree of shardings matching `state` (see training.sharding.state_shardings); with
+        `batch_sharding` (one sharding for every (B, ...) batch array) and `replicated` (for the coefficient
+        table (D, k) and the scalar metrics) it pins the step's in/out shardings. All None: jit decides.
     """
 
     def step(state: nnx.State, batch: dict[str, jax.Array], coefficients: jax.Array):
@@ -57,14 +64,24 @@ def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.
         metrics["skipped"] = (~finite).astype(jnp.float32)
         return jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, previous), metrics
 
-    return jax.jit(step, donate_argnums=0)
+    if state_shardings is None:
+        return jax.jit(step, donate_argnums=0)
+    return jax.jit(step, donate_argnums=0, in_shardings=(state_shardings, batch_sharding, replicated),
+                   out_shardings=(state_shardings, replicated))
 
 
-def make_basis_fn(graphdef: nnx.GraphDef) -> Callable[[nnx.State, dict], jax.Array]:
-    """Return jit(basis)(state, batch) -> basis outputs (B, k, d_a) of the model inside a TrainState."""
+def make_basis_fn(graphdef: nnx.GraphDef, *, state_shardings: Any = None, batch_sharding: Any = None
+                  ) -> Callable[[nnx.State, dict], jax.Array]:
+    """Return jit(basis)(state, batch) -> basis outputs (B, k, d_a) of the model inside a TrainState.
+
+    state_shardings / batch_sharding (both or neither) pin where the state and the batch live; the output
+    follows the batch's sharding.
+    """
 
     def basis(state: nnx.State, batch: dict[str, jax.Array]) -> jax.Array:
         model, _ = nnx.merge(graphdef, state)
         return model(*model_inputs(batch))
 
-    return jax.jit(basis)
+    if state_shardings is None:
+        return jax.jit(basis)
+    return jax.jit(basis, in_shardings=(state_shardings, batch_sharding), out_shardings=batch_sharding)

@@ -1,0 +1,100 @@
+"""Device mesh and shardings: batches split over ("data", "fsdp"), large weights split over "fsdp".
+
+The rule for the train state (parameters and optimizer moments alike): an array with at least
+`config.mesh.min_shard_size` elements is split over the "fsdp" axis along its largest dimension that the fsdp
+size divides (ties: the earlier dimension); every other array (biases, norms, scalars, the optimizer step) is
+replicated. Batches are split on their leading (sample) axis over all devices, so the data and fsdp axes
+together form the data-parallel dimension. The same code runs on 1 device, on fake CPU devices and on a pod.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
+from ml_collections import ConfigDict
+
+from mosvla_jax.errors import InvalidInputError
+
+AXES = ("data", "fsdp")
+
+
+def mesh_shape(mesh_config: ConfigDict, device_count: int) -> tuple[int, int]:
+    """(data, fsdp) sizes from `mesh_config.data` / `mesh_config.fsdp`; one of them may be -1 (= the rest).
+
+    Raises:
+      InvalidInputError if the sizes are not positive, both are -1, or their product is not `device_count`.
+    """
+    data, fsdp = int(mesh_config.data), int(mesh_config.fsdp)
+    if data == -1 and fsdp == -1:
+        raise InvalidInputError("config.mesh.data and config.mesh.fsdp are both -1; at most one may be -1")
+    if data == 0 or fsdp == 0 or data < -1 or fsdp < -1:
+        raise InvalidInputError(f"config.mesh.data={data} and config.mesh.fsdp={fsdp} must be positive (or -1)")
+    if data == -1:
+        data = device_count // fsdp
+    elif fsdp == -1:
+        fsdp = device_count // data
+    if data * fsdp != device_count or data < 1 or fsdp < 1:
+        raise InvalidInputError(
+            f"config.mesh.data={mesh_config.data} x config.mesh.fsdp={mesh_config.fsdp} does not match the "
+            f"{device_count} devices jax sees; choose sizes whose product is {device_count} (or -1 on one axis)")
+    return data, fsdp
+
+
+def make_mesh(config: ConfigDict) -> Mesh:
+    """A Mesh of all jax devices, shaped (data, fsdp) with axis names ("data", "fsdp"), from `config.mesh`."""
+    shape = mesh_shape(config.mesh, jax.device_count())
+    # Auto axes: jit propagates the shardings; Explicit (the make_mesh default) would type them into every op
+    return jax.make_mesh(shape, AXES, axis_types=(AxisType.Auto,) * len(AXES), devices=jax.devices())
+
+
+def array_spec(shape: tuple[int, ...], fsdp_size: int, min_size: int) -> PartitionSpec:
+    """PartitionSpec of one state array of `shape`: "fsdp" on its largest divisible axis, or replicated."""
+    if fsdp_size <= 1 or math.prod(shape) < min_size:
+        return PartitionSpec()
+    divisible = [axis for axis, size in enumerate(shape) if size % fsdp_size == 0]
+    if not divisible:
+        return PartitionSpec()
+    axis = max(divisible, key=lambda a: (shape[a], -a))
+    return PartitionSpec(*(["fsdp" if a == axis else None for a in range(len(shape))]))
+
+
+def state_shardings(state: Any, mesh: Mesh, min_size: int) -> Any:
+    """NamedShardings for every array of `state` (an nnx.State or any pytree of arrays / ShapeDtypeStructs).
+
+    Args:
+      state: pytree whose leaves have `.shape`; mesh: from make_mesh; min_size: arrays with fewer elements
+        than this are replicated.
+    Returns:
+      the same pytree structure with a NamedSharding per leaf.
+    """
+    fsdp_size = mesh.shape["fsdp"]
+    return jax.tree.map(lambda x: NamedSharding(mesh, array_spec(tuple(x.shape), fsdp_size, min_size)), state)
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+    """The NamedSharding that keeps a full copy of an array on every device of `mesh`."""
+    return NamedSharding(mesh, PartitionSpec())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+    """NamedSharding splitting the leading axis (B, ...) over ("data", "fsdp"); other axes are not split."""
+    return NamedSharding(mesh, PartitionSpec(AXES))
+
+
+def shard_batch(batch: dict[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
+    """Place a host batch {name: (B, ...)} on the mesh, split along B over all devices.
+
+    Raises:
+      InvalidInputError if B is not divisible by the number of devices in `mesh`.
+    """
+    devices = mesh.size
+    for name, value in batch.items():
+        if np.shape(value)[0] % devices:
+            raise InvalidInputError(
+                f"batch {name!r} has {np.shape(value)[0]} samples, not divisible by the {devices} devices of "
+                f"the mesh; make config.train.batch_size a multiple of {devices}")
+    return jax.device_put(batch, batch_sharding(mesh))
