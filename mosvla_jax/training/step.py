@@ -54,7 +54,8 @@ def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.
     def step(state: nnx.State, batch: dict[str, jax.Array], coefficients: jax.Array):
         previous = jax.tree.map(lambda x: x, state)  # own copy: merge shares Variables that update mutates
         model, optimizer = nnx.merge(graphdef, state)
-        grad_fn = nnx.value_and_grad(loss_terms, has_aux=True)
+        # gradients only of what the optimizer trains (with LoRA: the factors and the head, not the frozen base)
+        grad_fn = nnx.value_and_grad(loss_terms, argnums=nnx.DiffState(0, optimizer.wrt), has_aux=True)
         (loss, metrics), grads = grad_fn(model, batch, coefficients, gram_weight)
         metrics["grad_norm"] = optax.global_norm(grads)
         metrics["learning_rate"] = schedule(optimizer.step.value)
