@@ -36,15 +36,6 @@ class TrainState:
     graphdef: nnx.GraphDef
     state: nnx.State
 
-    def merge(self) -> tuple[MoSVLA, nnx.Optimizer]:
-        """Rebuild live (model, optimizer) objects from the state."""
-        return nnx.merge(self.graphdef, self.state)
-
-    def params(self) -> nnx.State:
-        """The model's nnx.Param arrays."""
-        model, _ = self.merge()
-        return nnx.state(model, nnx.Param)
-
 
 def create_train_state(config: ConfigDict) -> TrainState:
     """Initialise the model from `config.seed` and its optimizer; returns the TrainState."""
