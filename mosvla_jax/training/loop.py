@@ -52,16 +52,19 @@ def train(config: ConfigDict) -> dict[str, Any]:
     if config.train.batch_size % mesh.size:
         raise InvalidInputError(f"config.train.batch_size={config.train.batch_size} is not divisible by the "
                                 f"{mesh.size} devices of the mesh; use a multiple of {mesh.size}")
-    train_state = create_train_state(config)
-    shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
     step = 0
     coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
     if (restored_step := manager.latest_step()) is not None:
+        train_state = abstract_train_state(config)  # no initialisation: the checkpoint fills the arrays
+        shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
         abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                                abstract_train_state(config).state, shardings)
+                                train_state.state, shardings)
         state, coefficients, _ = checkpoints.restore(manager, restored_step, abstract)
         train_state.state, step = state, restored_step
         tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
+    else:
+        train_state = create_train_state(config)
+        shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
     train_state.state = jax.device_put(train_state.state, shardings)
     calibrated = restored_step is not None  # the table holds a real fit (usable as a warm start)
     meta = {"config": config.to_json(), "datasets": names, "method": config.method}
