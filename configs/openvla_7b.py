@@ -32,6 +32,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.head.hidden = 4096  # the paper's MLP-ResNet width
     c.model.lora.rank = 32  # OpenVLA's recipe: LoRA r = 32, alpha = 16 on the backbone, the head fully trained
     c.model.lora.alpha = 16.0
+    c.model.lora.frozen_dtype = "bfloat16"  # the frozen 7B base in bf16 (15 GB, not 30), as OpenVLA loads it
     c.data.image_size = 224
     c.data.max_prompt_tokens = 64
     c.data.normalize_actions = True  # real data: BOUNDS_Q99 per dataset, as OpenVLA

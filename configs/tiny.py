@@ -81,6 +81,8 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.lora = ConfigDict()
     c.model.lora.rank = 0  # LoRA rank on every backbone linear layer; 0 trains the whole model (tiny, random)
     c.model.lora.alpha = 16.0  # LoRA output is scaled by alpha / rank (OpenVLA: rank 32, alpha 16)
+    # storage dtype of the base weights LoRA freezes ("float32" or "bfloat16"); the trained ones stay float32
+    c.model.lora.frozen_dtype = "float32"
     # A converted OpenVLA checkpoint (`python -m mosvla_jax.convert.openvla SRC DST`) whose weights initialise the
     # vision encoders, projector and llm; "" = random init. The architecture fields above must match it.
     c.model.pretrained = ""

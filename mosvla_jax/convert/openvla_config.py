@@ -144,7 +144,7 @@ def model_config(hf_config: dict[str, Any], shapes: dict[str, Any], *,
     c.vision = vision
     c.projector_hidden = _shape(shapes, "projector.fc1.weight")[0]
     c.llm = llm
-    c.lora = ConfigDict(dict(rank=0, alpha=16.0))
+    c.lora = ConfigDict(dict(rank=0, alpha=16.0, frozen_dtype="float32"))
     c.head = ConfigDict(dict(num_basis=16, hidden=llm.width, num_blocks=2))
     return c
 

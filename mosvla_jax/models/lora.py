@@ -67,7 +67,7 @@ def merge_lora(model: nnx.Module) -> None:
     for _, module in nnx.iter_modules(model):
         if isinstance(module, LoRALinear):
             delta = module.scale * jnp.matmul(module.lora_a[...], module.lora_b[...])
-            module.kernel[...] = module.kernel[...] + delta
+            module.kernel[...] = (module.kernel[...] + delta).astype(module.kernel.dtype)
             module.lora_b[...] = jnp.zeros_like(module.lora_b[...])
 
 
@@ -78,3 +78,15 @@ def trainable_filter(lora_rank: int) -> Any:
         return nnx.Param
     new_modules = nnx.Any(nnx.PathContains("head"), nnx.PathContains("proprio_projector"))
     return nnx.Any(nnx.LoRAParam, nnx.All(nnx.Param, new_modules))
+
+
+def store_frozen_weights_as(model: nnx.Module, lora_rank: int, dtype: str) -> int:
+    """Cast, in place, every parameter the optimizer leaves frozen under LoRA of `lora_rank` (the base weights)
+    to `dtype` (e.g. "bfloat16", as OpenVLA keeps its frozen 7B base). Trainable parameters (LoRA factors, the
+    head) stay float32. A no-op when `lora_rank` is 0 (nothing is frozen). Returns the number of arrays cast."""
+    if lora_rank <= 0:
+        return 0
+    frozen = nnx.state(model, nnx.All(nnx.Param, nnx.Not(trainable_filter(lora_rank))))
+    target = jnp.dtype(dtype)
+    nnx.update(model, jax.tree.map(lambda x: x.astype(target), frozen))
+    return len(jax.tree.leaves(frozen))

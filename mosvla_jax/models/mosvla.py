@@ -29,7 +29,7 @@ from flax import nnx
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.models.basis_head import BasisHead
 from mosvla_jax.models.llama import Llama, compute_dtype
-from mosvla_jax.models.lora import add_lora
+from mosvla_jax.models.lora import add_lora, store_frozen_weights_as
 from mosvla_jax.models.projector import Projector
 from mosvla_jax.models.vit import ViT
 
@@ -205,9 +205,11 @@ class MoSVLA(nnx.Module):
 
 def create_model(model_cfg: Any, seed: int) -> MoSVLA:
     """Build a randomly initialised MoSVLA from `config.model` with parameter seed `seed`; with
-    `model_cfg.lora.rank > 0`, LoRA factors are added to every linear layer of the backbone (not the head)."""
+    `model_cfg.lora.rank > 0`, LoRA factors are added to every linear layer of the backbone (not the head) and
+    the frozen base weights are stored in `model_cfg.lora.frozen_dtype` (default float32)."""
     model = MoSVLA(model_cfg, rngs=nnx.Rngs(params=seed))
     lora = model_cfg.get("lora")
     if lora is not None and lora.rank > 0:
         add_lora(model, ("vision", "projector", "llm"), lora.rank, lora.alpha, seed=seed + 1)
+        store_frozen_weights_as(model, lora.rank, lora.get("frozen_dtype", "float32"))
     return model

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -90,8 +91,11 @@ def read_backbone_params(checkpoint_dir: str | Path) -> dict[tuple[str, ...], np
     return dict(_flatten(_stack_layers(v1.load_pytree(params_dir))))
 
 
-def _fill(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, ...], np.ndarray]) -> dict:
-    """Checkpoint arrays cast to the targets' dtypes; InvalidInputError on a missing, extra or mis-shaped one."""
+def fill_backbone(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, ...], np.ndarray],
+                  place: Callable[[tuple[str, ...], np.ndarray], Any] = lambda _, array: jnp.asarray(array)) -> dict:
+    """{path: target Variable holding place(path, checkpoint array cast on the host to the target's dtype)} for
+    every path of `targets` (abstract or real Variables); `place` puts the array on its devices (default: the
+    default device). InvalidInputError on a missing, extra or mis-shaped array."""
     extra = sorted(".".join(k) for k in stored if k not in targets)
     missing = sorted(".".join(k) for k in targets if k not in stored)
     if extra or missing:
@@ -104,7 +108,7 @@ def _fill(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, ...], np.
         if tuple(target.shape) != tuple(array.shape):
             raise InvalidInputError(f"parameter {'.'.join(key)}: checkpoint shape {tuple(array.shape)}, model "
                                     f"shape {tuple(target.shape)}; build the model from the checkpoint's config")
-        out[key] = target.replace(jnp.asarray(array, dtype=target.dtype))
+        out[key] = target.replace(place(key, np.asarray(array).astype(target.dtype, copy=False)))
     return out
 
 
@@ -116,7 +120,7 @@ def load_backbone_weights(model: MoSVLA, checkpoint_dir: str | Path) -> None:
     Raises InvalidInputError naming the first parameter whose shape differs.
     """
     targets = dict(nnx.to_flat_state(nnx.state(model, backbone_filter())))
-    nnx.update(model, nnx.from_flat_state(_fill(targets, read_backbone_params(checkpoint_dir))))
+    nnx.update(model, nnx.from_flat_state(fill_backbone(targets, read_backbone_params(checkpoint_dir))))
 
 
 def _flatten(tree: Any, prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
@@ -182,6 +186,6 @@ def load_pretrained(checkpoint_dir: str | Path, *, head: dict[str, Any] | None =
     flat = dict(nnx.to_flat_state(abstract))
     targets = dict(nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter())))
     flat.update(dict(nnx.to_flat_state(fresh)))
-    flat.update(_fill(targets, read_backbone_params(checkpoint_dir)))
+    flat.update(fill_backbone(targets, read_backbone_params(checkpoint_dir)))
     model = nnx.merge(graphdef, nnx.from_flat_state(flat))
     return model, dataclasses.replace(info, model_config=cfg)

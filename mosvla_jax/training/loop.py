@@ -19,7 +19,7 @@ from mosvla_jax.training import checkpoints, distributed
 from mosvla_jax.training.calibration import calibrate_table, calibrate_table_across_processes
 from mosvla_jax.training.data_source import StreamData, make_training_data
 from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, shard_batch, state_shardings
-from mosvla_jax.training.state import abstract_train_state, create_train_state, learning_rate_schedule
+from mosvla_jax.training.state import TrainState, abstract_train_state, create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration, make_train_step
 
 
@@ -53,23 +53,17 @@ def train(config: ConfigDict) -> dict[str, Any]:
                                 f"{mesh.size} devices of the mesh; use a multiple of {mesh.size}")
     step = 0
     coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
-    if (restored_step := manager.latest_step()) is not None:
-        train_state = abstract_train_state(config)  # no initialisation: the checkpoint fills the arrays
-        shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
-        abstract = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                                train_state.state, shardings)
-        state, coefficients, _ = checkpoints.restore(manager, restored_step, abstract)
-        train_state.state, step = state, restored_step
-        tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
-    else:
-        train_state = create_train_state(config)
-        shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
-    if process_count == 1:
-        train_state.state = jax.device_put(train_state.state, shardings)
-    else:  # every process initialised (or restored) the same values; each fills its own devices' shards
-        train_state.state = jax.tree.map(lambda x, s: x if isinstance(x, jax.Array) and not x.is_fully_addressable
-                                         else distributed.global_array(np.asarray(x), s),
-                                         train_state.state, shardings)
+    abstract = abstract_train_state(config)
+    shardings = state_shardings(abstract.state, mesh, config.mesh.min_shard_size)
+    if (restored_step := manager.latest_step()) is not None:  # no initialisation: the checkpoint fills the arrays
+        targets = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                               abstract.state, shardings)
+        state, coefficients, _ = checkpoints.restore(manager, restored_step, targets)
+        train_state, step = TrainState(abstract.graphdef, state), restored_step
+        if lead:
+            tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
+    else:  # one jitted init whose outputs land in their shardings (each process fills its own devices)
+        train_state = create_train_state(config, shardings)
     calibrated = restored_step is not None  # the table holds a real fit (usable as a warm start)
     meta = {"config": config.to_json(), "datasets": names, "method": config.method,
             "dataset_statistics": data.statistics}
@@ -131,13 +125,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
             with writer.as_default(step=step):
                 for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
                     tf.summary.scalar(f"calibration_residual/{name}", float(residual))
-        if process_count == 1:
-            batch = shard_batch(data.batch(step), mesh)
-        elif isinstance(data, StreamData):  # each process streams its own share: its devices' rows
-            batch = {k: jax.make_array_from_process_local_data(batch_sharding(mesh), v)
-                     for k, v in data.batch(step).items()}
-        else:  # the memory source gives every process the global batch; each places its devices' rows
-            batch = {k: distributed.global_array(v, batch_sharding(mesh)) for k, v in data.batch(step).items()}
+        batch = shard_batch(data.batch(step), mesh, process_local=isinstance(data, StreamData))
         train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
         history.append(metrics)
         if config.train.max_bad_steps_in_a_row > 0:  # reading the flag syncs with the device, so only if guarded

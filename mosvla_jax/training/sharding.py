@@ -18,6 +18,7 @@ from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from ml_collections import ConfigDict
 
 from mosvla_jax.errors import InvalidInputError
+from mosvla_jax.training.distributed import global_array
 
 AXES = ("data", "fsdp")
 
@@ -85,16 +86,26 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(AXES))
 
 
-def shard_batch(batch: dict[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
+def shard_batch(batch: dict[str, Any], mesh: Mesh, *, process_local: bool = False) -> dict[str, jax.Array]:
     """Place a host batch {name: (B, ...)} on the mesh, split along B over all devices.
 
+    Args:
+      batch: on one process, the global batch. With several processes: the global batch, held in full by every
+        process (each then fills only its own devices' rows); or, with `process_local=True`, this process's
+        share of B / process_count rows (a streamed batch), which becomes its devices' rows.
+      mesh: from make_mesh.
+    Returns:
+      {name: global jax.Array (B, ...)} sharded by `batch_sharding(mesh)`.
     Raises:
       InvalidInputError if B is not divisible by the number of devices in `mesh`.
     """
-    devices = mesh.size
+    sharding = batch_sharding(mesh)
+    share = jax.process_count() if process_local else 1
     for name, value in batch.items():
-        if np.shape(value)[0] % devices:
+        if (np.shape(value)[0] * share) % mesh.size:
             raise InvalidInputError(
-                f"batch {name!r} has {np.shape(value)[0]} samples, not divisible by the {devices} devices of "
-                f"the mesh; make config.train.batch_size a multiple of {devices}")
-    return jax.device_put(batch, batch_sharding(mesh))
+                f"batch {name!r} has {np.shape(value)[0] * share} samples, not divisible by the {mesh.size} "
+                f"devices of the mesh; make config.train.batch_size a multiple of {mesh.size}")
+    if process_local and jax.process_count() > 1:
+        return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+    return {k: global_array(v, sharding) for k, v in batch.items()}

@@ -3,15 +3,24 @@
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
 import jax
+import numpy as np
 import optax
 from flax import nnx
 from ml_collections import ConfigDict
 
 from mosvla_jax.models import MoSVLA, create_model
 from mosvla_jax.models.lora import trainable_filter
-from mosvla_jax.models.pretrained import check_architecture, load_backbone_weights, read_pretrained_info
+from mosvla_jax.models.pretrained import (
+    backbone_filter,
+    check_architecture,
+    fill_backbone,
+    read_backbone_params,
+    read_pretrained_info,
+)
+from mosvla_jax.training import distributed
 
 
 def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
@@ -38,17 +47,39 @@ class TrainState:
     state: nnx.State
 
 
-def create_train_state(config: ConfigDict) -> TrainState:
+def create_train_state(config: ConfigDict, shardings: Any = None) -> TrainState:
     """Initialise the model from `config.seed` (the backbone from `config.model.pretrained` when set) and its
-    optimizer; returns the TrainState."""
-    if config.model.get("pretrained"):
-        check_architecture(config.model, read_pretrained_info(config.model.pretrained).model_config)
-    model = create_model(config.model, seed=config.seed)
-    if config.model.get("pretrained"):
-        load_backbone_weights(model, config.model.pretrained)
-    optimizer = make_optimizer(model, config)
-    graphdef, state = nnx.split((model, optimizer))
-    return TrainState(graphdef, state)
+    optimizer, as one jitted computation whose outputs land directly in `shardings`.
+
+    Args:
+      config: the run's config. shardings: None (default device), or a pytree of NamedShardings matching
+        `abstract_train_state(config).state` (from `sharding.state_shardings`); on a multi-host mesh every
+        process calls this and each gets only its own devices' shards, so no host ever holds the full state.
+    Returns:
+      the TrainState.
+    """
+    pretrained = config.model.get("pretrained")
+    if pretrained:
+        check_architecture(config.model, read_pretrained_info(pretrained).model_config)
+    graphdef, abstract = nnx.split(nnx.eval_shape(lambda: _model_and_optimizer(config)))
+    # with a pretrained backbone its random draws are left out of the outputs, so XLA drops them as dead code
+    fresh_part = nnx.Not(backbone_filter()) if pretrained else nnx.Everything()
+    out_shardings = None if shardings is None else nnx.filter_state(shardings, fresh_part)
+    fresh = jax.jit(lambda: nnx.state(_model_and_optimizer(config), fresh_part), out_shardings=out_shardings)()
+    if not pretrained:
+        return TrainState(graphdef, fresh)
+    flat = dict(nnx.to_flat_state(abstract))
+    flat.update(dict(nnx.to_flat_state(fresh)))
+    # the model is entry 0 of the (model, optimizer) pair; checkpoint paths start at the model
+    targets = {key[1:]: v for key, v in nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter()))}
+    placements = {key[1:]: s.get_value() for key, s in nnx.to_flat_state(shardings)} if shardings is not None else {}
+
+    def place(key: tuple[str, ...], array: np.ndarray) -> jax.Array:
+        return distributed.global_array(array, placements[key]) if placements else jax.numpy.asarray(array)
+
+    for key, variable in fill_backbone(targets, read_backbone_params(pretrained), place).items():
+        flat[(0, *key)] = variable
+    return TrainState(graphdef, nnx.from_flat_state(flat))
 
 
 def abstract_train_state(config: ConfigDict) -> TrainState:

@@ -1,4 +1,5 @@
-"""LoRA: a fresh adapter changes nothing, merging preserves the function, training moves only LoRA and head."""
+"""LoRA: a fresh adapter changes nothing, merging preserves the function, training moves only LoRA and head,
+and the frozen base can be stored in bf16."""
 
 import jax
 import jax.numpy as jnp
@@ -61,3 +62,25 @@ def test_training_moves_only_lora_factors_and_the_head():
     assert changed and all(k.startswith("['head']") for k in changed), sorted(changed)[:5]
     lora_b = [np.asarray(m.lora_b[...]) for _, m in nnx.iter_modules(model) if isinstance(m, LoRALinear)]
     assert any(np.abs(b).max() > 0 for b in lora_b)
+
+
+def test_frozen_base_stored_in_bf16_keeps_the_trained_parameters_float32():
+    config = _lora_config()
+    config.model.lora.frozen_dtype = "bfloat16"
+    inputs = _inputs(config)
+    model = create_model(config.model, seed=0)
+    trainable = make_optimizer(model, config).wrt
+    frozen = nnx.state(model, nnx.All(nnx.Param, nnx.Not(trainable)))
+    trained = nnx.state(model, trainable)
+    assert {x.dtype for x in jax.tree.leaves(frozen)} == {jnp.dtype("bfloat16")}
+    assert {x.dtype for x in jax.tree.leaves(trained)} == {jnp.dtype("float32")}
+    assert any("head" in jax.tree_util.keystr(p) for p, _ in jax.tree_util.tree_leaves_with_path(trained))
+    # the same weights rounded to bf16: outputs agree to bf16 precision, and are not bit-identical
+    full = create_model(_lora_config().model, seed=0)
+    difference = np.abs(np.asarray(model(*inputs) - full(*inputs)))
+    scale = np.abs(np.asarray(full(*inputs))).max()
+    assert 0 < difference.max() < 2e-2 * scale
+    # merging keeps the stored dtype
+    merge_lora(model)
+    assert {x.dtype for x in jax.tree.leaves(nnx.state(model, nnx.All(nnx.Param, nnx.Not(trainable))))} == {
+        jnp.dtype("bfloat16")}

@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
 import ml_dtypes
 import numpy as np
 import pytest
@@ -124,7 +125,8 @@ def test_training_starts_from_the_converted_backbone(parity: Parity) -> None:
     from flax import nnx
 
     from configs import tiny
-    from mosvla_jax.training.state import create_train_state
+    from mosvla_jax.training.sharding import make_mesh, state_shardings
+    from mosvla_jax.training.state import abstract_train_state, create_train_state
 
     config = tiny.get_config("mos_vla")
     for key in ("image_size", "vision", "projector_hidden", "llm"):
@@ -138,6 +140,13 @@ def test_training_starts_from_the_converted_backbone(parity: Parity) -> None:
                                   stored[("llm", "layers", "mlp", "down_proj", "kernel")])
     np.testing.assert_array_equal(np.asarray(model.vision["siglip"].pos_embed[...]),
                                   stored[("vision", "siglip", "pos_embed")])
+    # placed straight onto a mesh (as the training loop does): the same values, in the requested shardings
+    specs = state_shardings(abstract_train_state(config).state, make_mesh(config), config.mesh.min_shard_size)
+    placed = create_train_state(config, specs).state
+    for a, b, spec in zip(jax.tree.leaves(state.state), jax.tree.leaves(placed), jax.tree.leaves(specs),
+                          strict=True):
+        assert b.sharding == spec
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     config.model.llm.rope_theta = 500000.0
     with pytest.raises(InvalidInputError, match="config.model.llm.rope_theta"):
         create_train_state(config)

@@ -28,16 +28,21 @@ from ml_collections import config_flags
 config_flags.DEFINE_config_file("config", "configs/tiny.py")
 flags.FLAGS(sys.argv)
 import jax
+import numpy as np
 from mosvla_jax.training import loop
 from mosvla_jax.training.sharding import make_mesh, state_shardings
-from mosvla_jax.training.state import create_train_state
+from mosvla_jax.training.state import abstract_train_state, create_train_state
 config = flags.FLAGS.config
 assert jax.device_count() == config.mesh.data * config.mesh.fsdp, jax.device_count()
-state = create_train_state(config).state
-specs = state_shardings(state, make_mesh(config), config.mesh.min_shard_size)
+state = create_train_state(config).state  # on the default device
+specs = state_shardings(abstract_train_state(config).state, make_mesh(config), config.mesh.min_shard_size)
 split = [s for s in jax.tree.leaves(specs) if not s.is_fully_replicated]
 assert split or config.mesh.fsdp == 1, "no array was sharded over fsdp"
 print("sharded arrays:", len(split), "of", len(jax.tree.leaves(specs)))
+placed = create_train_state(config, specs).state  # initialised straight into the shardings
+for a, b, spec in zip(jax.tree.leaves(state), jax.tree.leaves(placed), jax.tree.leaves(specs), strict=True):
+    assert b.sharding == spec, (b.sharding, spec)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6, atol=1e-7)
 loop.train(config)
 """
 
