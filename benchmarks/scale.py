@@ -1,7 +1,8 @@
 """On paper, for users who outgrow one machine: per-device memory and FLOPs of the openvla_7b train step on a mesh.
 
     python benchmarks/scale.py [--devices 32] [--layouts replicated,fsdp,fsdp8] [--batch_size 320]
-                               [--llm_depth N] [--config openvla_7b] [--output benchmarks/results/scale.json]
+                               [--llm_depth N] [--config openvla_7b] [--frozen_dtype bfloat16]
+                               [--output benchmarks/results/scale.json]
 
 The project's real MoS-VLA train step (`make_train_step` with the shardings the training loop pins:
 `state_shardings`, `batch_sharding`, `replicated`) is lowered and compiled ABSTRACTLY: the train state is
@@ -94,12 +95,16 @@ def layout_mesh(layout: str, devices: int) -> tuple[int, int]:
     raise ValueError(f"unknown layout {layout!r}; use replicated, fsdp or fsdpK (K divides --devices)")
 
 
-def scale_config(name: str, batch_size: int, llm_depth: int | None = None) -> ConfigDict:
-    """configs/<name>.py's MoS-VLA config with train.batch_size = `batch_size` and (if given) llm.depth."""
+def scale_config(name: str, batch_size: int, llm_depth: int | None = None,
+                 frozen_dtype: str | None = None) -> ConfigDict:
+    """configs/<name>.py's MoS-VLA config with train.batch_size = `batch_size` and (if given) llm.depth and the
+    storage dtype of LoRA's frozen base weights (model.lora.frozen_dtype)."""
     config = CONFIGS[name]("mos_vla")
     config.train.batch_size = batch_size
     if llm_depth is not None:
         config.model.llm.depth = llm_depth
+    if frozen_dtype:
+        config.model.lora.frozen_dtype = frozen_dtype
     return config
 
 
@@ -201,13 +206,13 @@ def fits(peak_bytes: float) -> dict[str, bool]:
 
 
 def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
-        llm_depths: Sequence[int] | None) -> dict[str, Any]:
+        llm_depths: Sequence[int] | None, frozen_dtype: str | None = None) -> dict[str, Any]:
     """Compile every layout (at each of `llm_depths`, extrapolating when they are not the config's depth).
 
     Returns {"config", "devices", "batch_size", "llm_depth", "params": {"total", "trainable", ...},
     "layouts": {name: row}, "settings": {...}}.
     """
-    base = scale_config(config_name, batch_size)
+    base = scale_config(config_name, batch_size, frozen_dtype=frozen_dtype)
     full_depth = int(base.model.llm.depth)
     depths = sorted(set(llm_depths or [full_depth]))
     if len(depths) == 1 and depths[0] != full_depth:
@@ -218,6 +223,7 @@ def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
         "measured_llm_depths": depths, "params": counts,
         "model": {"image_size": int(base.model.image_size), "max_prompt_tokens": int(base.data.max_prompt_tokens),
                   "lora_rank": int(base.model.lora.rank), "lora_alpha": float(base.model.lora.alpha),
+                  "frozen_dtype": str(base.model.lora.get("frozen_dtype", "float32")),
                   "num_basis": int(base.model.head.num_basis), "dtype": str(base.model.dtype),
                   "remat": bool(base.model.remat), "min_shard_size": int(base.mesh.min_shard_size)},
         "layouts": {}}
@@ -225,7 +231,7 @@ def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
         data, fsdp = layout_mesh(layout, devices)
         measured = {}
         for depth in depths:
-            config = scale_config(config_name, batch_size, depth)
+            config = scale_config(config_name, batch_size, depth, frozen_dtype)
             print(f"compiling {layout} (data={data}, fsdp={fsdp}), llm depth {depth} ...", flush=True)
             measured[depth] = compile_layout(config, data, fsdp)
             print(f"  {measured[depth]['compile_s']:.1f} s, peak "
@@ -246,7 +252,8 @@ def print_tables(result: dict[str, Any]) -> None:
     p, m = result["params"], result["model"]
     print(f"\n{result['config']} MoS-VLA train step, {result['devices']} devices, global batch "
           f"{result['batch_size']}, image {m['image_size']}, prompt {m['max_prompt_tokens']} tokens, LoRA r="
-          f"{m['lora_rank']} alpha={m['lora_alpha']:g}, k={m['num_basis']}, {m['dtype']}, remat={m['remat']}")
+          f"{m['lora_rank']} alpha={m['lora_alpha']:g} (frozen base in {m.get('frozen_dtype', 'float32')}), k="
+          f"{m['num_basis']}, {m['dtype']} compute, remat={m['remat']}")
     print(f"parameters: total {p['total']:,} ({p['total'] / 1e9:.2f} B, LoRA factors excluded), trainable "
           f"{p['trainable']:,} ({p['trainable'] / 1e6:.1f} M)")
     if len(result["measured_llm_depths"]) > 1:
@@ -287,6 +294,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--batch_size", type=int, default=320, help="global batch (split over all devices)")
     parser.add_argument("--llm_depth", default="", help="comma-separated Llama depths to compile instead of the "
                         "config's; two or more are extrapolated linearly to the config's depth")
+    parser.add_argument("--frozen_dtype", default="", help="storage dtype of LoRA's frozen base weights "
+                        "(float32 or bfloat16); default: the config's model.lora.frozen_dtype")
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     layouts = [s.strip() for s in args.layouts.split(",") if s.strip()]
@@ -307,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         return json.loads(output.read_text())
     depths = [int(d) for d in args.llm_depth.split(",") if d.strip()] or None
     start = time.perf_counter()
-    result = run(args.config, args.devices, layouts, args.batch_size, depths)
+    result = run(args.config, args.devices, layouts, args.batch_size, depths, args.frozen_dtype or None)
     result["total_s"] = time.perf_counter() - start
     result["machine"] = {"platform": platform.platform(), "processor": cpu_name(), "cpu_count": os.cpu_count(),
                          "jax": jax.__version__, "backend": jax.default_backend(),

@@ -2,9 +2,20 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
+import tempfile
 
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+# One XLA compilation cache for the session, shared with the subprocesses the tests start (they inherit the
+# environment): the same tiny programs are compiled by many runs (a restarted training, every multi-host worker,
+# each train() of a fixture), and a cache hit skips XLA's compile. Keyed by the program, so it cannot change a
+# result; removed at exit.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _cache = tempfile.mkdtemp(prefix="mosvla_jax_xla_cache_")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+    atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
 from pathlib import Path  # noqa: E402
 

@@ -20,11 +20,14 @@ def checkpoint_dir(workdir: str | Path) -> Path:
     return (Path(workdir) / "checkpoints").absolute()
 
 
-def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool = True) -> ocp.CheckpointManager:
+def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool = True,
+                 asynchronous: bool = True) -> ocp.CheckpointManager:
     """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints and every
-    `train_config.keep_every`-th step (0: none); asynchronous saves. `create=False` for readers."""
+    `train_config.keep_every`-th step (0: none); asynchronous saves unless `asynchronous=False`.
+    `create=False` for readers."""
     options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=create,
-                                           keep_period=train_config.keep_every or None)
+                                           keep_period=train_config.keep_every or None,
+                                           enable_async_checkpointing=asynchronous)
     return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
 
 

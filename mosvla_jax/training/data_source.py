@@ -8,12 +8,13 @@ config.data.source:
             run replays it up to the restored step (cost: reading those batches again) and then sees exactly
             the batches an uninterrupted run would.
 Both give batches with the keys of FrameSet.batch, calibration buffers as (FrameSet, (indices, mask)), and the
-datasets' statistics.
+datasets' statistics (the `TrainingData` protocol, which `train(config, data=...)` also accepts from elsewhere).
 """
 
 from __future__ import annotations
 
-from typing import Any
+import dataclasses
+from typing import Any, Protocol
 
 import numpy as np
 from ml_collections import ConfigDict
@@ -27,8 +28,24 @@ from mosvla_jax.training.lab_data import dataset_statistics_for, lab_names, load
 SOURCES = ("memory", "stream")
 
 
+class TrainingData(Protocol):
+    """What the training loop reads. names: the D training datasets. statistics: {name: OpenVLA-format
+    statistics}. frame_sets / buffers: per dataset, a FrameSet and its calibration buffer (indices (m,), mask
+    (m,) bool); None for a dataset another process calibrates. batch(step): {key: (B_local, ...)} of step
+    `step`: the global batch, or for a process-local source this process's rows."""
+
+    names: list[str]
+    statistics: dict[str, Any]
+    frame_sets: list[FrameSet | None]
+    buffers: list[tuple[np.ndarray, np.ndarray] | None]
+
+    def batch(self, step: int) -> dict[str, np.ndarray]: ...
+
+
 class InMemoryData:
     """Training labs loaded into memory; batch(step) is a pure function of (seed, step)."""
+
+    process_local = False  # every process computes the same global batch
 
     def __init__(self, config: ConfigDict, names: list[str]):
         self.names = names
@@ -45,15 +62,22 @@ class InMemoryData:
 
 
 class StreamData:
-    """Training batches from the streaming mixture; calibration buffers read once from each dataset.
+    """Training batches from the streaming mixture (this process's share of the files); calibration buffers
+    read once, each from its whole dataset, for the datasets this process calibrates.
 
     Args:
       config: the run config; names: training datasets; process_index / process_count: this process's share.
+      hosted: indices of the datasets whose buffers to read (default: all with one process or on-device
+        calibration, else the paper's split d % process_count == process_index); the others are None.
     """
 
-    def __init__(self, config: ConfigDict, names: list[str], process_index: int = 0, process_count: int = 1):
+    process_local = True  # batch(step) holds this process's rows of the global batch
+
+    def __init__(self, config: ConfigDict, names: list[str], process_index: int = 0, process_count: int = 1,
+                 hosted: list[int] | None = None):
         from mosvla_jax.data.stream.batches import BatchIterator, build_mixture
         from mosvla_jax.data.stream.buffers import calibration_buffer
+        from mosvla_jax.training.distributed import hosted_datasets
 
         self.names = names
         data = config.data
@@ -63,12 +87,17 @@ class StreamData:
         tokenizer = load_tokenizer(config)
         self.iterator = BatchIterator(self.mixture, tokenizer, data.max_prompt_tokens)
         statistics = self.mixture.statistics if data.get("normalize_actions", False) else {}
-        self.frame_sets, self.buffers = [], []
-        for name in names:
-            batch, mask = calibration_buffer(stream_cfg, name, config.calibration.buffer_size, config.seed, tokenizer,
-                                             data.max_prompt_tokens, statistics.get(name))
-            self.frame_sets.append(_as_frame_set(name, batch))
-            self.buffers.append((np.arange(len(mask)), mask))
+        if hosted is None:
+            everywhere = process_count == 1 or config.calibration.get("on_device", False)
+            hosted = list(range(len(names))) if everywhere else hosted_datasets(len(names), process_index,
+                                                                                process_count)
+        whole = dataclasses.replace(stream_cfg, process_index=0, process_count=1)  # a buffer samples all of it
+        self.frame_sets, self.buffers = [None] * len(names), [None] * len(names)
+        for d in hosted:
+            batch, mask = calibration_buffer(whole, names[d], config.calibration.buffer_size, config.seed,
+                                             tokenizer, data.max_prompt_tokens, statistics.get(names[d]))
+            self.frame_sets[d] = _as_frame_set(names[d], batch)
+            self.buffers[d] = (np.arange(len(mask)), mask)
         self._next_step = 0
 
     def batch(self, step: int) -> dict[str, np.ndarray]:

@@ -17,7 +17,7 @@ from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError, TrainingDivergedError
 from mosvla_jax.training import checkpoints, distributed
 from mosvla_jax.training.calibration import calibrate_table, calibrate_table_across_processes
-from mosvla_jax.training.data_source import StreamData, make_training_data
+from mosvla_jax.training.data_source import TrainingData, make_training_data
 from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, shard_batch, state_shardings
 from mosvla_jax.training.state import TrainState, abstract_train_state, create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration, make_train_step
@@ -28,8 +28,11 @@ def uses_coefficients(config: ConfigDict) -> bool:
     return config.method == "mos_vla"
 
 
-def train(config: ConfigDict) -> dict[str, Any]:
+def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any]:
     """Train `config.method` on the config's training labs; resume from `config.workdir` if it has a checkpoint.
+
+    `data` replaces the source `config.data.source` names (any `TrainingData`; its `process_local` attribute,
+    default False, says whether batch(step) is this process's rows rather than the global batch).
 
     Returns:
       {"workdir", "step", "final_metrics" (last logged metrics), "checkpoint_dir", "calibration_seconds",
@@ -42,7 +45,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
     workdir.mkdir(parents=True, exist_ok=True)
 
     # ------------------------------------------------------------------ data
-    data = make_training_data(config, process_index, process_count)
+    data = data or make_training_data(config, process_index, process_count)
     names, frame_sets, buffers = data.names, data.frame_sets, data.buffers
 
     # ------------------------------------------------------------------ state (fresh or restored)
@@ -125,7 +128,7 @@ def train(config: ConfigDict) -> dict[str, Any]:
             with writer.as_default(step=step):
                 for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
                     tf.summary.scalar(f"calibration_residual/{name}", float(residual))
-        batch = shard_batch(data.batch(step), mesh, process_local=isinstance(data, StreamData))
+        batch = shard_batch(data.batch(step), mesh, process_local=getattr(data, "process_local", False))
         train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
         history.append(metrics)
         if config.train.max_bad_steps_in_a_row > 0:  # reading the flag syncs with the device, so only if guarded

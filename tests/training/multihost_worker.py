@@ -1,37 +1,86 @@
 """One process of a localhost multi-host training run (used by test_multihost.py).
 
-    python tests/training/multihost_worker.py DATA_DIR WORKDIR DEVICES [PROCESS_ID NUM_PROCESSES PORT]
+    python tests/training/multihost_worker.py DATA_DIR WORKDIR DEVICES SOURCES [PROCESS_ID NUM_PROCESSES PORT]
 
-Sets the fake CPU device count before jax starts, trains the small test config, and prints the final loss.
+Sets the fake CPU device count before jax starts, then trains the small test config once per data source in
+SOURCES (comma-separated "memory" / "stream"; workdir WORKDIR/<source>) and prints "FINAL <source> <loss>".
+Without PROCESS_ID the run is the one-process reference; its stream source then concatenates the two process
+shares a two-process run streams, so both runs should see the same global batches; each prints a digest of
+every share's batch ("BATCH <step> <share> <digest>").
 """
 
+import hashlib
 import os
 import sys
 
-data_dir, workdir, devices = sys.argv[1], sys.argv[2], int(sys.argv[3])
+data_dir, workdir, devices, sources = sys.argv[1], sys.argv[2], int(sys.argv[3]), sys.argv[4].split(",")
 os.environ["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
 os.environ["JAX_PLATFORMS"] = "cpu"
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__)))))
 
 from pathlib import Path  # noqa: E402
 
+import numpy as np  # noqa: E402
+
+from mosvla_jax.training.data_source import StreamData  # noqa: E402
+from mosvla_jax.training.lab_data import lab_names  # noqa: E402
 from mosvla_jax.training.loop import train  # noqa: E402
 from tests.conftest import small_config  # noqa: E402
 
-config = small_config("mos_vla", Path(data_dir), Path(workdir))
-config.train.steps = 8
-config.train.checkpoint_every = 8
-config.train.batch_size = 32
-config.calibration.every = 4
-config.calibration.buffer_size = 64
-config.calibration.forward_batch = 64
-if len(sys.argv) > 4:
-    config.distributed.process_id = int(sys.argv[4])
-    config.distributed.num_processes = int(sys.argv[5])
-    config.distributed.coordinator_address = f"127.0.0.1:{sys.argv[6]}"
-if os.environ.get("MOSVLA_TEST_SOURCE"):
-    config.data.source = os.environ["MOSVLA_TEST_SOURCE"]
+SHARES = 2  # processes of the multi-host run
+
+
+def digest(batch) -> str:
+    """A short hash of a batch's arrays (to compare the batches two runs read)."""
+    h = hashlib.sha1()
+    for key in sorted(batch):
+        h.update(np.ascontiguousarray(batch[key]).tobytes())
+    return h.hexdigest()[:16]
+
+
+class Shares:
+    """The streamed batches of process shares `shares` (of SHARES): batch(step) is their batches in process
+    order, and dataset d's calibration buffer comes from the share that hosts it (d % SHARES); prints
+    "BATCH <step> <share> <digest>" for each share's batch. One share (a process of the multi-host run) is
+    process-local; all of them (the one-process reference) make the global batch."""
+
+    def __init__(self, config, shares):
+        self.names = lab_names(config.data, held_out=False)
+        self.shares = {p: StreamData(config, self.names, p, SHARES) for p in shares}
+        self.process_local = len(shares) < SHARES
+        self.statistics = next(iter(self.shares.values())).statistics
+        self.frame_sets = [self.shares[d % SHARES].frame_sets[d] if d % SHARES in self.shares else None
+                           for d in range(len(self.names))]
+        self.buffers = [self.shares[d % SHARES].buffers[d] if d % SHARES in self.shares else None
+                        for d in range(len(self.names))]
+
+    def batch(self, step):
+        parts = {p: share.batch(step) for p, share in self.shares.items()}
+        for p, part in parts.items():
+            print("BATCH", step, p, digest(part), flush=True)
+        return {k: np.concatenate([part[k] for part in parts.values()]) for k in next(iter(parts.values()))}
+
+
+for source in sources:
+    config = small_config("mos_vla", Path(data_dir), Path(workdir) / source)
+    # calibrations at 0 and 4 (and after the last step); the streamed run stops at 4 (it is compared on its
+    # batches, loss and table, see test_multihost.py)
+    config.train.steps = 8 if source == "memory" else 4
+    config.train.checkpoint_every = config.train.steps
+    config.train.batch_size = 32
+    config.calibration.every = 4
+    config.calibration.buffer_size = 64
+    config.calibration.forward_batch = 64
+    config.data.source = source
     config.data.shuffle_buffer = 256
-    config.data.statistics_cache = str(Path(workdir) / "statistics")
-summary = train(config)
-print("FINAL", summary["final_metrics"]["loss"], summary["step"], flush=True)
+    config.data.statistics_cache = str(Path(workdir) / source / "statistics")
+    reference = len(sys.argv) <= 5
+    if not reference:
+        config.distributed.process_id = int(sys.argv[5])
+        config.distributed.num_processes = int(sys.argv[6])
+        config.distributed.coordinator_address = f"127.0.0.1:{sys.argv[7]}"
+    data = None
+    if source == "stream":
+        data = Shares(config, range(SHARES) if reference else [config.distributed.process_id])
+    summary = train(config, data)
+    print("FINAL", source, summary["final_metrics"]["loss"], summary["step"], flush=True)
