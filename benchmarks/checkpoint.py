@@ -2,7 +2,8 @@
 
     python benchmarks/checkpoint.py [--models tiny,small,medium] [--repeats 3] [--dir /fast/disk]
 
-For each model, the real train state (`create_train_state`: parameters + Adam moments, float32) is saved through
+For each model, the real train state (`create_train_state`: parameters + Adam moments, float32; every float
+redrawn from N(0, 1), since a fresh state's zero moments would compress to nothing) is saved through
 the project's own `checkpoints.save` into a `checkpoints.make_manager` manager, with the coefficient table and a
 metadata JSON, as the training loop does:
   - blocking (the reference: orbax with `enable_async_checkpointing=False`): the loop waits for the whole save;
@@ -72,6 +73,16 @@ def _disk_bytes(folder: Path) -> int:
     return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
+def _like_trained(state: Any, seed: int = 0) -> Any:
+    """`state` with every floating array redrawn from N(0, 1): a fresh state's Adam moments are zeros, which
+    compress to almost nothing on disk, while a trained run's do not."""
+    leaves, treedef = jax.tree.flatten(state)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    redrawn = [jax.random.normal(k, x.shape, x.dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x
+               for k, x in zip(keys, leaves, strict=True)]
+    return jax.block_until_ready(jax.tree.unflatten(treedef, redrawn))
+
+
 def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
     """Blocking and asynchronous save times, restore time and sizes of `config`'s train state.
 
@@ -79,8 +90,7 @@ def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
     "async_total_s", "restore_s" (medians over `repeats`), "samples": {name: [seconds, ...]}}.
     """
     config.workdir = str(folder)
-    train_state = create_train_state(config)
-    state = jax.block_until_ready(train_state.state)
+    state = _like_trained(create_train_state(config).state)
     table = np.ones((8, config.model.head.num_basis), np.float32)
     meta = {"config": config.to_json(), "step": 0}
     samples: dict[str, list[float]] = {"blocking_s": [], "async_blocked_s": [], "async_total_s": [],
