@@ -1,6 +1,7 @@
 """Data pipeline throughput against what the train step consumes: is the streaming pipeline the bottleneck?
 
     python benchmarks/data.py [--parts A,B,C] [--batches 40] [--batch_size 32] [--image_size 224]
+    python benchmarks/data.py --parts D [--resume_batches 1000] --output benchmarks/results/resume.json
 
 A. Pipeline: the streaming training pipeline (`build_mixture(cfg, split="train")` read through `BatchIterator`, so
    host-side prompt tokenisation and the tf -> numpy copy are included) at --image_size (default 224, OpenVLA's
@@ -29,6 +30,10 @@ B. Train steps: configs/tiny.py's MoS-VLA and backbone.py's `small_config()` at 
    patches and 823 decoder tokens, minutes per step on this CPU) over --steps_224 calls.
 C. Verdict: pipeline frames/s divided by train-step samples/s, per pipeline row and model; above 1 the pipeline
    keeps up with the train step, below 1 the train step waits for data.
+D. Resume: how a resumed run reaches step N of the stream (generated labs, --image_size, with augmentation):
+   reading N batches and then one (what resuming cost before) against `build_mixture(start_batch=N)` and its
+   first batch (frames before N are sampled and shuffled again, but not decoded); both include building the
+   mixture with warm statistics, and the two batches must be identical.
 The CPU count and the load average (`os.getloadavg()`) before and after each part are recorded, with the share
 of the machine's CPU time other processes used during each part (`benchmarks.backbone.contention`).
 
@@ -145,6 +150,33 @@ def pipeline_throughput(data_dir: Path, datasets: Sequence[tuple[str, float]], t
             "batches_per_s": batches / seconds, "frames_per_s": batches * batch_size / seconds,
             "batch_ms_median": float(np.median(ms)), "batch_ms_p90": float(np.percentile(ms, 90)),
             "batch_ms_max": float(ms.max())}
+
+
+def resume_cost(data_dir: Path, datasets: Sequence[tuple[str, float]], tokenizer: Tokenizer, max_tokens: int, *,
+                image_size: int, batch_size: int, shuffle_buffer: int, resume_batches: int, statistics_cache: Path,
+                seed: int = 0) -> dict[str, Any]:
+    """Seconds to the batch `resume_batches` of the augmented training stream: read up to it ("read_s") or
+    start there (`build_mixture(start_batch=...)`, "start_batch_s"). Returns those, "speedup", "identical"
+    (the two batches are equal: raises AssertionError otherwise) and the settings."""
+    cfg = StreamConfig(data_dir=str(data_dir), datasets=tuple(datasets), image_size=image_size,
+                       batch_size=batch_size, shuffle_buffer=shuffle_buffer, augment=True, seed=seed,
+                       statistics_cache=str(statistics_cache))
+    build_mixture(cfg, progress=False)  # statistics computed and cached outside the timings
+    start = time.perf_counter()
+    iterator = BatchIterator(build_mixture(cfg, progress=False), tokenizer, max_tokens)
+    for _ in range(resume_batches):
+        next(iterator)
+    read = next(iterator)
+    read_s = time.perf_counter() - start
+    start = time.perf_counter()
+    started = next(BatchIterator(build_mixture(cfg, progress=False, start_batch=resume_batches), tokenizer,
+                                 max_tokens))
+    start_batch_s = time.perf_counter() - start
+    if not all(np.array_equal(read[k], started[k]) for k in read):
+        raise AssertionError(f"the stream started at batch {resume_batches} differs from the one read up to it")
+    return {"resume_batches": resume_batches, "frames_skipped": resume_batches * batch_size, "read_s": read_s,
+            "start_batch_s": start_batch_s, "speedup": read_s / start_batch_s, "identical": True,
+            "image_size": image_size, "batch_size": batch_size, "augment": True}
 
 
 def pipeline_sources(bridge_dir: Path, generated_dir: Path, names: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -295,7 +327,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the parts named by --parts, print their tables, write the JSON (--output) and return it."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--parts", default="A,B,C", help="comma-separated subset of A (pipeline), B (train steps), "
-                        "C (verdict; needs A and B)")
+                        "C (verdict; needs A and B), D (resume)")
+    parser.add_argument("--resume_batches", type=int, default=1000, help="D: the batch a resumed stream starts at")
     parser.add_argument("--batches", type=int, default=40, help="timed batches per pipeline row, after the warm-up")
     parser.add_argument("--warmup", type=int, default=5, help="untimed batches after the first one")
     parser.add_argument("--batch_size", type=int, default=32, help="batch of the pipeline and the train steps")
@@ -312,8 +345,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(argv)
     parts = {p.upper() for p in _names(args.parts)}
-    if not parts <= {"A", "B", "C"}:
-        parser.error(f"--parts must be a subset of A,B,C, got {args.parts!r}")
+    if not parts <= {"A", "B", "C", "D"}:
+        parser.error(f"--parts must be a subset of A,B,C,D, got {args.parts!r}")
     if "C" in parts and not {"A", "B"} <= parts:
         parser.error("--parts C (the verdict) needs A and B")
     models = _names(args.models)
@@ -346,6 +379,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if "C" in parts:
         result["verdict"] = verdict(result["pipeline"], result["train_steps"])
         print_verdict(result["verdict"], models)
+    if "D" in parts:
+        generated_dir = Path(args.generated_dir)
+        ensure_generated(generated_dir)
+        with tempfile.TemporaryDirectory() as cache, contention(busy.setdefault("D resume", {})):
+            r = result["resume"] = resume_cost(
+                generated_dir, [(n, 1.0) for n in training_labs()], Tokenizer(generated_dir / TOKENIZER_FILE),
+                int(tiny.get_config("mos_vla").data.max_prompt_tokens), image_size=args.image_size,
+                batch_size=args.batch_size,
+                shuffle_buffer=args.shuffle_buffer, resume_batches=args.resume_batches, statistics_cache=Path(cache))
+        print(f"\nD. resume at batch {r['resume_batches']} ({r['frames_skipped']} frames, {r['image_size']} px, "
+              f"augmented): read up to it {r['read_s']:.2f} s, start there {r['start_batch_s']:.2f} s "
+              f"({r['speedup']:.1f}x); identical batch")
     result["machine"] = {"platform": platform.platform(), "processor": cpu_name(), "cpu_count": os.cpu_count(),
                          "jax_device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
                          "load_average_1_5_15": load, "contention": busy}
@@ -356,7 +401,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                           "batch_size": args.batch_size, "image_size": args.image_size,
                           "shuffle_buffer": args.shuffle_buffer, "pipelines": _names(args.pipelines),
                           "augment": _names(args.augment), "models": models, "steps": args.steps,
-                          "steps_224": args.steps_224}
+                          "steps_224": args.steps_224, "resume_batches": args.resume_batches}
     output = Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2) + "\n")

@@ -36,3 +36,15 @@ def test_benchmark_small_setting(data_dir: Path, tmp_path: Path) -> None:
     model = {"tiny": {"samples_per_s": result["pipeline"]["generated"]["frames_per_s"] / 2}}
     ratios = benchmark.verdict(result["pipeline"] | {"bridge": {"skipped": "absent"}}, model)
     assert set(ratios) == {"generated", "generated+augment"} and math.isclose(ratios["generated"]["tiny"], 2.0)
+
+
+def test_benchmark_resume_part(data_dir: Path, tmp_path: Path) -> None:
+    output = tmp_path / "resume.json"
+    result = benchmark.main(["--parts", "D", "--generated_dir", str(data_dir), "--resume_batches", "3",
+                             "--batch_size", "8", "--image_size", "32", "--shuffle_buffer", "64",
+                             "--output", str(output)])
+    row = result["resume"]
+    assert json.loads(output.read_text()) == json.loads(json.dumps(result))
+    assert row["identical"] and row["frames_skipped"] == 24 and row["resume_batches"] == 3
+    for field in ("read_s", "start_batch_s", "speedup"):
+        assert _positive(row[field]), field

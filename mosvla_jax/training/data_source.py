@@ -5,8 +5,8 @@ config.data.source:
             batch of step t is a pure function of (seed, t), so a resumed run sees exactly the same batches.
   "stream"  the tf.data pipeline of mosvla_jax.data.stream (Open X-Embodiment scale): frames are mixed,
             shuffled, decoded and augmented on the fly. The stream is deterministic for a seed, so a resumed
-            run replays it up to the restored step (cost: reading those batches again) and then sees exactly
-            the batches an uninterrupted run would.
+            run starts it at the restored step (the frames before are read and shuffled again, but their
+            images are not decoded) and then sees exactly the batches an uninterrupted run would.
 Both give batches with the keys of FrameSet.batch, calibration buffers as (FrameSet, (indices, mask)), and the
 datasets' statistics (the `TrainingData` protocol, which `train(config, data=...)` also accepts from elsewhere).
 """
@@ -69,12 +69,14 @@ class StreamData:
       config: the run config; names: training datasets; process_index / process_count: this process's share.
       hosted: indices of the datasets whose buffers to read (default: all with one process or on-device
         calibration, else the paper's split d % process_count == process_index); the others are None.
+      start_step: the first step whose batch will be asked (a resumed run's step): the stream starts there
+        without decoding the batches before it (`build_mixture(start_batch=...)`).
     """
 
     process_local = True  # batch(step) holds this process's rows of the global batch
 
     def __init__(self, config: ConfigDict, names: list[str], process_index: int = 0, process_count: int = 1,
-                 hosted: list[int] | None = None):
+                 hosted: list[int] | None = None, start_step: int = 0):
         from mosvla_jax.data.stream.batches import BatchIterator, build_mixture
         from mosvla_jax.data.stream.buffers import calibration_buffer
         from mosvla_jax.training.distributed import hosted_datasets
@@ -82,7 +84,7 @@ class StreamData:
         self.names = names
         data = config.data
         stream_cfg = stream_config(config, names, process_index, process_count)
-        self.mixture = build_mixture(stream_cfg)
+        self.mixture = build_mixture(stream_cfg, start_batch=start_step)
         self.statistics = self.mixture.statistics
         tokenizer = load_tokenizer(config)
         self.iterator = BatchIterator(self.mixture, tokenizer, data.max_prompt_tokens)
@@ -98,11 +100,11 @@ class StreamData:
                                              tokenizer, data.max_prompt_tokens, statistics.get(names[d]))
             self.frame_sets[d] = _as_frame_set(names[d], batch)
             self.buffers[d] = (np.arange(len(mask)), mask)
-        self._next_step = 0
+        self._next_step = start_step
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
-        """The batch of training step `step` (this process's part); steps must be asked in order, except that
-        the first call may be at a restored step: the stream is then replayed up to it."""
+        """The batch of training step `step` (this process's part); steps must be asked in order from
+        `start_step` on (a later step than the next is reached by reading the batches in between)."""
         if step < self._next_step:
             raise ValueError(f"the data stream is at step {self._next_step}; it cannot go back to {step}")
         if step > self._next_step:
@@ -139,14 +141,15 @@ def _as_frame_set(name: str, batch: dict[str, np.ndarray]) -> FrameSet:
                     instructions=[])
 
 
-def make_training_data(config: ConfigDict, process_index: int = 0, process_count: int = 1
+def make_training_data(config: ConfigDict, process_index: int = 0, process_count: int = 1, start_step: int = 0
                        ) -> InMemoryData | StreamData:
-    """The training data of a run, from `config.data.source` ("memory" or "stream")."""
+    """The training data of a run, from `config.data.source` ("memory" or "stream"), whose first batch asked
+    will be that of `start_step` (a resumed run's step; the memory source can start anywhere)."""
     source = config.data.get("source", "memory")
     if source not in SOURCES:
         raise ValueError(f"config.data.source={source!r}; use one of {SOURCES}")
     names = lab_names(config.data, held_out=False)
     if source == "memory":
         return InMemoryData(config, names)
-    return StreamData(config, names, process_index, process_count)
+    return StreamData(config, names, process_index, process_count, start_step=start_step)
 

@@ -44,12 +44,14 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
     workdir = Path(config.workdir)
     workdir.mkdir(parents=True, exist_ok=True)
 
+    manager = checkpoints.make_manager(workdir, config.train)
+    restored_step = manager.latest_step()
+
     # ------------------------------------------------------------------ data
-    data = data or make_training_data(config, process_index, process_count)
+    data = data or make_training_data(config, process_index, process_count, start_step=restored_step or 0)
     names, frame_sets, buffers = data.names, data.frame_sets, data.buffers
 
     # ------------------------------------------------------------------ state (fresh or restored)
-    manager = checkpoints.make_manager(workdir, config.train)
     mesh = make_mesh(config)
     if config.train.batch_size % mesh.size:
         raise InvalidInputError(f"config.train.batch_size={config.train.batch_size} is not divisible by the "
@@ -58,7 +60,7 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
     coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
     abstract = abstract_train_state(config)
     shardings = state_shardings(abstract.state, mesh, config.mesh.min_shard_size)
-    if (restored_step := manager.latest_step()) is not None:  # no initialisation: the checkpoint fills the arrays
+    if restored_step is not None:  # no initialisation: the checkpoint fills the arrays
         targets = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
                                abstract.state, shardings)
         state, coefficients, _ = checkpoints.restore(manager, restored_step, targets)

@@ -44,11 +44,15 @@ class Mixture:
 
 
 def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = True,
-                  specs: dict[str, Any] | None = None) -> Mixture:
+                  specs: dict[str, Any] | None = None, start_batch: int = 0) -> Mixture:
     """Build the weighted per-frame mixture of `cfg.datasets` as a tf.data dataset of batches.
 
     `split` "train" repeats every dataset forever, shuffles and (if cfg.augment) augments; "val" reads each
     dataset once, in order, without augmentation. `specs` overrides the registry per dataset name.
+    `start_batch` (train only) starts the stream at that batch, exactly where an uninterrupted stream would be
+    (a resumed run). With on_bad_data="error" no frame is dropped after sampling, so the skipped frames are
+    dropped before their images are decoded (and the augmentation seeds advanced to match), which is much cheaper
+    than reading the batches; with "skip" a dropped image changes the count, so whole batches are skipped.
     """
     if not cfg.datasets:
         raise InvalidInputError("the mixture names no dataset; set config.data.mixture")
@@ -72,10 +76,19 @@ def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = T
         frames = per_dataset[0]
         for d in per_dataset[1:]:
             frames = frames.concatenate(d)
+    if start_batch < 0 or (start_batch and not train):
+        raise ValueError(f"start_batch={start_batch}: only the train stream starts later, at a batch >= 0")
+    skip_frames = start_batch * cfg.batch_size if cfg.on_bad_data == "error" else 0
+    if skip_frames:
+        frames = frames.skip(skip_frames)
     sizes = [declared_image_size(cfg, n, specs.get(n)) for n in names]
-    frames = decode_frames(frames, cfg, sizes, names, counter, augment=train and cfg.augment)
+    frames = decode_frames(frames, cfg, sizes, names, counter, augment=train and cfg.augment,
+                           skip_seeds=skip_frames)
     frames = frames.map(lambda f: {k: f[k] for k in ("image", "action", "instruction", "proprio", "dataset_id")})
-    batches = frames.batch(cfg.batch_size, drop_remainder=train).prefetch(tf.data.AUTOTUNE)
+    batches = frames.batch(cfg.batch_size, drop_remainder=train)
+    if start_batch and not skip_frames:
+        batches = batches.skip(start_batch)
+    batches = batches.prefetch(tf.data.AUTOTUNE)
     options = tf.data.Options()
     options.autotune.ram_budget = RAM_BUDGET_BYTES
     options.deterministic = True

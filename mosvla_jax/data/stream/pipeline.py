@@ -172,13 +172,15 @@ def dataset_frames(cfg: StreamConfig, name: str, dataset_id: int, split: str, st
 
 
 def decode_frames(frames: tf.data.Dataset, cfg: StreamConfig, expected_sizes: Sequence[tuple[int, int] | None],
-                  names: Sequence[str], counter: SkipCounter, *, augment: bool) -> tf.data.Dataset:
+                  names: Sequence[str], counter: SkipCounter, *, augment: bool, skip_seeds: int = 0
+                  ) -> tf.data.Dataset:
     """Decode and resize images, check each against its dataset's declared size, and augment (seeded) if
-    asked. `expected_sizes[i]` / `names[i]` belong to dataset id i."""
+    asked. `expected_sizes[i]` / `names[i]` belong to dataset id i. `skip_seeds`: frames already skipped
+    upstream, whose augmentation seeds are skipped too (so frame n always gets seed n)."""
     frames = frames.map(lambda f: frame_ops.decode_frame(f, cfg.image_size), num_parallel_calls=tf.data.AUTOTUNE)
     frames = check_image_sizes(frames, names, expected_sizes, cfg.on_bad_data, counter)
     if augment:
-        seeds = tf.data.Dataset.random(seed=cfg.seed + 1).batch(2)
+        seeds = tf.data.Dataset.random(seed=cfg.seed + 1).batch(2).skip(skip_seeds)
         frames = tf.data.Dataset.zip((frames, seeds)).map(
             lambda f, s: dict(f, image=frame_ops.augment_image(f["image"], s)), num_parallel_calls=tf.data.AUTOTUNE)
     return frames

@@ -64,6 +64,34 @@ def test_same_seed_same_batches_other_seed_other_batches(data_dir: Path, tokeniz
     assert augmented["images"].shape == a["images"].shape and not np.array_equal(augmented["images"], a["images"])
 
 
+@pytest.mark.parametrize("augment", [False, True])
+def test_a_stream_started_at_a_batch_continues_the_uninterrupted_one(data_dir: Path, tokenizer: Tokenizer,
+                                                                     augment: bool) -> None:
+    """start_batch drops the earlier frames before decoding (and advances the augmentation seeds): the batches
+    from there on are those of a stream read from the start."""
+    cfg = _config(data_dir, augment=augment)
+    full = BatchIterator(build_mixture(cfg, progress=False), tokenizer, 32)
+    expected = [next(full) for _ in range(5)][3:]
+    resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=3), tokenizer, 32)
+    for want in expected:
+        got = next(resumed)
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
+def test_with_skipping_a_stream_started_at_a_batch_skips_whole_batches(tmp_path: Path, tokenizer: Tokenizer) -> None:
+    """With on_bad_data="skip" an image dropped after decoding changes the frame count, so whole batches are
+    skipped instead; the result is again the uninterrupted stream's."""
+    cfg = dataclasses.replace(_bad_datasets(tmp_path), on_bad_data="skip")
+    full = BatchIterator(build_mixture(cfg, progress=False), tokenizer, 32)
+    expected = [next(full) for _ in range(6)][4:]
+    resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=4), tokenizer, 32)
+    for want in expected:
+        got = next(resumed)
+        for key in want:
+            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+
+
 def test_val_split_is_read_once_in_order(data_dir: Path, tokenizer: Tokenizer) -> None:
     cfg = _config(data_dir, datasets=((LABS[0], 1.0),), batch_size=64)
     frames = sum(len(b["actions"]) for b in BatchIterator(build_mixture(cfg, split="val", progress=False),
