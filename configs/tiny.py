@@ -36,7 +36,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.normalize_actions = False
     c.data.statistics_cache = ""  # folder for cached dataset statistics; "" = next to each dataset
     # "memory": load the training splits into RAM, batch = f(seed, step); "stream": the tf.data pipeline
-    # (mosvla_jax.data.stream) for datasets that do not fit, replayed up to the step on resume.
+    # (mosvla_jax.data.stream) for datasets that do not fit, started at the restored step on resume.
     c.data.source = "memory"
     c.data.shuffle_buffer = 10_000  # frames in the stream's shuffle buffer (OpenVLA: 256,000 for OXE)
     c.data.augment = False  # OpenVLA's train-time image augmentation (random crop, brightness, contrast, ...)

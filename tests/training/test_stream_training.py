@@ -1,5 +1,5 @@
 """Training from the streaming pipeline (config.data.source = "stream"): it trains, and a run stopped and
-resumed replays the stream to end with the same parameters as an uninterrupted one."""
+resumed starts the stream at its step to end with the same parameters as an uninterrupted one."""
 
 from __future__ import annotations
 
