@@ -76,19 +76,14 @@ def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int,
     Raises:
       DataNotFoundError for a missing dataset; InvalidInputError for NaN/inf actions or empty instructions.
     """
-    from mosvla_jax.data.stream.pipeline import StreamConfig, normalize, standardized_trajectories
-    from mosvla_jax.data.stream.validate import SkipCounter, pipeline_error
+    from mosvla_jax.data.stream.pipeline import StreamConfig, ordered_trajectories
+    from mosvla_jax.data.stream.validate import numpy_items
 
     cfg = StreamConfig(data_dir=str(data_dir), datasets=((name, 1.0),), image_size=image_size, batch_size=1)
-    trajectories = standardized_trajectories(cfg, name, split, shuffle_files=False, counter=SkipCounter())
-    if statistics is not None:
-        trajectories = normalize(trajectories, statistics)
     instructions: list[str] = []
     images, actions, prompt_ids, episode_ids = [], [], [], []
-    try:
-        episodes = [t for t in trajectories.as_numpy_iterator() if len(t["action"])]  # standardising may empty one
-    except tf.errors.InvalidArgumentError as error:
-        raise pipeline_error(error) from None
+    # standardising may empty an episode
+    episodes = [t for t in numpy_items(ordered_trajectories(cfg, name, split, statistics)) if len(t["action"])]
     for index, episode in enumerate(episodes):
         instruction = episode["instruction"][0].decode("utf-8")
         if instruction not in instructions:

@@ -91,11 +91,10 @@ def read_backbone_params(checkpoint_dir: str | Path) -> dict[tuple[str, ...], np
     return dict(_flatten(_stack_layers(v1.load_pytree(params_dir))))
 
 
-def fill_backbone(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, ...], np.ndarray],
-                  place: Callable[[tuple[str, ...], np.ndarray], Any] = lambda _, array: jnp.asarray(array)) -> dict:
+def _fill(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, ...], np.ndarray],
+          place: Callable[[tuple[str, ...], np.ndarray], Any]) -> dict:
     """{path: target Variable holding place(path, checkpoint array cast on the host to the target's dtype)} for
-    every path of `targets` (abstract or real Variables); `place` puts the array on its devices (default: the
-    default device). InvalidInputError on a missing, extra or mis-shaped array."""
+    every path of `targets` (abstract Variables); InvalidInputError on a missing, extra or mis-shaped array."""
     extra = sorted(".".join(k) for k in stored if k not in targets)
     missing = sorted(".".join(k) for k in targets if k not in stored)
     if extra or missing:
@@ -112,15 +111,34 @@ def fill_backbone(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, .
     return out
 
 
-def load_backbone_weights(model: MoSVLA, checkpoint_dir: str | Path) -> None:
-    """Overwrite, in place, the vision, projector and llm parameters of `model` with a converted checkpoint.
+def initialise(build: Callable[[], Any], backbone_dir: str | Path | None = None, *,
+               model_path: tuple[Any, ...] = (), shardings: Any = None,
+               place: Callable[[tuple[Any, ...], np.ndarray], Any] | None = None) -> tuple[nnx.GraphDef, nnx.State]:
+    """(graphdef, state) of `build()`, initialised by one jitted computation, with the backbone taken from the
+    converted checkpoint `backbone_dir` (when given) instead of drawn: left out of the jit's outputs, its random
+    draws are dead code, so a 7B backbone is never initialised randomly.
 
-    The model must have the checkpoint's architecture (build it from `read_pretrained_info(...).model_config`,
-    optionally with another head, LoRA or compute dtype). LoRA factors and the head are left as they are.
-    Raises InvalidInputError naming the first parameter whose shape differs.
+    Args:
+      build: returns a MoSVLA, or a graph (e.g. (model, optimizer)) whose entry `model_path` is the MoSVLA.
+      shardings: None, or NamedShardings of the whole state: the jitted part is written straight into them.
+      place(path in the state, host array) -> array: where each checkpoint array goes (default: the default
+        device).
+    Raises InvalidInputError for a checkpoint array that is missing, extra or mis-shaped.
     """
-    targets = dict(nnx.to_flat_state(nnx.state(model, backbone_filter())))
-    nnx.update(model, nnx.from_flat_state(fill_backbone(targets, read_backbone_params(checkpoint_dir))))
+    graphdef, abstract = nnx.split(nnx.eval_shape(build))
+    fresh_part = nnx.Not(backbone_filter()) if backbone_dir else nnx.Everything()
+    out_shardings = None if shardings is None else nnx.filter_state(shardings, fresh_part)
+    fresh = jax.jit(lambda: nnx.state(build(), fresh_part), out_shardings=out_shardings)()
+    if not backbone_dir:
+        return graphdef, fresh
+    depth = len(model_path)  # checkpoint paths start at the model
+    targets = {key[depth:]: v for key, v in nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter()))}
+    put = place or (lambda _, array: jnp.asarray(array))
+    placed = _fill(targets, read_backbone_params(backbone_dir), lambda key, array: put((*model_path, *key), array))
+    flat = dict(nnx.to_flat_state(abstract))
+    flat.update(dict(nnx.to_flat_state(fresh)))
+    flat.update({(*model_path, *key): variable for key, variable in placed.items()})
+    return graphdef, nnx.from_flat_state(flat)
 
 
 def _flatten(tree: Any, prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
@@ -179,13 +197,5 @@ def load_pretrained(checkpoint_dir: str | Path, *, head: dict[str, Any] | None =
         cfg.lora.update(lora)
     if dtype:
         cfg.dtype = dtype
-    # Build abstractly and initialise only what the checkpoint does not provide (head, LoRA factors): under jit
-    # the unused random draws of the backbone are dead code, so a 7B backbone is never initialised randomly.
-    graphdef, abstract = nnx.split(nnx.eval_shape(lambda: create_model(cfg, seed=seed)))
-    fresh = jax.jit(lambda: nnx.state(create_model(cfg, seed=seed), nnx.Not(backbone_filter())))()
-    flat = dict(nnx.to_flat_state(abstract))
-    targets = dict(nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter())))
-    flat.update(dict(nnx.to_flat_state(fresh)))
-    flat.update(fill_backbone(targets, read_backbone_params(checkpoint_dir)))
-    model = nnx.merge(graphdef, nnx.from_flat_state(flat))
+    model = nnx.merge(*initialise(lambda: create_model(cfg, seed=seed), checkpoint_dir))
     return model, dataclasses.replace(info, model_config=cfg)

@@ -13,13 +13,7 @@ from ml_collections import ConfigDict
 
 from mosvla_jax.models import MoSVLA, create_model
 from mosvla_jax.models.lora import trainable_filter
-from mosvla_jax.models.pretrained import (
-    backbone_filter,
-    check_architecture,
-    fill_backbone,
-    read_backbone_params,
-    read_pretrained_info,
-)
+from mosvla_jax.models.pretrained import check_architecture, initialise, read_pretrained_info
 from mosvla_jax.training import distributed
 
 
@@ -61,25 +55,17 @@ def create_train_state(config: ConfigDict, shardings: Any = None) -> TrainState:
     pretrained = config.model.get("pretrained")
     if pretrained:
         check_architecture(config.model, read_pretrained_info(pretrained).model_config)
-    graphdef, abstract = nnx.split(nnx.eval_shape(lambda: _model_and_optimizer(config)))
-    # with a pretrained backbone its random draws are left out of the outputs, so XLA drops them as dead code
-    fresh_part = nnx.Not(backbone_filter()) if pretrained else nnx.Everything()
-    out_shardings = None if shardings is None else nnx.filter_state(shardings, fresh_part)
-    fresh = jax.jit(lambda: nnx.state(_model_and_optimizer(config), fresh_part), out_shardings=out_shardings)()
-    if not pretrained:
-        return TrainState(graphdef, fresh)
-    flat = dict(nnx.to_flat_state(abstract))
-    flat.update(dict(nnx.to_flat_state(fresh)))
-    # the model is entry 0 of the (model, optimizer) pair; checkpoint paths start at the model
-    targets = {key[1:]: v for key, v in nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter()))}
-    placements = {key[1:]: s.get_value() for key, s in nnx.to_flat_state(shardings)} if shardings is not None else {}
+    place = None
+    if pretrained and shardings is not None:
+        placements = {key: s.get_value() for key, s in nnx.to_flat_state(shardings)}
 
-    def place(key: tuple[str, ...], array: np.ndarray) -> jax.Array:
-        return distributed.global_array(array, placements[key]) if placements else jax.numpy.asarray(array)
+        def place(key: tuple[Any, ...], array: np.ndarray) -> jax.Array:
+            return distributed.global_array(array, placements[key])
 
-    for key, variable in fill_backbone(targets, read_backbone_params(pretrained), place).items():
-        flat[(0, *key)] = variable
-    return TrainState(graphdef, nnx.from_flat_state(flat))
+    # the model is entry 0 of the (model, optimizer) pair
+    graphdef, state = initialise(lambda: _model_and_optimizer(config), pretrained or None, model_path=(0,),
+                                 shardings=shardings, place=place)
+    return TrainState(graphdef, state)
 
 
 def abstract_train_state(config: ConfigDict) -> TrainState:

@@ -13,40 +13,29 @@ import numpy as np
 from mosvla_jax.data.buffers import calibration_picks, one_shot_episode
 from mosvla_jax.data.frames import resize_images
 from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
-from mosvla_jax.data.stream.pipeline import StreamConfig, normalize, standardized_trajectories
-from mosvla_jax.data.stream.validate import SkipCounter, pipeline_error
+from mosvla_jax.data.stream.pipeline import StreamConfig, ordered_trajectories
+from mosvla_jax.data.stream.validate import numpy_items
 from mosvla_jax.data.tf_setup import tf
-
-
-def _trajectories(cfg: StreamConfig, name: str, split: str, statistics: dict | None) -> tf.data.Dataset:
-    ds = standardized_trajectories(cfg, name, split, shuffle_files=False, counter=SkipCounter())
-    return normalize(ds, statistics) if statistics is not None else ds
 
 
 def episode_lengths(cfg: StreamConfig, name: str, split: str) -> np.ndarray:
     """Steps per episode (E,) of `name`/`split` after standardisation, in file order (images not decoded)."""
-    ds = _trajectories(cfg, name, split, None).map(lambda t: tf.shape(t["action"])[0])
-    try:
-        return np.fromiter(ds.as_numpy_iterator(), np.int64)
-    except tf.errors.InvalidArgumentError as error:
-        raise pipeline_error(error) from None
+    ds = ordered_trajectories(cfg, name, split).map(lambda t: tf.shape(t["action"])[0])
+    return np.fromiter(numpy_items(ds), np.int64)
 
 
 def _gather(cfg: StreamConfig, name: str, split: str, picks: dict[int, np.ndarray], statistics: dict | None,
             tokenizer: Tokenizer, max_tokens: int) -> dict[str, np.ndarray]:
     """Frames picks[episode] (step indices) of the chosen episodes as one model batch (in file order)."""
     images, actions, proprios, instructions = [], [], [], []
-    try:
-        for index, t in enumerate(_trajectories(cfg, name, split, statistics).as_numpy_iterator()):
-            if index not in picks:
-                continue
-            steps = picks[index]
-            images += [tf.io.decode_image(t["image"][s], channels=3, expand_animations=False).numpy() for s in steps]
-            actions.append(t["action"][steps])
-            proprios.append(t["proprio"][steps])
-            instructions += [t["instruction"][s].decode("utf-8") for s in steps]
-    except tf.errors.InvalidArgumentError as error:
-        raise pipeline_error(error) from None
+    for index, t in enumerate(numpy_items(ordered_trajectories(cfg, name, split, statistics))):
+        if index not in picks:
+            continue
+        steps = picks[index]
+        images += [tf.io.decode_image(t["image"][s], channels=3, expand_animations=False).numpy() for s in steps]
+        actions.append(t["action"][steps])
+        proprios.append(t["proprio"][steps])
+        instructions += [t["instruction"][s].decode("utf-8") for s in steps]
     unique = sorted(set(instructions))
     tokens, mask = tokenize_prompts(unique, tokenizer, max_tokens)
     rows = np.asarray([unique.index(i) for i in instructions], np.int64)

@@ -144,6 +144,14 @@ def normalize(trajectories: tf.data.Dataset, stats: dict[str, Any]) -> tf.data.D
     return trajectories.map(apply, num_parallel_calls=tf.data.AUTOTUNE)
 
 
+def ordered_trajectories(cfg: StreamConfig, name: str, split: str, statistics: dict[str, Any] | None = None
+                         ) -> tf.data.Dataset:
+    """Standardised, validated trajectories of `name`/`split` in file order (no shuffling), BOUNDS_Q99-normalised
+    with `statistics` when given: what the in-memory loader and the calibration buffers read."""
+    ds = standardized_trajectories(cfg, name, split, shuffle_files=False, counter=SkipCounter())
+    return normalize(ds, statistics) if statistics is not None else ds
+
+
 def declared_image_size(cfg: StreamConfig, name: str, spec: Any = None) -> tuple[int, int] | None:
     """(H, W) that features.json declares for the primary camera of `name`, or None when it declares none."""
     from mosvla_jax.data.rlds import open_builder

@@ -20,7 +20,7 @@ import numpy as np
 from tqdm import tqdm
 
 from mosvla_jax.data.statistics import action_statistics
-from mosvla_jax.data.stream.validate import pipeline_error
+from mosvla_jax.data.stream.validate import numpy_items
 from mosvla_jax.data.tf_setup import tf
 
 STATISTICS_REVISION = 1  # bump when the way statistics are computed changes
@@ -37,14 +37,10 @@ def compute_statistics(trajectories: tf.data.Dataset, *, name: str = "", total: 
     slim = trajectories.map(lambda t: {"action": t["action"], "proprio": t["proprio"]},
                             num_parallel_calls=tf.data.AUTOTUNE)
     actions, proprios, count = [], [], 0
-    try:
-        for t in tqdm(slim.as_numpy_iterator(), total=total, desc=f"statistics {name}", unit="episode",
-                      disable=not progress):
-            actions.append(t["action"])
-            proprios.append(t["proprio"])
-            count += 1
-    except tf.errors.InvalidArgumentError as error:
-        raise pipeline_error(error) from None
+    for t in tqdm(numpy_items(slim), total=total, desc=f"statistics {name}", unit="episode", disable=not progress):
+        actions.append(t["action"])
+        proprios.append(t["proprio"])
+        count += 1
     if not count:
         raise ValueError(f"dataset {name!r} has no trajectories to compute statistics on")
     action = action_statistics(np.concatenate(actions), count)

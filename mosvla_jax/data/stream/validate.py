@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -139,3 +140,12 @@ def pipeline_error(error: Exception) -> InvalidInputError:
         if match:
             return InvalidInputError(" ".join(match.group(1).split()))
     return InvalidInputError(text.strip().splitlines()[0])
+
+
+def numpy_items(dataset: tf.data.Dataset) -> Iterator[Any]:
+    """Iterate `dataset` as numpy; a bad-data assertion raised inside tf.data comes out as one InvalidInputError
+    (`pipeline_error`)."""
+    try:
+        yield from dataset.as_numpy_iterator()
+    except tf.errors.InvalidArgumentError as error:
+        raise pipeline_error(error) from None
