@@ -28,7 +28,7 @@ train: data
 	$(PY) train.py --config $(CONFIG):baseline --config.workdir=$(RUNS)/baseline
 
 eval: venv
-	$(PY) eval.py --workdirs $(RUNS)/mos_vla,$(RUNS)/baseline --calibration both --output_dir $(RUNS)/eval
+	$(PY) eval.py --workdirs $(RUNS)/mos_vla,$(RUNS)/baseline --calibration both --closed_loop --output_dir $(RUNS)/eval
 
 run: train eval
 

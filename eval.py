@@ -1,8 +1,8 @@
 """Evaluate trained runs: fit coefficients per lab, score the val split, write results.csv / .md / .png.
 
-    python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline               # 512 training samples
-    python eval.py --workdirs runs/tiny/mos_vla --one-shot                       # one demonstration
-    python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline --calibration both
+    python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline               # sample sets (64, 512)
+    python eval.py --workdirs runs/tiny/mos_vla --one-shot                       # 1, 2, 4, 8 demonstrations
+    python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline --calibration both --closed_loop
 """
 
 from pathlib import Path
@@ -13,9 +13,12 @@ from mosvla_jax.cli import parse_flags, run_main
 
 flags.DEFINE_list("workdirs", ["runs/tiny/mos_vla", "runs/tiny/baseline"], "Run directories to evaluate.")
 flags.DEFINE_enum("calibration", "samples", ["samples", "one_shot", "both"],
-                  "How MoS-VLA fits coefficients per lab: eval.num_calib random training samples, one "
-                  "training trajectory, or both.")
+                  "How MoS-VLA fits coefficients per lab: eval.sample_counts random training samples, "
+                  "eval.demo_counts whole demonstrations of one task, or both.")
 flags.DEFINE_bool("one_shot", False, "Shorthand for --calibration one_shot.")
+flags.DEFINE_bool("closed_loop", False, "Also act in the generated world (needs --calibration both or one_shot): "
+                  "expert, baseline, MoS-VLA one-shot and with the largest sample set, eval.closed_loop_episodes "
+                  "per lab and task; writes closed_loop.csv and closed_loop.png.")
 flags.DEFINE_list("datasets", None, "Labs to evaluate (default: all labs of the config).")
 flags.DEFINE_string("data_dir", None, "Override the data_dir the runs were trained with.")
 flags.DEFINE_string("output_dir", None, "Where results go (default: <parent of first workdir>/eval).")
@@ -24,19 +27,26 @@ flags.DEFINE_string("output_dir", None, "Where results go (default: <parent of f
 def main(argv: list[str]) -> None:
     """Evaluate, write the report, print the table and where everything went."""
     del argv
+    from mosvla_jax.evaluation.closed_loop import closed_loop_markdown
     from mosvla_jax.evaluation.evaluate import evaluate_runs
-    from mosvla_jax.evaluation.report import markdown_table, write_report
+    from mosvla_jax.evaluation.report import main_rows, markdown_table, write_report
 
     f = flags.FLAGS
     calibration = "one_shot" if f.one_shot else f.calibration
     calibrations = ("samples", "one_shot") if calibration == "both" else (calibration,)
-    rows = evaluate_runs(f.workdirs, calibrations, f.datasets, f.data_dir)
+    result = evaluate_runs(f.workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop)
     output_dir = Path(f.output_dir or Path(f.workdirs[0]).parent / "eval")
-    paths = write_report(rows, output_dir)
-    print("\nMean L1 action error on the val split (lower is better)\n")
-    print(markdown_table(rows))
+    fit = result.fit
+    paths = write_report(result.rows, output_dir, fit, result.closed_loop, result.rollouts)
+    print(f"\nMean L1 action error on the val split (lower is better; median over draws, fit {fit})\n")
+    print(markdown_table(main_rows(result.rows, fit)))
+    if result.closed_loop:
+        print("\nClosed-loop success\n")
+        print(closed_loop_markdown(result.closed_loop))
     print(f"\ncheckpoints: {', '.join(str(Path(w) / 'checkpoints') for w in f.workdirs)}")
-    print(f"table: {paths['csv']} and {paths['markdown']}\nplot: {paths['plot']}")
+    print(f"tables: {paths['csv']} and {paths['markdown']}\nplots: {paths['plot']}, {paths['calibration_plot']}")
+    if "filmstrip" in paths:
+        print(f"closed loop: {paths['closed_loop_csv']}, filmstrip {paths['filmstrip']}")
 
 
 if __name__ == "__main__":

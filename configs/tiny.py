@@ -48,7 +48,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.generator = ConfigDict()
     c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs
     c.data.generator.train_episodes = 48  # episodes per lab in the train split
-    c.data.generator.val_episodes = 8  # episodes per lab in the val split
+    c.data.generator.val_episodes = 24  # episodes per lab in the val split (8 per task on average)
     c.data.generator.max_episode_steps = 40  # an episode ends when the task is done or after this many steps
     # Every episode of every lab draws its look from the same distribution, so the look never reveals the lab:
     c.data.generator.tints = ((1.0, 1.0, 1.0), (1.0, 0.9, 0.8), (0.8, 0.9, 1.0))  # RGB multipliers to pick from
@@ -97,7 +97,11 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.batch_size = 64  # global batch
     c.train.learning_rate = 1e-3
     c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
-    c.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0  # weight of sum_ij (<g_i,g_j> - delta_ij)^2
+    # weight of sum_ij (<g_i,g_j> - delta_ij)^2; at 1e-2 it stalls even a single lab's learning (benchmarks/README)
+    c.train.gram_weight = 1e-4 if method == "mos_vla" else 0.0
+    # the action term is the mean squared error for this many first steps, then the mean L1 (the method's loss):
+    # L1's sign gradients learn the tiny model's perception slowly (benchmarks/README.md, "Basis ablations")
+    c.train.l2_warmup_steps = 300
     c.train.log_every = 50  # one metrics line every this many steps
     c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
     c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
@@ -134,13 +138,29 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # With solver "irls": run the buffers' forward and the solve as one jitted computation on the mesh (buffers
     # stay on the devices, no host round trip) instead of forwarding, copying to the host and solving there.
     c.calibration.on_device = False
+    # For this many first steps the table is one-hot (lab d uses basis function d; needs num_basis >= labs) and
+    # nothing is fitted; LAD calibration as above from then on. 0 = off (the paper's schedule from step 0).
+    c.calibration.one_hot_warmup_steps = 0
 
     # ---------------------------------------------------------------- evaluation
     c.eval = ConfigDict()
-    c.eval.num_calib = 512  # training-split samples used to fit alpha per dataset
-    c.eval.one_shot_min_steps = 10  # the one-shot demo is a random training episode of at least this many steps
+    # Calibration sets fitted per lab: "one_shot" / "demos<N>" are N whole training episodes of one task (scored on
+    # the val episodes of that task), "samples<N>" N random training samples of every task (scored on all of val).
+    c.eval.demo_counts = (1, 2, 4, 8)
+    c.eval.sample_counts = (64, 512)
+    c.eval.draws = 10  # draws of each demonstration set per lab (cycling through the tasks); median and quartiles
+    c.eval.sample_draws = 3  # draws of each sample set per lab
+    # The fit of the reported rows (see mosvla_jax/evaluation/adaptation.py): "lad" (the paper's), "lad_prior"
+    # (+ prior_weight * ||alpha - mean of the training table||_1), "lad_span" (alpha in the table's affine span),
+    # "lstsq". The ablation fits are computed too and reported beside it.
+    c.eval.fit = "lad_prior"
+    c.eval.prior_weight = 1.0
+    c.eval.ablation_fits = ("lad", "lad_span", "lstsq")
+    c.eval.one_shot_min_steps = 10  # a demonstration is a random training episode of at least this many steps
     c.eval.max_val_samples = 2048  # cap on val-split samples scored per dataset
     c.eval.batch_size = 512
+    c.eval.closed_loop_episodes = 20  # closed-loop episodes per (lab, task), each in a fresh scene
+    c.eval.closed_loop_max_steps = 50  # actions per closed-loop episode before it counts as a failure
     return c
 
 

@@ -32,7 +32,7 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     config = get_config(method)
     config.data.data_dir = str(data_dir)
     config.data.generator.train_episodes = 16
-    config.data.generator.val_episodes = 4
+    config.data.generator.val_episodes = 9  # every task has val episodes (scoring a demo needs its task's)
     config.workdir = str(workdir)
     config.train.steps = 80
     config.train.batch_size = 32
@@ -40,7 +40,12 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     config.train.checkpoint_every = 40
     config.calibration.buffer_size = 128
     config.calibration.forward_batch = 128
-    config.eval.num_calib = 128
+    config.eval.sample_counts = (16, 128)
+    config.eval.demo_counts = (1, 2)
+    config.eval.draws = 4
+    config.eval.sample_draws = 2
+    config.eval.closed_loop_episodes = 4
+    config.eval.closed_loop_max_steps = 30
     config.eval.max_val_samples = 256
     config.eval.batch_size = 128
     return config

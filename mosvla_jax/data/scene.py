@@ -19,7 +19,23 @@ TASKS = ("pick up the {color} block", "touch the {color} block", "move above the
 ACTION_DIM = 7
 MAX_STEP = 0.1  # largest xyz move per step (world units); actions are reported in units of MAX_STEP
 TRAVEL_Z, TOUCH_Z, LIFT_Z = 0.8, 0.1, 0.6
+GRASP_RADIUS = 0.05  # a closing gripper grasps a block whose centre is this close in xy
+GRASP_HEIGHT_TOLERANCE = 0.05  # ... and whose gripper is at most this far above TOUCH_Z
+LIFT_SUCCESS_HEIGHT = 0.3  # pick-up succeeds once the held target block is this high above the table
+SUCCESS_XY_TOLERANCE = GRASP_RADIUS  # touch / move above: gripper this close in xy to the target block
+SUCCESS_Z_TOLERANCE = 0.05  # touch: gripper at most this far above TOUCH_Z
+SUCCESS_TRAVEL_Z_TOLERANCE = 0.1  # move above: gripper at most this far below TRAVEL_Z
 _TABLE = np.array([150, 130, 110], np.float32)
+
+
+def task_family(instruction: str) -> str:
+    """The task an instruction asks for without its object ("pick up the red block" -> "pick up"); an
+    instruction of no TASKS template (a real dataset's) is its own task."""
+    for template in TASKS:
+        head = template.split(" the ")[0]
+        if instruction.startswith(head + " "):
+            return head
+    return instruction
 
 
 @dataclasses.dataclass
@@ -42,8 +58,12 @@ class WorldState:
         return TASKS[self.task].format(color=list(COLORS)[self.target])
 
 
-def sample_world(rng: np.random.Generator) -> WorldState:
-    """Draw a random scene and task: blocks at least 0.35 apart, gripper at travel height, open."""
+def sample_world(rng: np.random.Generator, task: int | None = None, target: int | None = None) -> WorldState:
+    """Draw a random scene and task: blocks at least 0.35 apart, gripper at travel height, open.
+
+    `task` (index into TASKS) and `target` (block index) fix those instead of the random draw; the rng is
+    consumed the same either way, so the scene drawn with or without them is the same.
+    """
     while True:
         blocks_xy = rng.uniform(-0.75, 0.75, size=(3, 2))
         gaps = np.linalg.norm(blocks_xy[:, None] - blocks_xy[None], axis=-1) + 10 * np.eye(3)
@@ -51,8 +71,10 @@ def sample_world(rng: np.random.Generator) -> WorldState:
             break
     blocks = np.concatenate([blocks_xy, np.zeros((3, 1))], axis=1)
     gripper = np.array([*rng.uniform(-0.9, 0.9, size=2), TRAVEL_Z, 1.0])
-    return WorldState(gripper=gripper, blocks=blocks, held=-1, target=int(rng.integers(3)),
-                      task=int(rng.integers(len(TASKS))))
+    drawn_target, drawn_task = int(rng.integers(3)), int(rng.integers(len(TASKS)))
+    return WorldState(gripper=gripper, blocks=blocks, held=-1,
+                      target=drawn_target if target is None else int(target),
+                      task=drawn_task if task is None else int(task))
 
 
 def expert_action(world: WorldState) -> tuple[np.ndarray, bool]:
@@ -96,12 +118,32 @@ def apply_action(world: WorldState, action: np.ndarray) -> None:
     if closing:
         near = np.linalg.norm(world.blocks[:, :2] - world.gripper[:2], axis=-1)
         candidate = int(np.argmin(near))
-        if near[candidate] < 0.05 and world.gripper[2] <= TOUCH_Z + 1e-6:
+        # a gripper up to GRASP_HEIGHT_TOLERANCE above touch height still closes on the block (the expert of the
+        # data always closes exactly at TOUCH_Z, so this only matters in closed loop)
+        if near[candidate] < GRASP_RADIUS and world.gripper[2] <= TOUCH_Z + GRASP_HEIGHT_TOLERANCE:
             world.held = candidate
     if world.gripper[3] >= 0.5:
         world.held = -1
     if world.held >= 0:
         world.blocks[world.held] = [world.gripper[0], world.gripper[1], max(0.0, world.gripper[2] - TOUCH_Z)]
+
+
+def task_success(world: WorldState) -> bool:
+    """Whether the instructed task is accomplished in this state (the closed-loop success criterion).
+
+    pick up: the target block is held and at least LIFT_SUCCESS_HEIGHT above the table; touch: the gripper is
+    within SUCCESS_XY_TOLERANCE of the target in xy and at most SUCCESS_Z_TOLERANCE above TOUCH_Z; move above:
+    within SUCCESS_XY_TOLERANCE in xy and at most SUCCESS_TRAVEL_Z_TOLERANCE below TRAVEL_Z.
+    """
+    target = world.blocks[world.target]
+    xy_close = float(np.linalg.norm(world.gripper[:2] - target[:2])) <= SUCCESS_XY_TOLERANCE
+    z = world.gripper[2]
+    task = TASKS[world.task]
+    if task.startswith("pick up"):
+        return world.held == world.target and target[2] >= LIFT_SUCCESS_HEIGHT
+    if task.startswith("touch"):
+        return xy_close and z <= TOUCH_Z + SUCCESS_Z_TOLERANCE
+    return xy_close and z >= TRAVEL_Z - SUCCESS_TRAVEL_Z_TOLERANCE
 
 
 @dataclasses.dataclass
@@ -164,6 +206,26 @@ def report_action(canonical: np.ndarray, lab: ConfigDict, rng: np.random.Generat
     if lab.gripper_inverted:
         action[6] = 1.0 - action[6]
     return action.astype(np.float32)
+
+
+def execute_reported_action(world: WorldState, reported: np.ndarray, lab: ConfigDict) -> None:
+    """The lab's robot executes an action (7,) given in the lab's convention, in place.
+
+    Inverts the deterministic part of `report_action` (gripper flip, gain, mirror, rotation) and applies the
+    canonical action; translations are clipped to [-1, 1] (at most MAX_STEP per axis and step). Reporting with
+    action_noise = 0 and then executing equals `apply_action` of the canonical action (up to float32 rounding).
+    """
+    action = np.asarray(reported, np.float64).copy()
+    if lab.gripper_inverted:
+        action[6] = 1.0 - action[6]
+    action[:3] = action[:3] / lab.gain
+    if lab.mirror_x:
+        action[0] = -action[0]
+    theta = np.deg2rad(lab.rotation_deg)
+    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    action[:2] = rotation.T @ action[:2]
+    action[:3] = np.clip(action[:3], -1.0, 1.0)
+    apply_action(world, action)
 
 
 @dataclasses.dataclass

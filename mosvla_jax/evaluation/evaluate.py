@@ -1,27 +1,48 @@
-"""Evaluate trained runs on every lab (training and held out) and collect the result rows."""
+"""Evaluate trained runs on every lab (training and held out): L1 per calibration set and fit, and closed loop."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from tqdm import tqdm
 
 from mosvla_jax.data.frames import FrameSet
-from mosvla_jax.evaluation.l1_table import CALIBRATIONS, ResultRow, evaluate_dataset
-from mosvla_jax.evaluation.trained_run import load_trained_run
-from mosvla_jax.training.lab_data import check_dataset_names, lab_names, load_split
+from mosvla_jax.evaluation.adaptation import FITS, calibration_sets
+from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
+from mosvla_jax.evaluation.closed_loop_eval import closed_loop_for_lab
+from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
+from mosvla_jax.evaluation.trained_run import TrainedRun, load_trained_run
+from mosvla_jax.training.lab_data import check_dataset_names, lab_names, load_split, load_tokenizer
+
+CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
 
 
-def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = ("samples",),
-                  datasets: list[str] | None = None, data_dir: str | None = None) -> list[ResultRow]:
-    """Score each run on each dataset: MoS-VLA once per calibration, the baseline once.
+@dataclasses.dataclass
+class Evaluation:
+    """rows: results.csv lines; closed_loop: closed_loop.csv lines (empty when not run); rollouts: {dataset:
+    {method label: Rollouts per task}} of the labs whose frames were recorded (for the filmstrip)."""
+
+    rows: list[ResultRow]
+    closed_loop: list[ClosedLoopRow]
+    rollouts: dict[str, dict[str, list[Rollouts]]]
+    fit: str  # the main fit (config.eval.fit of the MoS-VLA run; "lad" without one)
+
+
+def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CALIBRATIONS,
+                  datasets: list[str] | None = None, data_dir: str | None = None, closed_loop: bool = False
+                  ) -> Evaluation:
+    """Score each run on each dataset.
+
+    MoS-VLA: every calibration set of `config.eval` (demonstration sets if "one_shot" is in `calibrations`,
+    sample sets if "samples" is), `eval.draws` draws each, fitted with `eval.fit` and, as ablations, with each
+    of `eval.ablation_fits`. The baseline: one row per dataset. With `closed_loop`, every method also acts in
+    the generated world on every lab (`eval.closed_loop_episodes` per task); the held-out labs are recorded.
 
     Args:
-      workdirs: run directories holding checkpoints; calibrations: subset of ("samples", "one_shot").
-      datasets: lab names to evaluate (default: every lab of the first run's config).
-      data_dir: overrides the runs' data_dir.
-    Returns:
-      One ResultRow per (run, dataset, calibration).
+      workdirs: run directories holding checkpoints (at most one MoS-VLA and one baseline run for closed loop).
+      datasets: lab names to evaluate (default: every lab of the first run's config); data_dir overrides the
+        runs' data_dir.
     """
     for calibration in calibrations:
         if calibration not in CALIBRATIONS:
@@ -32,17 +53,44 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = ("
     check_dataset_names(data_config, names)
     cache: dict[tuple, FrameSet] = {}
 
-    def frames(run, name: str, split: str) -> FrameSet:
+    def frames(run: TrainedRun, name: str, split: str) -> FrameSet:
         key = (run.config.data.data_dir, name, split, run.config.model.image_size, run.config.data.max_prompt_tokens)
         if key not in cache:
             cache[key] = load_split(run.config, [name], split)[0]
         return cache[key]
 
-    jobs = [(run, name, cal) for run in runs for name in names
-            for cal in (calibrations if run.method == "mos_vla" else calibrations[:1])]
-    rows = []
-    for run, name, calibration in tqdm(jobs, desc="evaluate", unit="dataset"):
-        held_out = bool(run.config.data.labs[name].held_out)
-        rows.append(evaluate_dataset(run, name, held_out, frames(run, name, "train"), frames(run, name, "val"),
-                                     calibration))
-    return rows
+    mos = next((r for r in runs if r.method == "mos_vla"), None)
+    baseline = next((r for r in runs if r.method != "mos_vla"), None)
+    rows, loop_rows, recorded = [], [], {}
+    for name in tqdm(names, desc="evaluate", unit="dataset"):
+        held_out = bool(data_config.labs[name].held_out)
+        adapted = {}
+        for run in runs:
+            lab = LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
+            if run.method != "mos_vla":
+                rows.append(baseline_row(run, name, held_out, lab))
+                continue
+            ev = run.config.eval
+            sets = calibration_sets(tuple(ev.demo_counts) if "one_shot" in calibrations else (),
+                                    tuple(ev.sample_counts) if "samples" in calibrations else ())
+            for fit in dict.fromkeys((ev.fit, *ev.ablation_fits)):
+                if fit not in FITS:
+                    raise ValueError(f"config.eval fit {fit!r} is not one of {FITS}")
+                for calibration in sets:
+                    draws = ev.draws if calibration.demos else ev.sample_draws
+                    result = adapt(run, lab, calibration, fit, draws)
+                    rows.append(result_row(name, held_out, run.method, result))
+                    if fit == ev.fit and run is mos:
+                        adapted[calibration.name] = result
+        if closed_loop and "one_shot" in adapted:
+            largest = max((a for a in adapted.values() if a.calibration.samples), default=None,
+                          key=lambda a: a.calibration.samples)
+            samples = None if largest is None else (largest.calibration.name, largest.alphas[0])
+            config = (mos or baseline).config
+            lab_rows, rollouts = closed_loop_for_lab(
+                name, held_out, config, mos, baseline, load_tokenizer(config),
+                (adapted["one_shot"].alphas, adapted["one_shot"].tasks), samples, record=held_out)
+            loop_rows += lab_rows
+            if held_out:
+                recorded[name] = rollouts
+    return Evaluation(rows, loop_rows, recorded, mos.config.eval.fit if mos is not None else "lad")

@@ -1,4 +1,9 @@
-"""Mean L1 action error per dataset, with coefficients fitted on training samples or on one demonstration."""
+"""Mean L1 action error per dataset, for every calibration set (demonstrations or samples) and fit.
+
+The basis is evaluated once on every training and val frame of a dataset; every fit after that is a small LP
+on those outputs, so many draws cost little. A demonstration draw is scored on the val episodes of the task it
+demonstrates; a sample draw on the whole val split.
+"""
 
 from __future__ import annotations
 
@@ -6,18 +11,17 @@ import dataclasses
 
 import numpy as np
 
-from mosvla_jax.data.buffers import calibration_indices, one_shot_indices
 from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.data.scene import task_family
+from mosvla_jax.evaluation.adaptation import CalibrationSet, draw_calibration, episode_tasks, fit_alpha
 from mosvla_jax.evaluation.trained_run import TrainedRun
 from mosvla_jax.skills import combine
-from mosvla_jax.training.calibration import calibrate_table, evaluate_basis
-
-CALIBRATIONS = ("samples", "one_shot")
+from mosvla_jax.training.calibration import evaluate_basis
 
 
 @dataclasses.dataclass
 class ResultRow:
-    """One line of results.csv."""
+    """One line of results.csv: the median (and quartiles) of the val L1 over `draws` calibration draws."""
 
     dataset: str
     held_out: bool
@@ -25,46 +29,87 @@ class ResultRow:
     calibration: str
     num_calib: int
     l1: float
+    l1_q25: float = float("nan")
+    l1_q75: float = float("nan")
+    draws: int = 1
+    fit: str = "none"
+    relative_residual: float = float("nan")
 
 
-def fit_alpha(run: TrainedRun, frames: FrameSet, calibration: str, num_calib: int, seed: int
-              ) -> tuple[np.ndarray, int]:
-    """Adapt to one dataset: fit alpha (k,) on `num_calib` random training samples or one whole trajectory
-    (of at least `eval.one_shot_min_steps` steps).
+@dataclasses.dataclass
+class LabBasis:
+    """One dataset's frames with the run's basis outputs on all of them (train and val)."""
 
-    Returns (alpha (k,), number of samples used).
-    """
-    if calibration == "samples":
-        indices, mask = calibration_indices(frames, num_calib, seed)
-    elif calibration == "one_shot":
-        indices = one_shot_indices(frames, seed, run.config.eval.one_shot_min_steps)
-        mask = np.ones(len(indices), bool)
-    else:
-        raise ValueError(f"unknown calibration {calibration!r}; choose one of {CALIBRATIONS}")
-    table, _ = calibrate_table(run.basis, [frames], [(indices, mask)], solver=run.config.calibration.solver,
-                               batch_size=run.config.eval.batch_size)
-    return table[0], int(mask.sum())
+    train: FrameSet
+    val: FrameSet
+    train_basis: np.ndarray  # (N_train, k, d_a)
+    val_basis: np.ndarray  # (N_val, k, d_a)
+    train_tasks: list[str]  # (E_train,) task of each training episode
+    val_frame_tasks: np.ndarray  # (N_val,) task of each val frame
+
+    @classmethod
+    def compute(cls, run: TrainedRun, train: FrameSet, val: FrameSet) -> LabBasis:
+        """Forward the run's basis over every frame of both splits (batches of `eval.batch_size`)."""
+        size = run.config.eval.batch_size
+        frame_tasks = [task_family(train.instructions[p]) for p in train.prompt_ids]
+        return cls(train=train, val=val,
+                   train_basis=evaluate_basis(run.basis, train, np.arange(len(train)), size),
+                   val_basis=evaluate_basis(run.basis, val, np.arange(len(val)), size),
+                   train_tasks=episode_tasks(train.episode_ids, frame_tasks),
+                   val_frame_tasks=np.array([task_family(val.instructions[p]) for p in val.prompt_ids]))
+
+    def val_l1(self, alpha: np.ndarray, task: str | None = None) -> float:
+        """Mean |alpha . g(s) - y| over the val frames (of `task` only, when given) and action dimensions."""
+        rows = np.flatnonzero(self.val_frame_tasks == task) if task is not None else np.arange(len(self.val))
+        if len(rows) == 0:
+            raise ValueError(f"{self.val.name}: the val split has no episode of task {task!r}; generate more val "
+                             "episodes (config.data.generator.val_episodes)")
+        predictions = np.asarray(combine(alpha, self.val_basis[rows]))
+        return float(np.mean(np.abs(predictions - self.val.actions[rows])))
 
 
-def validation_l1(run: TrainedRun, frames: FrameSet, alpha: np.ndarray, max_samples: int, seed: int) -> float:
-    """Mean |pi(s) - y| over val samples (at most `max_samples`, seeded subset) and action dimensions."""
-    rng = np.random.default_rng([seed, 7])
-    indices = np.arange(len(frames))
-    if len(indices) > max_samples:
-        indices = np.sort(rng.choice(len(frames), max_samples, replace=False))
-    basis = evaluate_basis(run.basis, frames, indices, run.config.eval.batch_size)
-    predictions = np.asarray(combine(alpha, basis))
-    return float(np.mean(np.abs(predictions - frames.actions[indices])))
+@dataclasses.dataclass
+class Adapted:
+    """The coefficients of every draw of one calibration set: alphas (draws, k), tasks (draws,), l1s (draws,)."""
+
+    calibration: CalibrationSet
+    fit: str
+    alphas: np.ndarray
+    tasks: list[str | None]
+    l1s: np.ndarray
+    residuals: np.ndarray
+    num_calib: int
 
 
-def evaluate_dataset(run: TrainedRun, name: str, held_out: bool, train: FrameSet, val: FrameSet,
-                     calibration: str) -> ResultRow:
-    """Score one run on one dataset. The baseline has no coefficients (alpha = [1]); MoS-VLA fits alpha first."""
+def adapt(run: TrainedRun, lab: LabBasis, calibration: CalibrationSet, fit: str, draws: int) -> Adapted:
+    """Fit `draws` draws of one calibration set with `fit` and score each on the val split."""
     seed = run.config.seed + 1  # a different draw from the training buffers
-    if run.method == "mos_vla":
-        alpha, used = fit_alpha(run, train, calibration, run.config.eval.num_calib, seed)
-        label = f"samples{run.config.eval.num_calib}" if calibration == "samples" else "one_shot"
-    else:
-        alpha, used, label = np.ones(run.coefficients.shape[1], np.float32), 0, "none"
-    l1 = validation_l1(run, val, alpha, run.config.eval.max_val_samples, seed)
-    return ResultRow(dataset=name, held_out=held_out, method=run.method, calibration=label, num_calib=used, l1=l1)
+    alphas, tasks, l1s, residuals, used = [], [], [], [], []
+    for draw in range(draws):
+        indices, mask, task = draw_calibration(lab.train.name, lab.train.episode_ids, lab.train_tasks, calibration,
+                                               draw, seed, run.config.eval.one_shot_min_steps)
+        alpha, residual = fit_alpha(lab.train_basis[indices], lab.train.actions[indices], mask, fit,
+                                    run.coefficients, run.config.eval.prior_weight, run.config.calibration.solver)
+        alphas.append(alpha)
+        tasks.append(task)
+        l1s.append(lab.val_l1(alpha, task))
+        residuals.append(residual)
+        used.append(int(mask.sum()))
+    return Adapted(calibration, fit, np.stack(alphas), tasks, np.asarray(l1s), np.asarray(residuals),
+                   int(np.median(used)))
+
+
+def result_row(name: str, held_out: bool, method: str, adapted: Adapted) -> ResultRow:
+    """The results.csv line of one calibration set: median and quartiles over its draws."""
+    q25, median, q75 = np.percentile(adapted.l1s, [25, 50, 75])
+    return ResultRow(dataset=name, held_out=held_out, method=method, calibration=adapted.calibration.name,
+                     num_calib=adapted.num_calib, l1=float(median), l1_q25=float(q25), l1_q75=float(q75),
+                     draws=len(adapted.l1s), fit=adapted.fit,
+                     relative_residual=float(np.median(adapted.residuals)))
+
+
+def baseline_row(run: TrainedRun, name: str, held_out: bool, lab: LabBasis) -> ResultRow:
+    """The single-head baseline has no coefficients (alpha = [1]): one row, scored on the whole val split."""
+    l1 = lab.val_l1(np.ones(run.coefficients.shape[1], np.float32))
+    return ResultRow(dataset=name, held_out=held_out, method=run.method, calibration="none", num_calib=0, l1=l1,
+                     l1_q25=l1, l1_q75=l1)

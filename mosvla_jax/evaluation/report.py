@@ -1,4 +1,5 @@
-"""Write evaluation results: results.csv, a markdown table and a grouped bar chart (as the paper's Figure 5)."""
+"""Write evaluation results: results.csv, markdown tables, a grouped bar chart (as the paper's Figure 5), L1
+against calibration size, and the closed-loop CSV, table and filmstrip."""
 
 from __future__ import annotations
 
@@ -12,45 +13,112 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mosvla_jax.evaluation.closed_loop import (  # noqa: E402
+    ClosedLoopRow,
+    Rollouts,
+    closed_loop_markdown,
+    filmstrip,
+    write_closed_loop_csv,
+)
 from mosvla_jax.evaluation.l1_table import ResultRow  # noqa: E402
 
-COLUMNS = ("dataset", "held_out", "method", "calibration", "num_calib", "l1")
+COLUMNS = ("dataset", "held_out", "method", "calibration", "num_calib", "l1", "l1_q25", "l1_q75", "draws", "fit",
+           "relative_residual")
+TABLE_CALIBRATIONS = ("samples512", "one_shot", "none")  # the columns of the main table, when present
 
 
 def _variant(row: ResultRow) -> str:
     return row.method if row.calibration == "none" else f"{row.method} ({row.calibration})"
 
 
+def main_rows(rows: list[ResultRow], fit: str) -> list[ResultRow]:
+    """The rows of the main fit `fit` (ablation fits left out) and the baseline's."""
+    return [r for r in rows if r.fit in (fit, "none")]
+
+
 def write_csv(rows: list[ResultRow], path: Path) -> None:
-    """results.csv with the columns `dataset,held_out,method,calibration,num_calib,l1`."""
+    """results.csv: one line per (dataset, method, calibration, fit) with the columns of COLUMNS; l1 is the median
+    over the draws, l1_q25 / l1_q75 its quartiles, relative_residual the median residual of the fits."""
     with path.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=COLUMNS)
         writer.writeheader()
         for row in rows:
             record = dataclasses.asdict(row)
             record["held_out"] = str(row.held_out).lower()
-            record["l1"] = f"{row.l1:.6f}"
+            for key in ("l1", "l1_q25", "l1_q75", "relative_residual"):
+                record[key] = f"{record[key]:.6f}"
             writer.writerow(record)
 
 
-def markdown_table(rows: list[ResultRow]) -> str:
-    """A markdown table: one line per dataset, one column per method variant, mean L1 (lower is better)."""
+def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None = TABLE_CALIBRATIONS) -> str:
+    """A markdown table: one line per dataset, one column per method variant (only the `calibrations` given,
+    None for all), median L1 (lower is better), and the median relative residual of the one-shot fits (the span
+    diagnostic: high when a lab's demonstrations do not lie in the learned span)."""
+    if calibrations is not None:
+        rows = [r for r in rows if r.calibration in calibrations]
     variants = list(dict.fromkeys(_variant(r) for r in rows))
     datasets = list(dict.fromkeys(r.dataset for r in sorted(rows, key=lambda r: (r.held_out, r.dataset))))
     value = {(r.dataset, _variant(r)): r.l1 for r in rows}
     held = {r.dataset: r.held_out for r in rows}
-    lines = ["| dataset | held out | " + " | ".join(variants) + " |",
-             "|---|---|" + "---|" * len(variants)]
+    residual = {r.dataset: r.relative_residual for r in rows if r.calibration == "one_shot"}
+    lines = ["| dataset | held out | " + " | ".join(variants) + " | one-shot residual |",
+             "|---|---|" + "---|" * (len(variants) + 1)]
     for name in datasets:
         cells = [f"{value[(name, v)]:.4f}" if (name, v) in value else "" for v in variants]
+        cells.append(f"{residual[name]:.3f}" if name in residual else "")
         lines.append(f"| {name} | {'yes' if held[name] else 'no'} | " + " | ".join(cells) + " |")
     for label, keep in (("mean (training labs)", False), ("mean (held-out labs)", True)):
         cells = []
         for v in variants:
             vals = [value[(n, v)] for n in datasets if held[n] == keep and (n, v) in value]
             cells.append(f"{np.mean(vals):.4f}" if vals else "")
-        lines.append(f"| **{label}** | | " + " | ".join(cells) + " |")
+        lines.append(f"| **{label}** | | " + " | ".join(cells) + " | |")
     return "\n".join(lines)
+
+
+def fit_ablation_table(rows: list[ResultRow]) -> str:
+    """Median L1 over the held-out and the training labs, one line per (calibration, fit) of MoS-VLA: the
+    ablation of the fit (plain LAD, LAD with a prior pull, LAD on the table's span, least squares)."""
+    mos = [r for r in rows if r.fit != "none"]
+    keys = list(dict.fromkeys((r.calibration, r.fit) for r in mos))
+    lines = ["| calibration | fit | training labs | held-out labs (in span) | heldout_mirror |",
+             "|---|---|---|---|---|"]
+    for calibration, fit in keys:
+        group = [r for r in mos if (r.calibration, r.fit) == (calibration, fit)]
+        train = [r.l1 for r in group if not r.held_out]
+        span = [r.l1 for r in group if r.held_out and "mirror" not in r.dataset]
+        mirror = [r.l1 for r in group if "mirror" in r.dataset]
+        cells = [f"{np.mean(v):.4f}" if v else "" for v in (train, span, mirror)]
+        lines.append(f"| {calibration} | {fit} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def calibration_plot(rows: list[ResultRow], path: Path) -> None:
+    """L1 against the number of calibration samples, one line per lab (median over draws, quartile band),
+    held-out labs drawn solid and training labs thin; the baseline as dashed horizontal lines."""
+    mos = [r for r in rows if r.fit != "none"]
+    base = {r.dataset: r.l1 for r in rows if r.fit == "none"}
+    fig, ax = plt.subplots(figsize=(7.5, 4.5))
+    datasets = list(dict.fromkeys(r.dataset for r in sorted(mos, key=lambda r: (r.held_out, r.dataset))))
+    colors = plt.cm.tab20(np.linspace(0, 1, max(len(datasets), 2)))
+    for color, name in zip(colors, datasets, strict=False):
+        lab = sorted((r for r in mos if r.dataset == name), key=lambda r: r.num_calib)
+        held = lab[0].held_out
+        x = [r.num_calib for r in lab]
+        ax.plot(x, [r.l1 for r in lab], marker="o", lw=2.0 if held else 0.8, color=color,
+                label=f"{name}{' (held out)' if held else ''}")
+        if held:
+            ax.fill_between(x, [r.l1_q25 for r in lab], [r.l1_q75 for r in lab], color=color, alpha=0.15)
+            if name in base:
+                ax.axhline(base[name], color=color, ls="--", lw=1.0)
+    ax.set_xscale("log")
+    ax.set_xlabel("calibration samples (one_shot, 2/4/8 demos, then random samples)")
+    ax.set_ylabel("median val L1 (lower is better)")
+    ax.set_title("L1 against calibration size; dashed: baseline on the held-out labs")
+    ax.legend(fontsize=6, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
 
 
 def bar_chart(rows: list[ResultRow], path: Path) -> None:
@@ -78,12 +146,32 @@ def bar_chart(rows: list[ResultRow], path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(rows: list[ResultRow], output_dir: Path) -> dict[str, Path]:
-    """Write results.csv, results.md and results.png into `output_dir`; returns their paths by kind."""
+def write_report(rows: list[ResultRow], output_dir: Path, fit: str = "lad",
+                 closed_loop: list[ClosedLoopRow] | None = None,
+                 rollouts: dict[str, dict[str, list[Rollouts]]] | None = None) -> dict[str, Path]:
+    """Write results.csv (every row), results.md (the main fit's table, the fit ablation and, with closed-loop
+    rows, their table), results.png, calibration_size.png and, with closed loop, closed_loop.csv and
+    closed_loop.png (one held-out rollout per method) into `output_dir`. Returns the paths by kind."""
     output_dir.mkdir(parents=True, exist_ok=True)
     paths = {"csv": output_dir / "results.csv", "markdown": output_dir / "results.md",
-             "plot": output_dir / "results.png"}
+             "plot": output_dir / "results.png", "calibration_plot": output_dir / "calibration_size.png"}
+    main = main_rows(rows, fit)
     write_csv(rows, paths["csv"])
-    paths["markdown"].write_text(markdown_table(rows) + "\n")
-    bar_chart(rows, paths["plot"])
+    text = ["## Mean L1 action error on the val split (median over draws)", "", markdown_table(main), "",
+            "## Every calibration set", "", markdown_table(main, None)]
+    if any(r.fit not in (fit, "none") for r in rows):
+        text += ["", "## Fit ablation (mean over labs of the median L1)", "", fit_ablation_table(rows)]
+    if closed_loop:
+        paths["closed_loop_csv"] = output_dir / "closed_loop.csv"
+        write_closed_loop_csv(closed_loop, paths["closed_loop_csv"])
+        text += ["", "## Closed-loop success", "", closed_loop_markdown(closed_loop)]
+    if rollouts:
+        name = sorted(rollouts)[0]
+        strips = {label: per_task[0].episode(0) for label, per_task in rollouts[name].items()}
+        instruction = next(iter(rollouts[name].values()))[0].instructions[0]
+        paths["filmstrip"] = output_dir / "closed_loop.png"
+        filmstrip(strips, paths["filmstrip"], f"{name}: one '{instruction}' episode per method")
+    paths["markdown"].write_text("\n".join(text) + "\n")
+    bar_chart([r for r in main if r.calibration in TABLE_CALIBRATIONS], paths["plot"])
+    calibration_plot(main, paths["calibration_plot"])
     return paths

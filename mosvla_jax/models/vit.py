@@ -108,8 +108,9 @@ class ViTBlock(nnx.Module):
         self.attn = ViTAttention(cfg.width, cfg.heads, dtype=dtype, rngs=rngs)
         self.norm2 = LayerNorm32(cfg.width, epsilon=cfg.norm_eps, rngs=rngs)
         self.mlp = ViTMlp(cfg.width, cfg.mlp_dim, dtype=dtype, rngs=rngs)
-        self.ls1 = LayerScale(cfg.width) if cfg.layerscale else None
-        self.ls2 = LayerScale(cfg.width) if cfg.layerscale else None
+        scale = float(cfg.get("layerscale_init", 1e-5))
+        self.ls1 = LayerScale(cfg.width, scale) if cfg.layerscale else None
+        self.ls2 = LayerScale(cfg.width, scale) if cfg.layerscale else None
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """Takes tokens (B, N, width), returns (B, N, width)."""
@@ -166,7 +167,8 @@ class ViT(nnx.Module):
                           if self.num_registers else None)
         self.embed_class = bool(cfg.class_token) and not self.num_registers
         num_pos = self.num_patches + int(self.embed_class)
-        self.pos_embed = nnx.Param(init(rngs.params(), (1, num_pos, self.width)))
+        pos_init = nnx.initializers.normal(float(cfg.get("pos_embed_init_std", 0.02)))
+        self.pos_embed = nnx.Param(pos_init(rngs.params(), (1, num_pos, self.width)))
 
         @nnx.split_rngs(splits=self.depth)
         @nnx.vmap(in_axes=(0,), out_axes=0)

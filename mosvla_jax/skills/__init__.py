@@ -5,6 +5,6 @@ Pure maths: jax/numpy arrays in, jax/numpy arrays out.
 
 from mosvla_jax.skills.combine import combine
 from mosvla_jax.skills.gram import gram_loss
-from mosvla_jax.skills.solvers import SOLVERS, SolveResult, l1_objective, solve_coefficients
+from mosvla_jax.skills.solvers import SOLVERS, SolveResult, affine_span, l1_objective, solve_coefficients
 
-__all__ = ["SOLVERS", "SolveResult", "combine", "gram_loss", "l1_objective", "solve_coefficients"]
+__all__ = ["SOLVERS", "SolveResult", "affine_span", "combine", "gram_loss", "l1_objective", "solve_coefficients"]

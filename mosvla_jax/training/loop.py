@@ -74,7 +74,8 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
             "dataset_statistics": data.statistics}
 
     train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
-                                 learning_rate_schedule(config.train), state_shardings=shardings,
+                                 learning_rate_schedule(config.train),
+                                 l2_warmup_steps=int(config.train.get("l2_warmup_steps", 0)), state_shardings=shardings,
                                  batch_sharding=batch_sharding(mesh), replicated=replicated(mesh))
     # one process: calibration batches (calibration.forward_batch) need not divide the device count, so they are
     # replicated; several: each process forwards its own datasets' rows, split over the mesh
@@ -121,7 +122,11 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
     bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step", disable=not lead,
                dynamic_ncols=True)
     while step < config.train.steps:
-        if uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0):
+        one_hot = step < int(config.calibration.get("one_hot_warmup_steps", 0))
+        if uses_coefficients(config) and one_hot:
+            coefficients = np.eye(len(names), config.model.head.num_basis, dtype=np.float32)
+            needs_calibration = True
+        elif uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0):
             t0 = time.time()
             diagnostics = recalibrate()
             calibration_seconds += time.time() - t0

@@ -20,28 +20,35 @@ def model_inputs(batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array, jax
     return batch["images"].astype(jnp.float32) / 255.0, batch["tokens"], batch["token_mask"]
 
 
-def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Array, gram_weight: float
-               ) -> tuple[jax.Array, dict[str, jax.Array]]:
+def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Array, gram_weight: float,
+               squared: jax.Array | bool = False) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Loss for one batch.
 
     Args:
       model: MoSVLA; batch: see FrameSet.batch; coefficients: (n_datasets, k) frozen table (no gradient).
       gram_weight: weight of the Gram regulariser (0 for the single-head baseline).
+      squared: True (a bool or a traced scalar) uses the mean squared action error instead of the mean L1 as
+        the action term (the optional L2 warm-up, `train.l2_warmup_steps`); "l1" is reported either way.
     Returns:
       (total loss, {"loss", "l1", "gram"}) scalars.
     """
     basis = model(*model_inputs(batch))
     alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]
-    l1 = jnp.mean(jnp.abs(combine(alpha, basis) - batch["actions"]))
+    error = combine(alpha, basis) - batch["actions"]
+    l1 = jnp.mean(jnp.abs(error))
+    action_loss = jnp.where(squared, jnp.mean(jnp.square(error)), l1)
     gram = gram_loss(basis) if gram_weight else jnp.zeros(())
-    loss = l1 + gram_weight * gram
+    loss = action_loss + gram_weight * gram
     return loss, {"loss": loss, "l1": l1, "gram": gram}
 
 
 def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule, *,
-                    state_shardings: Any = None, batch_sharding: Any = None, replicated: Any = None
-                    ) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
+                    l2_warmup_steps: int = 0, state_shardings: Any = None, batch_sharding: Any = None,
+                    replicated: Any = None) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
     """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
+
+    For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error, then the mean L1
+    (the method's loss); the switch reads the optimizer's step count, so it survives a resume.
 
     A step whose loss or gradient is not finite changes nothing (parameters, optimizer moments and step count
     stay as they were) and reports `metrics["skipped"] = 1`.
@@ -58,7 +65,8 @@ def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.
         # gradients only of what the optimizer trains (with LoRA: the factors and the head, not the frozen base)
         grad_fn = nnx.value_and_grad(loss_terms, argnums=nnx.DiffState(0, optimizer.wrt), has_aux=True)
         with activation_sharding(batch_sharding):  # keep activations split by batch (see models.sharding_hints)
-            (loss, metrics), grads = grad_fn(model, batch, coefficients, gram_weight)
+            squared = optimizer.step.value < l2_warmup_steps
+            (loss, metrics), grads = grad_fn(model, batch, coefficients, gram_weight, squared)
         metrics["grad_norm"] = optax.global_norm(grads)
         metrics["learning_rate"] = schedule(optimizer.step.value)
         finite = jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"])

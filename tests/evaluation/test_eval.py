@@ -1,30 +1,59 @@
-"""Evaluation of the short runs: the report files, and MoS-VLA beating the baseline on in-span held-out labs."""
+"""Evaluation of the short runs: the report files, the calibration sets, the fit ablation and closed loop."""
 
 import csv
 
 import numpy as np
 
 from mosvla_jax.evaluation.evaluate import evaluate_runs
-from mosvla_jax.evaluation.report import write_report
+from mosvla_jax.evaluation.report import COLUMNS, write_report
 
 
 def test_mos_vla_beats_baseline_on_in_span_held_out_labs(trained_runs, tmp_path):
     workdirs = [trained_runs["mos_vla"]["workdir"], trained_runs["baseline"]["workdir"]]
-    rows = evaluate_runs(workdirs, ("samples", "one_shot"))
-    paths = write_report(rows, tmp_path)
+    result = evaluate_runs(workdirs, ("samples", "one_shot"))
+    paths = write_report(result.rows, tmp_path, result.fit)
 
     with paths["csv"].open() as handle:
         records = list(csv.DictReader(handle))
-    assert list(records[0]) == ["dataset", "held_out", "method", "calibration", "num_calib", "l1"]
-    labs = trained_runs["mos_vla"]["config"].data.labs
-    assert len(records) == 3 * len(labs)  # mos_vla x 2 calibrations + baseline, per lab
-    assert {r["calibration"] for r in records} == {"samples128", "one_shot", "none"}
-    assert paths["plot"].stat().st_size > 10_000 and "| dataset |" in paths["markdown"].read_text()
+    assert tuple(records[0]) == COLUMNS
+    config = trained_runs["mos_vla"]["config"]
+    labs = config.data.labs
+    fits = len(dict.fromkeys((config.eval.fit, *config.eval.ablation_fits)))
+    # per lab: (2 demo sets + 2 sample sets) x fits for MoS-VLA, one baseline row
+    assert len(records) == (4 * fits + 1) * len(labs)
+    assert {r["calibration"] for r in records} == {"one_shot", "demos2", "samples16", "samples128", "none"}
+    assert paths["plot"].stat().st_size > 10_000 and paths["calibration_plot"].stat().st_size > 10_000
+    assert "| dataset |" in paths["markdown"].read_text() and "Fit ablation" in paths["markdown"].read_text()
 
-    l1 = {(r["dataset"], r["method"], r["calibration"]): float(r["l1"]) for r in records}
+    main = {(r["dataset"], r["calibration"]): r for r in records if r["fit"] in (result.fit, "none")}
     for name in ("heldout_rot45", "heldout_rot135_inverted"):
-        assert records and [r for r in records if r["dataset"] == name][0]["held_out"] == "true"
-        assert l1[(name, "mos_vla", "samples128")] < 0.9 * l1[(name, "baseline", "none")], name
-    one_shot_used = [int(r["num_calib"]) for r in records if r["calibration"] == "one_shot"]
-    assert all(10 <= n <= 60 for n in one_shot_used)  # one whole episode, not a buffer
+        assert main[(name, "samples128")]["held_out"] == "true"
+        assert float(main[(name, "samples128")]["l1"]) < 0.9 * float(main[(name, "none")]["l1"]), name
+    for name in labs:
+        one_shot, demos2 = main[(name, "one_shot")], main[(name, "demos2")]
+        assert int(one_shot["draws"]) == config.eval.draws
+        assert 10 <= int(one_shot["num_calib"]) <= 60  # one whole episode, not a buffer
+        assert int(demos2["num_calib"]) > int(one_shot["num_calib"])
+        assert float(one_shot["l1_q25"]) <= float(one_shot["l1"]) <= float(one_shot["l1_q75"])
+        assert 0.0 < float(one_shot["relative_residual"]) < 2.0
+        assert int(main[(name, "samples128")]["num_calib"]) == 128
     assert np.isfinite([float(r["l1"]) for r in records]).all()
+
+
+def test_closed_loop_rows_and_filmstrip(trained_runs, tmp_path):
+    workdirs = [trained_runs["mos_vla"]["workdir"], trained_runs["baseline"]["workdir"]]
+    datasets = ["lab_rot000_g10", "heldout_rot45"]
+    result = evaluate_runs(workdirs, ("samples", "one_shot"), datasets=datasets, closed_loop=True)
+    paths = write_report(result.rows, tmp_path, result.fit, result.closed_loop, result.rollouts)
+
+    with paths["closed_loop_csv"].open() as handle:
+        records = list(csv.DictReader(handle))
+    assert list(records[0]) == ["dataset", "held_out", "task", "method", "calibration", "episodes", "success_rate"]
+    methods = {(r["method"], r["calibration"]) for r in records}
+    assert methods == {("expert", "none"), ("baseline", "none"), ("mos_vla", "one_shot"), ("mos_vla", "samples128")}
+    assert len(records) == len(datasets) * 3 * len(methods)  # per lab, task and method
+    expert = [float(r["success_rate"]) for r in records if r["method"] == "expert"]
+    assert np.mean(expert) >= 0.9  # the scripted expert solves its tasks in closed loop, noise included
+    assert set(result.rollouts) == {"heldout_rot45"}  # only held-out labs are recorded
+    assert paths["filmstrip"].stat().st_size > 10_000
+    assert "Closed-loop success" in paths["markdown"].read_text()
