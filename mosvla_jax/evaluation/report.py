@@ -166,7 +166,9 @@ def write_report(rows: list[ResultRow], output_dir: Path, fit: str = "lad",
         write_closed_loop_csv(closed_loop, paths["closed_loop_csv"])
         text += ["", "## Closed-loop success", "", closed_loop_markdown(closed_loop)]
     if rollouts:
-        name = sorted(rollouts)[0]
+        # the held-out lab whose one-shot fits lie best in the learned span (the mirror lab lies outside it)
+        residual = {r.dataset: r.relative_residual for r in main if r.calibration == "one_shot"}
+        name = min(sorted(rollouts), key=lambda n: residual.get(n, np.inf))
         strips = {label: per_task[0].episode(0) for label, per_task in rollouts[name].items()}
         instruction = next(iter(rollouts[name].values()))[0].instructions[0]
         paths["filmstrip"] = output_dir / "closed_loop.png"

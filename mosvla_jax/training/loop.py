@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 from typing import Any
@@ -28,8 +29,11 @@ def uses_coefficients(config: ConfigDict) -> bool:
     return config.method == "mos_vla"
 
 
-def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any]:
+def train(config: ConfigDict, data: TrainingData | None = None,
+          log_callback: Callable[[int, dict[str, float]], None] | None = None) -> dict[str, Any]:
     """Train `config.method` on the config's training labs; resume from `config.workdir` if it has a checkpoint.
+
+    `log_callback(step, metrics)`, when given, receives every logged metrics line (benchmarks record curves).
 
     `data` replaces the source `config.data.source` names (any `TrainingData`; its `process_local` attribute,
     default False, says whether batch(step) is this process's rows rather than the global batch).
@@ -83,6 +87,11 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
     basis_fn = make_basis_fn(train_state.graphdef, state_shardings=shardings, batch_sharding=calibration_sharding)
     writer = tf.summary.create_file_writer(str(workdir / "tensorboard")) if lead else tf.summary.create_noop_writer()
 
+    one_hot_steps = int(config.calibration.get("one_hot_warmup_steps", 0))
+    if uses_coefficients(config) and one_hot_steps > 0 and config.model.head.num_basis < len(names):
+        raise InvalidInputError(f"config.calibration.one_hot_warmup_steps needs one basis function per training "
+                                f"dataset: model.head.num_basis={config.model.head.num_basis} < {len(names)} "
+                                "datasets; raise num_basis or set one_hot_warmup_steps=0")
     on_device = bool(config.calibration.get("on_device", False))
     if on_device:
         if config.calibration.solver != "irls":
@@ -122,7 +131,7 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
     bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step", disable=not lead,
                dynamic_ncols=True)
     while step < config.train.steps:
-        one_hot = step < int(config.calibration.get("one_hot_warmup_steps", 0))
+        one_hot = step < one_hot_steps
         if uses_coefficients(config) and one_hot:
             coefficients = np.eye(len(names), config.model.head.num_basis, dtype=np.float32)
             needs_calibration = True
@@ -162,6 +171,8 @@ def train(config: ConfigDict, data: TrainingData | None = None) -> dict[str, Any
                 for key, value in logged.items():
                     tf.summary.scalar(key, value)
             bar.set_postfix(loss=f"{logged['loss']:.4f}")
+            if log_callback is not None:
+                log_callback(step, logged)
             if lead:
                 tqdm.write(f"step {step:6d} | " + " | ".join(f"{k} {v:.4g}" for k, v in logged.items()))
         if step == config.train.steps and uses_coefficients(config):

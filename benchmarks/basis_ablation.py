@@ -1,0 +1,101 @@
+"""What holds the tiny basis back: short training runs of configs/tiny.py variants, training L1 per log interval.
+
+    python benchmarks/basis_ablation.py                       # every variant below (about 1-2 min each)
+    python benchmarks/basis_ablation.py --variants gram_1e-2,gram_0 --steps 300
+
+Each variant is (method, training labs, config overrides). It prints one table (training L1 at every log
+interval, wall time, calibration time) and writes benchmarks/results/basis_ablation.json. Numbers from one
+run are in benchmarks/README.md, "Basis ablations".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from configs.tiny import get_config  # noqa: E402
+
+ONE_LAB = ("lab_rot000_g10",)
+# name: (method, training labs (None = all eight), overrides)
+VARIANTS: dict[str, tuple[str, tuple[str, ...] | None, dict]] = {
+    "baseline_1lab_l1": ("baseline", ONE_LAB, {"train.l2_warmup_steps": 0}),
+    "baseline_1lab_l1_lr3e-3": ("baseline", ONE_LAB, {"train.l2_warmup_steps": 0, "train.learning_rate": 3e-3}),
+    "baseline_1lab_l1_pos_init": ("baseline", ONE_LAB, {
+        "train.l2_warmup_steps": 0, "model.vision.dino.pos_embed_init_std": 1.0,
+        "model.vision.siglip.pos_embed_init_std": 1.0, "model.vision.dino.layerscale_init": 0.1}),
+    "baseline_1lab_l2": ("baseline", ONE_LAB, {"train.l2_warmup_steps": 10**6}),
+    "mos_1lab_l2_gram1e-2": ("mos_vla", ONE_LAB, {"train.l2_warmup_steps": 10**6, "train.gram_weight": 1e-2}),
+    "mos_1lab_l2_gram0": ("mos_vla", ONE_LAB, {"train.l2_warmup_steps": 10**6, "train.gram_weight": 0.0}),
+    "mos_8lab_l2_gram1e-2": ("mos_vla", None, {"train.l2_warmup_steps": 10**6, "train.gram_weight": 1e-2}),
+    "mos_8lab_l2_gram1e-4": ("mos_vla", None, {"train.l2_warmup_steps": 10**6, "train.gram_weight": 1e-4}),
+    "mos_8lab_l2_lstsq_gram1e-2": ("mos_vla", None, {"train.l2_warmup_steps": 10**6, "train.gram_weight": 1e-2,
+                                                     "calibration.solver": "lstsq"}),
+    "mos_8lab_onehot_l2_gram1e-4": ("mos_vla", None, {"train.l2_warmup_steps": 300, "train.gram_weight": 1e-4,
+                                                      "calibration.one_hot_warmup_steps": 300}),
+}
+
+
+def variant_config(name: str, steps: int, workdir: str):
+    """The tiny config of variant `name`, trained for `steps` steps in `workdir`, logging every 50 steps."""
+    method, labs, overrides = VARIANTS[name]
+    config = get_config(method)
+    if labs is not None:
+        for lab in list(config.data.labs.keys()):
+            if lab not in labs and not config.data.labs[lab].held_out:
+                del config.data.labs[lab]
+    for key, value in overrides.items():
+        node = config
+        *path, leaf = key.split(".")
+        for part in path:
+            node = node[part]
+        node[leaf] = value
+    config.train.steps, config.train.log_every = steps, 50
+    config.train.checkpoint_every = 10**9
+    config.workdir = workdir
+    return config
+
+
+def main() -> None:
+    """Run the chosen variants one after another; print the table and write the JSON."""
+    from mosvla_jax.data.generate import generate_default_dataset
+    from mosvla_jax.training.loop import train
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
+    parser.add_argument("--steps", type=int, default=300)
+    parser.add_argument("--output", default=str(Path(__file__).parent / "results" / "basis_ablation.json"))
+    args = parser.parse_args()
+    names = args.variants.split(",")
+    unknown = [n for n in names if n not in VARIANTS]
+    if unknown:
+        raise SystemExit(f"error: unknown variants {unknown}; choose from {list(VARIANTS)}")
+    generate_default_dataset(get_config().data)
+    results = {}
+    for name in names:
+        with tempfile.TemporaryDirectory() as workdir:
+            config = variant_config(name, args.steps, workdir)
+            curve = []
+            start = time.time()
+            summary = train(config, log_callback=lambda step, metrics, c=curve: c.append((step, metrics["l1"])))
+            results[name] = {"l1": curve, "seconds": time.time() - start,
+                             "calibration_seconds": summary["calibration_seconds"]}
+    steps = sorted({s for r in results.values() for s, _ in r["l1"]})
+    print("| variant | " + " | ".join(f"L1 @ {s}" for s in steps) + " | wall s | calibration s |")
+    print("|---|" + "---|" * (len(steps) + 2))
+    for name, r in results.items():
+        at = dict(r["l1"])
+        cells = [f"{at[s]:.3f}" if s in at else "" for s in steps]
+        print(f"| {name} | " + " | ".join(cells) + f" | {r['seconds']:.0f} | {r['calibration_seconds']:.0f} |")
+    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.output).write_text(json.dumps(results, indent=1))
+    print(f"wrote {args.output}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,49 @@
+"""The train step's loss on a hand-worked batch: L1 or squared action error, the dataset's own coefficient row."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from mosvla_jax.training.step import loss_terms
+
+
+def fixed_basis(values: np.ndarray):
+    """A stand-in model whose basis outputs are `values` (B, k, d_a) whatever the inputs."""
+    return lambda images, tokens, mask: jnp.asarray(values)
+
+
+def batch(actions: np.ndarray, dataset_id: list[int]) -> dict:
+    B = len(actions)
+    return {"images": np.zeros((B, 2, 2, 3), np.uint8), "tokens": np.zeros((B, 1), np.int32),
+            "token_mask": np.ones((B, 1), bool), "actions": np.asarray(actions, np.float32),
+            "dataset_id": np.asarray(dataset_id, np.int32)}
+
+
+# two samples, k = 2 basis functions, d_a = 2
+BASIS = np.array([[[1.0, 0.0], [0.0, 1.0]], [[2.0, 0.0], [0.0, 2.0]]], np.float32)
+TABLE = np.array([[1.0, 0.0], [0.0, 3.0]], np.float32)  # dataset 0 uses g_0, dataset 1 uses 3 * g_1
+
+
+def test_l1_and_squared_terms_by_hand():
+    # sample 0 (dataset 0): prediction (1, 0), target (0, 0) -> errors (1, 0)
+    # sample 1 (dataset 1): prediction 3 * (0, 2) = (0, 6), target (0, 4) -> errors (0, 2)
+    b = batch([[0.0, 0.0], [0.0, 4.0]], [0, 1])
+    loss, metrics = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.0)
+    np.testing.assert_allclose(metrics["l1"], (1 + 0 + 0 + 2) / 4, rtol=1e-6)
+    np.testing.assert_allclose(loss, 0.75, rtol=1e-6)
+    loss_sq, metrics_sq = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.0, squared=True)
+    np.testing.assert_allclose(loss_sq, (1 + 0 + 0 + 4) / 4, rtol=1e-6)  # the squared term drives the loss
+    np.testing.assert_allclose(metrics_sq["l1"], 0.75, rtol=1e-6)  # ... and L1 is still what is reported
+
+
+def test_each_sample_uses_its_own_datasets_row():
+    b = batch([[0.0, 0.0], [0.0, 4.0]], [1, 0])  # swapped ids: predictions (0, 3) and (2, 0)
+    _, metrics = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.0)
+    np.testing.assert_allclose(metrics["l1"], (0 + 3 + 2 + 4) / 4, rtol=1e-6)
+
+
+def test_gram_term_adds_with_its_weight():
+    b = batch([[0.0, 0.0], [0.0, 4.0]], [0, 1])
+    # <g_i, g_j> = mean over samples: diag (1 + 4) / 2 = 2.5, off-diagonal 0 -> sum (2.5 - 1)^2 * 2 = 4.5
+    loss, metrics = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.1)
+    np.testing.assert_allclose(metrics["gram"], 4.5, rtol=1e-6)
+    np.testing.assert_allclose(loss, 0.75 + 0.45, rtol=1e-6)
