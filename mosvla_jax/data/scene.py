@@ -28,13 +28,17 @@ SUCCESS_TRAVEL_Z_TOLERANCE = 0.1  # move above: gripper at most this far below T
 _TABLE = np.array([150, 130, 110], np.float32)
 
 
+def task_name(task: int) -> str:
+    """The task's template text without the object, e.g. "pick up" for TASKS[0]."""
+    return TASKS[task].split(" the ")[0]
+
+
 def task_family(instruction: str) -> str:
     """The task an instruction asks for without its object ("pick up the red block" -> "pick up"); an
     instruction of no TASKS template (a real dataset's) is its own task."""
-    for template in TASKS:
-        head = template.split(" the ")[0]
-        if instruction.startswith(head + " "):
-            return head
+    for task in range(len(TASKS)):
+        if instruction.startswith(task_name(task) + " "):
+            return task_name(task)
     return instruction
 
 

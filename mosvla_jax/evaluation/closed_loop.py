@@ -36,6 +36,7 @@ from mosvla_jax.data.scene import (  # noqa: E402
     report_action,
     sample_view,
     sample_world,
+    task_name,  # noqa: F401  (re-exported: the task column of closed-loop rows)
     task_success,
 )
 
@@ -45,11 +46,6 @@ Policy = Callable[[np.ndarray, list[str], list[WorldState]], np.ndarray]
 # The scripted expert stops approaching only at an exact waypoint, which noisy execution never hits: in closed
 # loop it treats a waypoint this close as reached and corrects the residual offset in the same step.
 EXPERT_WAYPOINT_TOLERANCE = 0.025
-
-
-def task_name(task: int) -> str:
-    """The task's template text without the object, e.g. "pick up" for TASKS[0]."""
-    return TASKS[task].split(" the ")[0]
 
 
 def closed_loop_expert_action(world: WorldState) -> np.ndarray:
@@ -200,8 +196,14 @@ def write_closed_loop_csv(rows: list[ClosedLoopRow], path: Path) -> None:
             writer.writerow(record)
 
 
+def variant_label(method: str, calibration: str) -> str:
+    """The column label of a method variant in the tables: "method (calibration)", or the method alone for
+    calibration "none"."""
+    return method if calibration == "none" else f"{method} ({calibration})"
+
+
 def _variant(row: ClosedLoopRow) -> str:
-    return row.method if row.calibration == "none" else f"{row.method} ({row.calibration})"
+    return variant_label(row.method, row.calibration)
 
 
 def closed_loop_markdown(rows: list[ClosedLoopRow]) -> str:

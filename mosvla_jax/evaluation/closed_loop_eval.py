@@ -54,28 +54,28 @@ def model_policy(run: TrainedRun, tokenizer: Tokenizer, alphas: dict[int, np.nda
 
 
 def run_lab(lab_name: str, lab: ConfigDict, generator: ConfigDict, image_size: int, policies: dict[str, Policy],
-            alphas: dict[str, list[np.ndarray]], episodes: int, seed: int, max_steps: int, record: bool
-            ) -> dict[str, list[Rollouts]]:
+            alphas: dict[str, tuple[dict[int, np.ndarray], list[np.ndarray]]], episodes: int, seed: int,
+            max_steps: int, record: bool) -> dict[str, list[Rollouts]]:
     """Roll out every method on `episodes` fresh scenes of each task of one lab.
 
     Args:
-      policies: {method label: policy}; alphas: {method label: per task, (episodes, k) coefficients of each
-        episode} for model policies (absent for the expert), written into the policy's lookup.
+      policies: {method label: policy}; alphas: for model policies (absent for the expert), {method label:
+        (the lookup its model_policy reads, per task (episodes, k) coefficients of each episode)}; the
+        lookup is filled with the scenes' worlds before the rollout.
     Returns:
       {method label: one Rollouts per task (TASKS order)}; the scenes are the same for every method.
     """
     out = {}
     for label, policy in policies.items():
-        worlds, views = [], []
+        worlds, views = [], []  # drawn again for each method: a rollout moves its worlds
         for task in range(len(TASKS)):
             w, v = sample_scenes(lab, generator, task, episodes, seed, lab_name)
             worlds += w
             views += v
-        lookup = getattr(policy, "alphas", None)
-        if lookup is not None:
+        if label in alphas:
+            lookup, per_task = alphas[label]
             lookup.clear()
-            for world, alpha in zip(worlds, np.concatenate(alphas[label]), strict=True):
-                lookup[id(world)] = alpha
+            lookup.update({id(world): alpha for world, alpha in zip(worlds, np.concatenate(per_task), strict=True)})
         rollouts = rollout_lockstep(policy, worlds, views, lab, image_size, max_steps, record=record)
         out[label] = [_select(rollouts, slice(t * episodes, (t + 1) * episodes)) for t in range(len(TASKS))]
     return out
@@ -104,14 +104,13 @@ def closed_loop_for_lab(lab_name: str, held_out: bool, config: ConfigDict, mos: 
     batch = episodes * len(TASKS)
     rng = np.random.default_rng([seed, 11])
     policies: dict[str, Policy] = {"expert": expert_policy(lab, rng)}
-    alphas: dict[str, list[np.ndarray]] = {}
+    alphas: dict[str, tuple[dict[int, np.ndarray], list[np.ndarray]]] = {}
     methods = {"expert": ("expert", "none")}
 
     def add(label: str, run: TrainedRun, per_task: list[np.ndarray], method: str, calibration: str) -> None:
-        lookup: dict[int, np.ndarray] = {}
-        policy = model_policy(run, tokenizer, lookup, batch)
-        policy.alphas = lookup  # run_lab fills it with each episode's coefficients
-        policies[label], alphas[label], methods[label] = policy, per_task, (method, calibration)
+        lookup: dict[int, np.ndarray] = {}  # run_lab fills it with each episode's coefficients
+        policies[label] = model_policy(run, tokenizer, lookup, batch)
+        alphas[label], methods[label] = (lookup, per_task), (method, calibration)
 
     if baseline is not None:
         ones = np.ones((episodes, baseline.coefficients.shape[1]), np.float32)

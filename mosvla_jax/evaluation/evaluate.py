@@ -8,7 +8,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mosvla_jax.data.frames import FrameSet
-from mosvla_jax.evaluation.adaptation import FITS, calibration_sets
+from mosvla_jax.evaluation.adaptation import calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
@@ -47,6 +47,9 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
     for calibration in calibrations:
         if calibration not in CALIBRATIONS:
             raise ValueError(f"unknown calibration {calibration!r}; choose from {CALIBRATIONS}")
+    if closed_loop and "one_shot" not in calibrations:
+        raise ValueError("closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
+                         "(--calibration both or one_shot)")
     runs = [load_trained_run(w, data_dir=data_dir) for w in workdirs]
     data_config = runs[0].config.data
     names = datasets or lab_names(data_config)
@@ -61,6 +64,8 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
 
     mos = next((r for r in runs if r.method == "mos_vla"), None)
     baseline = next((r for r in runs if r.method != "mos_vla"), None)
+    loop_config = (mos or baseline).config
+    tokenizer = load_tokenizer(loop_config) if closed_loop else None
     rows, loop_rows, recorded = [], [], {}
     for name in tqdm(names, desc="evaluate", unit="dataset"):
         held_out = bool(data_config.labs[name].held_out)
@@ -74,8 +79,6 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
             sets = calibration_sets(tuple(ev.demo_counts) if "one_shot" in calibrations else (),
                                     tuple(ev.sample_counts) if "samples" in calibrations else ())
             for fit in dict.fromkeys((ev.fit, *ev.ablation_fits)):
-                if fit not in FITS:
-                    raise ValueError(f"config.eval fit {fit!r} is not one of {FITS}")
                 for calibration in sets:
                     draws = ev.draws if calibration.demos else ev.sample_draws
                     result = adapt(run, lab, calibration, fit, draws)
@@ -86,9 +89,8 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
             largest = max((a for a in adapted.values() if a.calibration.samples), default=None,
                           key=lambda a: a.calibration.samples)
             samples = None if largest is None else (largest.calibration.name, largest.alphas[0])
-            config = (mos or baseline).config
             lab_rows, rollouts = closed_loop_for_lab(
-                name, held_out, config, mos, baseline, load_tokenizer(config),
+                name, held_out, loop_config, mos, baseline, tokenizer,
                 (adapted["one_shot"].alphas, adapted["one_shot"].tasks), samples, record=held_out)
             loop_rows += lab_rows
             if held_out:

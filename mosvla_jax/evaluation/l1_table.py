@@ -36,36 +36,44 @@ class ResultRow:
     relative_residual: float = float("nan")
 
 
+def frame_tasks(frames: FrameSet) -> np.ndarray:
+    """The task (scene.task_family of its instruction) of every frame, (N,) str."""
+    return np.array([task_family(i) for i in frames.instructions])[frames.prompt_ids]
+
+
 @dataclasses.dataclass
 class LabBasis:
-    """One dataset's frames with the run's basis outputs on all of them (train and val)."""
+    """One dataset's frames with the run's basis outputs on every training frame and on the scored val frames
+    (all of them, or a seeded subset of `eval.max_val_samples`)."""
 
     train: FrameSet
-    val: FrameSet
     train_basis: np.ndarray  # (N_train, k, d_a)
-    val_basis: np.ndarray  # (N_val, k, d_a)
     train_tasks: list[str]  # (E_train,) task of each training episode
-    val_frame_tasks: np.ndarray  # (N_val,) task of each val frame
+    val_basis: np.ndarray  # (V, k, d_a) on the scored val frames
+    val_actions: np.ndarray  # (V, d_a)
+    val_tasks: np.ndarray  # (V,) task of each scored val frame
 
     @classmethod
     def compute(cls, run: TrainedRun, train: FrameSet, val: FrameSet) -> LabBasis:
-        """Forward the run's basis over every frame of both splits (batches of `eval.batch_size`)."""
+        """Forward the run's basis over both splits (batches of `eval.batch_size`)."""
         size = run.config.eval.batch_size
-        frame_tasks = [task_family(train.instructions[p]) for p in train.prompt_ids]
-        return cls(train=train, val=val,
-                   train_basis=evaluate_basis(run.basis, train, np.arange(len(train)), size),
-                   val_basis=evaluate_basis(run.basis, val, np.arange(len(val)), size),
-                   train_tasks=episode_tasks(train.episode_ids, frame_tasks),
-                   val_frame_tasks=np.array([task_family(val.instructions[p]) for p in val.prompt_ids]))
+        scored = np.arange(len(val))
+        if len(val) > run.config.eval.max_val_samples:
+            rng = np.random.default_rng([run.config.seed + 1, 7])
+            scored = np.sort(rng.choice(len(val), run.config.eval.max_val_samples, replace=False))
+        return cls(train=train, train_basis=evaluate_basis(run.basis, train, np.arange(len(train)), size),
+                   train_tasks=episode_tasks(train.episode_ids, list(frame_tasks(train))),
+                   val_basis=evaluate_basis(run.basis, val, scored, size), val_actions=val.actions[scored],
+                   val_tasks=frame_tasks(val)[scored])
 
     def val_l1(self, alpha: np.ndarray, task: str | None = None) -> float:
-        """Mean |alpha . g(s) - y| over the val frames (of `task` only, when given) and action dimensions."""
-        rows = np.flatnonzero(self.val_frame_tasks == task) if task is not None else np.arange(len(self.val))
+        """Mean |alpha . g(s) - y| over the scored val frames (of `task` only, when given) and action dims."""
+        rows = np.flatnonzero(self.val_tasks == task) if task is not None else np.arange(len(self.val_actions))
         if len(rows) == 0:
-            raise ValueError(f"{self.val.name}: the val split has no episode of task {task!r}; generate more val "
-                             "episodes (config.data.generator.val_episodes)")
+            raise ValueError(f"{self.train.name}: the val split has no episode of task {task!r}; generate more "
+                             "val episodes (config.data.generator.val_episodes)")
         predictions = np.asarray(combine(alpha, self.val_basis[rows]))
-        return float(np.mean(np.abs(predictions - self.val.actions[rows])))
+        return float(np.mean(np.abs(predictions - self.val_actions[rows])))
 
 
 @dataclasses.dataclass

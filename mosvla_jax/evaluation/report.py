@@ -18,6 +18,7 @@ from mosvla_jax.evaluation.closed_loop import (  # noqa: E402
     Rollouts,
     closed_loop_markdown,
     filmstrip,
+    variant_label,
     write_closed_loop_csv,
 )
 from mosvla_jax.evaluation.l1_table import ResultRow  # noqa: E402
@@ -28,7 +29,7 @@ TABLE_CALIBRATIONS = ("samples512", "one_shot", "none")  # the columns of the ma
 
 
 def _variant(row: ResultRow) -> str:
-    return row.method if row.calibration == "none" else f"{row.method} ({row.calibration})"
+    return variant_label(row.method, row.calibration)
 
 
 def main_rows(rows: list[ResultRow], fit: str) -> list[ResultRow]:
