@@ -37,6 +37,11 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     config.train.steps = 80
     config.train.batch_size = 32
     config.train.log_every = 20
+    # The paper's recipe (L1 from the first step, Gram weight 1e-2): 80 steps are shorter than the default L2
+    # warm-up, and with the defaults' Gram 1e-4 the L1 of so short a run falls by less than the 5% that
+    # test_loss_goes_down_and_is_logged asks (measured). The warm-up has its own tests (test_loss_terms.py).
+    config.train.l2_warmup_steps = 0
+    config.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0
     config.train.checkpoint_every = 40
     config.calibration.buffer_size = 128
     config.calibration.forward_batch = 128

@@ -79,7 +79,8 @@ def train(config: ConfigDict, data: TrainingData | None = None,
 
     train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
                                  learning_rate_schedule(config.train),
-                                 l2_warmup_steps=int(config.train.get("l2_warmup_steps", 0)), state_shardings=shardings,
+                                 l2_warmup_steps=int(config.train.get("l2_warmup_steps", 0)),
+                                 l2_blend_steps=int(config.train.get("l2_blend_steps", 0)), state_shardings=shardings,
                                  batch_sharding=batch_sharding(mesh), replicated=replicated(mesh))
     # one process: calibration batches (calibration.forward_batch) need not divide the device count, so they are
     # replicated; several: each process forwards its own datasets' rows, split over the mesh

@@ -21,14 +21,15 @@ def model_inputs(batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array, jax
 
 
 def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Array, gram_weight: float,
-               squared: jax.Array | bool = False) -> tuple[jax.Array, dict[str, jax.Array]]:
+               squared_weight: jax.Array | float = 0.0) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Loss for one batch.
 
     Args:
       model: MoSVLA; batch: see FrameSet.batch; coefficients: (n_datasets, k) frozen table (no gradient).
       gram_weight: weight of the Gram regulariser (0 for the single-head baseline).
-      squared: True (a bool or a traced scalar) uses the mean squared action error instead of the mean L1 as
-        the action term (the optional L2 warm-up, `train.l2_warmup_steps`); "l1" is reported either way.
+      squared_weight: w in [0, 1] (a number or a traced scalar): the action term is w * mean squared error +
+        (1 - w) * mean L1 (the optional L2 warm-up, `train.l2_warmup_steps`); 0 is the method's L1, and "l1"
+        is reported either way.
     Returns:
       (total loss, {"loss", "l1", "gram"}) scalars.
     """
@@ -36,19 +37,22 @@ def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Arr
     alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]
     error = combine(alpha, basis) - batch["actions"]
     l1 = jnp.mean(jnp.abs(error))
-    action_loss = jnp.where(squared, jnp.mean(jnp.square(error)), l1)
+    action_loss = squared_weight * jnp.mean(jnp.square(error)) + (1.0 - squared_weight) * l1
     gram = gram_loss(basis) if gram_weight else jnp.zeros(())
     loss = action_loss + gram_weight * gram
     return loss, {"loss": loss, "l1": l1, "gram": gram}
 
 
 def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule, *,
-                    l2_warmup_steps: int = 0, state_shardings: Any = None, batch_sharding: Any = None,
-                    replicated: Any = None) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
+                    l2_warmup_steps: int = 0, l2_blend_steps: int = 0, state_shardings: Any = None,
+                    batch_sharding: Any = None, replicated: Any = None
+                    ) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
     """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
 
-    For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error, then the mean L1
-    (the method's loss); the switch reads the optimizer's step count, so it survives a resume.
+    For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error; over the next
+    `l2_blend_steps` it moves linearly to the mean L1 (the method's loss), which it is from then on. A sudden
+    switch multiplies the gradient's scale while Adam's second moments still hold the squared loss's, a burst of
+    oversized steps. The schedule reads the optimizer's step count, so it survives a resume.
 
     A step whose loss or gradient is not finite changes nothing (parameters, optimizer moments and step count
     stay as they were) and reports `metrics["skipped"] = 1`.
@@ -65,7 +69,11 @@ def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.
         # gradients only of what the optimizer trains (with LoRA: the factors and the head, not the frozen base)
         grad_fn = nnx.value_and_grad(loss_terms, argnums=nnx.DiffState(0, optimizer.wrt), has_aux=True)
         with activation_sharding(batch_sharding):  # keep activations split by batch (see models.sharding_hints)
-            squared = optimizer.step.value < l2_warmup_steps
+            count = optimizer.step.value
+            if l2_blend_steps > 0:
+                squared = jnp.clip((l2_warmup_steps + l2_blend_steps - count) / l2_blend_steps, 0.0, 1.0)
+            else:
+                squared = (count < l2_warmup_steps).astype(jnp.float32)
             (loss, metrics), grads = grad_fn(model, batch, coefficients, gram_weight, squared)
         metrics["grad_norm"] = optax.global_norm(grads)
         metrics["learning_rate"] = schedule(optimizer.step.value)

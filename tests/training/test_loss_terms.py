@@ -1,9 +1,14 @@
-"""The train step's loss on a hand-worked batch: L1 or squared action error, the dataset's own coefficient row."""
+"""The train step's loss: hand-worked L1 / squared terms, each sample's own coefficient row, the L2 warm-up switch."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 
-from mosvla_jax.training.step import loss_terms
+from mosvla_jax.training.lab_data import load_split
+from mosvla_jax.training.state import create_train_state, learning_rate_schedule
+from mosvla_jax.training.step import loss_terms, make_train_step, model_inputs
+from tests.conftest import small_config
 
 
 def fixed_basis(values: np.ndarray):
@@ -30,7 +35,7 @@ def test_l1_and_squared_terms_by_hand():
     loss, metrics = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.0)
     np.testing.assert_allclose(metrics["l1"], (1 + 0 + 0 + 2) / 4, rtol=1e-6)
     np.testing.assert_allclose(loss, 0.75, rtol=1e-6)
-    loss_sq, metrics_sq = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.0, squared=True)
+    loss_sq, metrics_sq = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.0, squared_weight=1.0)
     np.testing.assert_allclose(loss_sq, (1 + 0 + 0 + 4) / 4, rtol=1e-6)  # the squared term drives the loss
     np.testing.assert_allclose(metrics_sq["l1"], 0.75, rtol=1e-6)  # ... and L1 is still what is reported
 
@@ -47,3 +52,22 @@ def test_gram_term_adds_with_its_weight():
     loss, metrics = loss_terms(fixed_basis(BASIS), b, TABLE, gram_weight=0.1)
     np.testing.assert_allclose(metrics["gram"], 4.5, rtol=1e-6)
     np.testing.assert_allclose(loss, 0.75 + 0.45, rtol=1e-6)
+
+
+def test_train_step_switches_from_squared_to_l1_at_the_warmup_step(data_dir, tmp_path):
+    config = small_config("mos_vla", data_dir, tmp_path)
+    train_state = create_train_state(config)
+    step = make_train_step(train_state.graphdef, 0.0, learning_rate_schedule(config.train), l2_warmup_steps=2)
+    frames = load_split(config, ["lab_rot000_g10"], "train")[0]
+    batch = jax.tree.map(jnp.asarray, frames.batch(np.arange(16)))
+    coefficients = jnp.ones((1, config.model.head.num_basis)) / config.model.head.num_basis
+    state = train_state.state
+    squared = []
+    for _ in range(3):  # optimizer steps 0 and 1 are warm-up, step 2 is not
+        model, _ = nnx.merge(train_state.graphdef, jax.tree.map(jnp.copy, state))  # the step donates `state`
+        basis = model(*model_inputs(batch))
+        error = jnp.einsum("k,bkd->bd", coefficients[0], basis) - batch["actions"]
+        state, metrics = step(state, batch, coefficients)
+        squared.append(bool(np.isclose(metrics["loss"], jnp.mean(error ** 2), rtol=1e-4)))
+        np.testing.assert_allclose(metrics["l1"], jnp.mean(jnp.abs(error)), rtol=1e-4)
+    assert squared == [True, True, False]
