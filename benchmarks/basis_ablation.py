@@ -38,6 +38,11 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...] | None, dict]] = {
                                                      "calibration.solver": "lstsq"}),
     "mos_8lab_onehot_l2_gram1e-4": ("mos_vla", None, {"train.l2_warmup_steps": 300, "train.gram_weight": 1e-4,
                                                       "calibration.one_hot_warmup_steps": 300}),
+    "mos_8lab_l2_gram0": ("mos_vla", None, {"train.l2_warmup_steps": 10**6, "train.gram_weight": 0.0}),
+    "mos_2lab_same_rotation_l2_gram0": ("mos_vla", ("lab_rot000_g10", "lab_rot000_g06_inv"),
+                                        {"train.l2_warmup_steps": 10**6, "train.gram_weight": 0.0}),
+    "mos_2lab_opposite_rotation_l2_gram0": ("mos_vla", ("lab_rot000_g10", "lab_rot180_g06"),
+                                            {"train.l2_warmup_steps": 10**6, "train.gram_weight": 0.0}),
 }
 
 

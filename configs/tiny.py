@@ -102,6 +102,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # the action term is the mean squared error for this many first steps, then the mean L1 (the method's loss):
     # L1's sign gradients learn the tiny model's perception slowly (benchmarks/README.md, "Basis ablations")
     c.train.l2_warmup_steps = 300
+    c.train.l2_blend_steps = 0  # then move from the squared error to L1 linearly over this many steps (0: at once)
     c.train.log_every = 50  # one metrics line every this many steps
     c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
     c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
