@@ -51,6 +51,7 @@ OVERRIDES = {
     "train.steps": 20, "train.batch_size": 16, "train.log_every": 4, "train.checkpoint_every": 20,
     "calibration.every": 8, "calibration.buffer_size": 32, "calibration.forward_batch": 32,
     "mesh.min_shard_size": 1024, "model.llm.depth": 1, "model.head.num_blocks": 1,  # less to compile
+    "train.l2_warmup_steps": 0, "train.gram_weight": 1e-2,  # small_config's recipe, for the configs/tiny.py child
 }
 
 
