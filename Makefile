@@ -9,7 +9,9 @@ RUNS ?= runs/tiny
 export TF_CPP_MIN_LOG_LEVEL := 2
 export PYTHONUNBUFFERED := 1
 
-.PHONY: run test venv data train eval lint clean
+SEEDS ?= 0 1 2
+
+.PHONY: run test venv data train eval lint clean seeds
 
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +33,15 @@ eval: venv
 	$(PY) eval.py --workdirs $(RUNS)/mos_vla,$(RUNS)/baseline --calibration both --closed_loop --output_dir $(RUNS)/eval
 
 run: train eval
+
+# the make-run table for several training seeds (benchmarks/README.md); runs/seeds/<seed>/{mos_vla,baseline,eval}
+seeds: data
+	for seed in $(SEEDS); do \
+	  $(PY) train.py --config $(CONFIG):mos_vla --config.seed=$$seed --config.workdir=runs/seeds/$$seed/mos_vla && \
+	  $(PY) train.py --config $(CONFIG):baseline --config.seed=$$seed --config.workdir=runs/seeds/$$seed/baseline && \
+	  $(PY) eval.py --workdirs runs/seeds/$$seed/mos_vla,runs/seeds/$$seed/baseline --calibration both \
+	    --closed_loop --output_dir runs/seeds/$$seed/eval || exit 1; \
+	done
 
 lint: venv
 	$(VENV)/bin/ruff check .

@@ -1,0 +1,68 @@
+"""The issue-11 target table for several training seeds, from the eval folders `make seeds` writes.
+
+    make seeds SEEDS="0 1 2"                 # trains and evaluates each seed (about 6.5 min each on 2 cores)
+    python benchmarks/seeds_table.py runs/seeds/0/eval runs/seeds/1/eval runs/seeds/2/eval
+
+Prints one line per eval folder and writes benchmarks/results/seeds.json: the mean median-L1 of the training
+labs and of each in-span held-out lab (one-shot, 512 samples, baseline), the ratios the issue targets, the
+one-shot residuals, and the closed-loop success of each method on the in-span held-out labs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+IN_SPAN = ("heldout_rot45", "heldout_rot135_inverted")
+
+
+def summarise(eval_dir: Path) -> dict[str, float]:
+    """The target numbers of one evaluation folder (results.csv and closed_loop.csv, main fit only)."""
+    rows = list(csv.DictReader((eval_dir / "results.csv").open()))
+    fits = {r["fit"] for r in rows} - {"none"}
+    main = "lad_prior" if "lad_prior" in fits else sorted(fits)[0]
+    l1 = {(r["dataset"], r["calibration"]): float(r["l1"]) for r in rows if r["fit"] in (main, "none")}
+    residual = {r["dataset"]: float(r["relative_residual"]) for r in rows
+                if r["fit"] == main and r["calibration"] == "one_shot"}
+    train = sorted({r["dataset"] for r in rows if r["held_out"] == "false"})
+    out = {"train_one_shot": np.mean([l1[(n, "one_shot")] for n in train]),
+           "train_samples512": np.mean([l1[(n, "samples512")] for n in train]),
+           "train_baseline": np.mean([l1[(n, "none")] for n in train])}
+    out["train_one_shot_over_512"] = out["train_one_shot"] / out["train_samples512"]
+    for name in IN_SPAN:
+        out[f"{name}_one_shot_over_baseline"] = l1[(name, "one_shot")] / l1[(name, "none")]
+        out[f"{name}_512_over_baseline"] = l1[(name, "samples512")] / l1[(name, "none")]
+        out[f"{name}_residual"] = residual[name]
+    out["heldout_mirror_residual"] = residual["heldout_mirror"]
+    loop_path = eval_dir / "closed_loop.csv"
+    if loop_path.exists():
+        loop = [r for r in csv.DictReader(loop_path.open()) if r["dataset"] in IN_SPAN]
+        for method, calibration in sorted({(r["method"], r["calibration"]) for r in loop}):
+            rates = [float(r["success_rate"]) for r in loop if (r["method"], r["calibration"]) == (method, calibration)]
+            out[f"closed_loop_{method}_{calibration}"] = float(np.mean(rates))
+    return {k: float(v) for k, v in out.items()}
+
+
+def main() -> None:
+    """Summarise each folder given on the command line; print a markdown table and write the JSON."""
+    folders = [Path(p) for p in sys.argv[1:]]
+    if not folders or not all((f / "results.csv").exists() for f in folders):
+        raise SystemExit("error: pass eval folders holding results.csv (written by `make seeds` or `make run`)")
+    table = {str(f): summarise(f) for f in folders}
+    keys = list(next(iter(table.values())))
+    print("| metric | " + " | ".join(table) + " |")
+    print("|---|" + "---|" * len(table))
+    for key in keys:
+        print(f"| {key} | " + " | ".join(f"{t.get(key, float('nan')):.3f}" for t in table.values()) + " |")
+    out = Path(__file__).parent / "results" / "seeds.json"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(table, indent=1))
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
