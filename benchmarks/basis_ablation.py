@@ -22,6 +22,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from configs.tiny import get_config  # noqa: E402
 
 ONE_LAB = ("lab_rot000_g10",)
+# Every variant starts from the configs/tiny.py defaults of 2026-12-15, the reference of the table in
+# benchmarks/README.md, and then applies its own overrides.
+BASE = {
+    "data.generator.camera": "top_down", "data.generator.block_size": 3.0, "data.generator.train_episodes": 48,
+    "model.vision.dino.pos_embed_init_std": 0.02, "model.vision.siglip.pos_embed_init_std": 0.02,
+    "train.steps": 500, "train.l2_warmup_steps": 300, "train.l2_blend_steps": 0,
+    "calibration.every": 16, "calibration.buffer_size": 512,
+}
 # name: (method, training labs (None = all eight), overrides)
 VARIANTS: dict[str, tuple[str, tuple[str, ...] | None, dict]] = {
     "baseline_1lab_l1": ("baseline", ONE_LAB, {"train.l2_warmup_steps": 0}),
@@ -43,6 +51,44 @@ VARIANTS: dict[str, tuple[str, tuple[str, ...] | None, dict]] = {
                                         {"train.l2_warmup_steps": 10**6, "train.gram_weight": 0.0}),
     "mos_2lab_opposite_rotation_l2_gram0": ("mos_vla", ("lab_rot000_g10", "lab_rot180_g06"),
                                             {"train.l2_warmup_steps": 10**6, "train.gram_weight": 0.0}),
+    # the 2026-12-15 recipe (BASE) with the top-down and the gripper camera
+    "mos_8lab_top_down": ("mos_vla", None, {"data.generator.camera": "top_down"}),
+    "mos_8lab_gripper_camera": ("mos_vla", None, {"data.generator.camera": "gripper"}),
+    "mos_8lab_l2_top_down": ("mos_vla", None, {"train.l2_warmup_steps": 10**6}),
+    "mos_8lab_l2_gripper_camera": ("mos_vla", None, {"train.l2_warmup_steps": 10**6,
+                                                     "data.generator.camera": "gripper"}),
+    "mos_8lab_l2_gripper_camera_no_distractors": ("mos_vla", None, {
+        "train.l2_warmup_steps": 10**6, "data.generator.camera": "gripper", "data.generator.distractors": 0}),
+    "mos_8lab_l2_top_down_no_distractors": ("mos_vla", None, {
+        "train.l2_warmup_steps": 10**6, "data.generator.distractors": 0}),
+    # one lab with as many training episodes as the eight labs have together: memorisation or perception?
+    "mos_1lab_l2_384_episodes": ("mos_vla", ONE_LAB, {"train.l2_warmup_steps": 10**6,
+                                                      "data.generator.train_episodes": 384}),
+    "mos_1lab_l2_384_episodes_gripper_camera": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper"}),
+    "mos_1lab_l2_384_episodes_gripper_camera_patch4": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper",
+        "model.vision.dino.patch_size": 4, "model.vision.siglip.patch_size": 4}),
+    "mos_1lab_l2_384_episodes_gripper_camera_lr3e-3": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper",
+        "train.learning_rate": 3e-3}),
+    "mos_1lab_l2_384_episodes_gripper_camera_pos_init": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper",
+        "model.vision.dino.pos_embed_init_std": 1.0, "model.vision.siglip.pos_embed_init_std": 1.0}),
+    "mos_1lab_l2_384_episodes_gripper_camera_pos_init_big_blocks": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper",
+        "model.vision.dino.pos_embed_init_std": 1.0, "model.vision.siglip.pos_embed_init_std": 1.0,
+        "data.generator.block_size": 7.0}),
+    "mos_1lab_l2_384_episodes_gripper_camera_pos_init_batch256": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper",
+        "model.vision.dino.pos_embed_init_std": 1.0, "model.vision.siglip.pos_embed_init_std": 1.0,
+        "train.batch_size": 256}),
+    "mos_1lab_l2_384_episodes_gripper_camera_pos_init_big_blocks_llm4": ("mos_vla", ONE_LAB, {
+        "train.l2_warmup_steps": 10**6, "data.generator.train_episodes": 384, "data.generator.camera": "gripper",
+        "model.vision.dino.pos_embed_init_std": 1.0, "model.vision.siglip.pos_embed_init_std": 1.0,
+        "data.generator.block_size": 7.0, "model.llm.depth": 4}),
+    "baseline_1lab_l2_gripper_camera": ("baseline", ONE_LAB, {"train.l2_warmup_steps": 10**6,
+                                                             "data.generator.camera": "gripper"}),
 }
 
 
@@ -54,12 +100,17 @@ def variant_config(name: str, steps: int, workdir: str):
         for lab in list(config.data.labs.keys()):
             if lab not in labs and not config.data.labs[lab].held_out:
                 del config.data.labs[lab]
-    for key, value in overrides.items():
+    for key, value in {**BASE, **overrides}.items():
         node = config
         *path, leaf = key.split(".")
         for part in path:
             node = node[part]
         node[leaf] = value
+    generator = config.data.generator
+    camera, distractors = generator.get("camera", "top_down"), generator.get("distractors", 2)
+    episodes, size = generator.train_episodes, generator.get("block_size", 3.0)
+    # each kind of data has its own folder, never make run's (a generator change would rewrite it)
+    config.data.data_dir = f"{config.data.data_dir}_ablation_{camera}_{distractors}_distractors_{episodes}_{size}"
     config.train.steps, config.train.log_every = steps, 50
     config.train.checkpoint_every = 10**9
     config.workdir = workdir
@@ -80,11 +131,11 @@ def main() -> None:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"error: unknown variants {unknown}; choose from {list(VARIANTS)}")
-    generate_default_dataset(get_config().data)
     results = {}
     for name in names:
         with tempfile.TemporaryDirectory() as workdir:
             config = variant_config(name, args.steps, workdir)
+            generate_default_dataset(config.data)
             curve = []
             start = time.time()
             summary = train(config, log_callback=lambda step, metrics, c=curve: c.append((step, metrics["l1"])))

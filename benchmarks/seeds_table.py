@@ -1,6 +1,6 @@
 """The issue-11 target table for several training seeds, from the eval folders `make seeds` writes.
 
-    make seeds SEEDS="0 1 2"                 # trains and evaluates each seed (about 6.5 min each on 2 cores)
+    make seeds SEEDS="0 1 2"                 # trains and evaluates each seed (about 11 min each on 2 cores)
     python benchmarks/seeds_table.py runs/seeds/0/eval runs/seeds/1/eval runs/seeds/2/eval
 
 Prints one line per eval folder and writes benchmarks/results/seeds.json: the mean median-L1 of the training

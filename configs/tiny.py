@@ -47,12 +47,19 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.labs = default_labs()
     c.data.generator = ConfigDict()
     c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs
-    c.data.generator.train_episodes = 48  # episodes per lab in the train split
+    # episodes per lab in the train split: enough that 800 steps of batch 64 see each frame ~3.5 times (with 48,
+    # the tiny model memorises its training frames instead of learning to see; benchmarks/README.md)
+    c.data.generator.train_episodes = 120
     c.data.generator.val_episodes = 24  # episodes per lab in the val split (8 per task on average)
     c.data.generator.max_episode_steps = 40  # an episode ends when the task is done or after this many steps
     # Every episode of every lab draws its look from the same distribution, so the look never reveals the lab:
     c.data.generator.tints = ((1.0, 1.0, 1.0), (1.0, 0.9, 0.8), (0.8, 0.9, 1.0))  # RGB multipliers to pick from
     c.data.generator.max_camera_shift = 2  # camera shifted by up to this many pixels (of 64) in x and y
+    # "top_down": a fixed camera over the whole table; "gripper": a wide-angle camera carried above the gripper
+    # (mosvla_jax/data/scene.py, View), axis-aligned with the table, so it shows no lab's convention either
+    c.data.generator.camera = "gripper"
+    c.data.generator.distractors = 2  # blocks besides the instructed one that the camera shows (0-2)
+    c.data.generator.block_size = 7.0  # half the side of a block, in pixels of a 64 px image (top-down data: 3)
 
     # ---------------------------------------------------------------- model
     c.model = ConfigDict()
@@ -93,7 +100,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
 
     # ---------------------------------------------------------------- training
     c.train = ConfigDict()
-    c.train.steps = 500
+    c.train.steps = 800
     c.train.batch_size = 64  # global batch
     c.train.learning_rate = 1e-3
     c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
@@ -101,8 +108,8 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.gram_weight = 1e-4 if method == "mos_vla" else 0.0
     # the action term is the mean squared error for this many first steps, then the mean L1 (the method's loss):
     # L1's sign gradients learn the tiny model's perception slowly (benchmarks/README.md, "Basis ablations")
-    c.train.l2_warmup_steps = 300
-    c.train.l2_blend_steps = 0  # then move from the squared error to L1 linearly over this many steps (0: at once)
+    c.train.l2_warmup_steps = 500
+    c.train.l2_blend_steps = 200  # then move from the squared error to L1 linearly over this many steps (0: at once)
     c.train.log_every = 50  # one metrics line every this many steps
     c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
     c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
@@ -131,9 +138,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
 
     # ---------------------------------------------------------------- coefficient calibration
     c.calibration = ConfigDict()
-    c.calibration.every = 16  # recompute the coefficient table every N gradient steps (and at step 0)
+    c.calibration.every = 32  # recompute the coefficient table every N gradient steps (and at step 0); paper: 16
     c.calibration.on_restore = False  # re-fit the table when resuming (False: reuse the saved one, exact resume)
-    c.calibration.buffer_size = 512  # fixed training samples per dataset used for each recalibration
+    c.calibration.buffer_size = 256  # fixed training samples per dataset used for each recalibration; paper: 512
     c.calibration.solver = "highs"  # least-absolute-error solver: highs (exact), cvxpy (paper), irls, lstsq
     c.calibration.forward_batch = 512  # samples per forward pass when evaluating the basis on buffers
     # With solver "irls": run the buffers' forward and the solve as one jitted computation on the mesh (buffers
@@ -158,7 +165,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.eval.prior_weight = 1.0
     c.eval.ablation_fits = ("lad", "lad_span", "lstsq")
     c.eval.one_shot_min_steps = 10  # a demonstration is a random training episode of at least this many steps
-    c.eval.max_val_samples = 2048  # cap on val-split samples scored per dataset
+    c.eval.max_val_samples = 1024  # cap on val-split samples scored per dataset
     c.eval.batch_size = 512
     c.eval.closed_loop_episodes = 20  # closed-loop episodes per (lab, task), each in a fresh scene
     c.eval.closed_loop_max_steps = 50  # actions per closed-loop episode before it counts as a failure
@@ -172,4 +179,7 @@ def _vit(*, width: int, depth: int, heads: int, patch: int, registers: int, clas
         width=width, depth=depth, heads=heads, mlp_dim=4 * width, patch_size=patch,
         num_registers=registers, class_token=class_token, layerscale=layerscale,
         mean=mean, std=std, norm_eps=1e-6,
+        # position embeddings start at std 1.0 (timm: 0.02): Adam grows a weight by ~lr per step, so from 0.02
+        # a random tiny ViT takes hundreds of steps before it knows where a patch is (benchmarks/README.md)
+        pos_embed_init="normal", pos_embed_init_std=1.0, layerscale_init=1e-5,
     ))

@@ -41,6 +41,8 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     # warm-up, and with the defaults' Gram 1e-4 the L1 of so short a run falls by less than the 5% that
     # test_loss_goes_down_and_is_logged asks (measured). The warm-up has its own tests (test_loss_terms.py).
     config.train.l2_warmup_steps = 0
+    config.train.l2_blend_steps = 0
+    config.calibration.every = 16
     config.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0
     config.train.checkpoint_every = 40
     config.calibration.buffer_size = 128

@@ -29,7 +29,7 @@ from mosvla_jax.data.tf_setup import tfds
 from mosvla_jax.errors import InvalidInputError
 
 VERSION = "1.0.0"
-GENERATOR_REVISION = 4  # bump when a code change alters the generated data, so stale labs are rewritten
+GENERATOR_REVISION = 5  # bump when a code change alters the generated data, so stale labs are rewritten
 FINGERPRINT_FILE = "generation.json"
 
 

@@ -150,20 +150,43 @@ def task_success(world: WorldState) -> bool:
     return xy_close and z >= TRAVEL_Z - SUCCESS_TRAVEL_Z_TOLERANCE
 
 
+CAMERAS = ("top_down", "gripper")
+GRIPPER_CAMERA_SCALE = 1.0  # world distance at which the gripper camera's lens has compressed an offset by tanh(1)
+
+
 @dataclasses.dataclass
 class View:
-    """How one episode looks: RGB multiplier tint (3,) and camera shift (dx, dy) in pixels of a 64 px image."""
+    """How one episode looks: RGB multiplier tint (3,), camera shift (dx, dy) in pixels of a 64 px image, and the
+    camera (one of CAMERAS).
+
+    "top_down": a fixed camera over the table, the table's [-1, 1]^2 filling the image.
+    "gripper": a camera carried above the gripper, looking down, axis-aligned with the table (it does not turn
+      with a lab's convention), through a wide-angle lens: a point at offset v from the gripper in xy appears at
+      v / |v| * tanh(|v| / GRIPPER_CAMERA_SCALE) in the same image coordinates, so the scale near the gripper is
+      the top-down camera's and the whole table stays in view.
+    """
 
     tint: np.ndarray
     camera_shift: np.ndarray
+    camera: str = "top_down"
+    distractors: int = 2  # how many blocks besides the target are drawn (the others are on the table, unseen)
+    block_size: float = 3.0  # half the side of a block on the table, in pixels of a 64 px image
 
 
 def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict) -> View:
     """Per-episode look: a tint from `generator.tints` and a shift within +-`generator.max_camera_shift`, drawn
     the same way for every lab (so the look never identifies the lab), times / plus the lab's own fixed offset."""
+    camera = str(generator.get("camera", "top_down"))
+    if camera not in CAMERAS:
+        raise ValueError(f"config.data.generator.camera={camera!r} is not a camera; choose one of {CAMERAS}")
     tint = np.asarray(generator.tints[int(rng.integers(len(generator.tints)))], np.float32)
     shift = rng.integers(-generator.max_camera_shift, generator.max_camera_shift + 1, size=2)
-    return View(tint=tint * np.asarray(lab.tint, np.float32), camera_shift=shift + np.asarray(lab.camera_shift))
+    distractors = int(generator.get("distractors", 2))
+    if not 0 <= distractors <= 2:
+        raise ValueError(f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks besides the "
+                         "target that the camera shows)")
+    return View(tint=tint * np.asarray(lab.tint, np.float32), camera_shift=shift + np.asarray(lab.camera_shift),
+                camera=camera, distractors=distractors, block_size=float(generator.get("block_size", 3.0)))
 
 
 def render(world: WorldState, size: int, view: View) -> np.ndarray:
@@ -172,6 +195,8 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
     scale = size / 64.0
 
     def to_pixel(xy: np.ndarray) -> tuple[float, float]:
+        if view.camera == "gripper":
+            xy = _gripper_lens(np.asarray(xy, np.float64) - world.gripper[:2])
         col = (xy[0] + 1) / 2 * (size - 1) + view.camera_shift[0] * scale
         row = (1 - (xy[1] + 1) / 2) * (size - 1) + view.camera_shift[1] * scale
         return row, col
@@ -188,14 +213,25 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
         else:
             patch[...] = color
 
-    order = sorted(range(3), key=lambda i: world.blocks[i, 2])  # lifted blocks drawn last
+    shown = [i for i in range(3) if i != world.target][:view.distractors] + [world.target]
+    # lifted blocks drawn last; at equal height the instructed block is drawn last, so it is never hidden
+    order = sorted(shown, key=lambda i: world.blocks[i, 2])
     for i in order:
-        square(to_pixel(world.blocks[i, :2]), 3.0 * scale * (1 + 0.5 * world.blocks[i, 2]), COLORS[list(COLORS)[i]])
+        square(to_pixel(world.blocks[i, :2]), view.block_size * scale * (1 + 0.5 * world.blocks[i, 2]),
+               COLORS[list(COLORS)[i]])
     x, y, z, open_ = world.gripper
     square(to_pixel(np.array([x, y])), 1.0 * scale, (60, 50, 45))  # shadow
     square(to_pixel(np.array([x, y])), (2.0 + 5.0 * z) * scale, (245, 245, 245), hollow=open_ >= 0.5)
     image *= view.tint
     return np.clip(np.round(image), 0, 255).astype(np.uint8)
+
+
+def _gripper_lens(offset: np.ndarray) -> np.ndarray:
+    """Where an xy offset (2,) from the gripper appears through the gripper camera's lens (see View)."""
+    distance = float(np.linalg.norm(offset))
+    if distance < 1e-12:
+        return np.zeros(2)
+    return offset / distance * np.tanh(distance / GRIPPER_CAMERA_SCALE)
 
 
 def report_action(canonical: np.ndarray, lab: ConfigDict, rng: np.random.Generator) -> np.ndarray:

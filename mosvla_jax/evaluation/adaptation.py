@@ -100,5 +100,21 @@ def fit_alpha(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, fit: str
         args.update(prior=table.mean(axis=0), prior_weight=float(prior_weight))
     elif fit == "lad_span":
         args.update(span=affine_span(table))
+    if args["solver"] in JITTED_SOLVERS:  # masked padding rows to a power of two: a few shapes, a few compiles
+        basis, targets, mask = _pad_rows(basis, targets, mask)
     result = solve_coefficients(basis[None], targets[None], mask[None], **args)
     return np.asarray(result.coefficients[0], np.float32), float(result.relative_residual[0])
+
+
+JITTED_SOLVERS = ("lstsq", "irls")  # compiled per input shape; every demonstration has its own length
+
+
+def _pad_rows(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pad (n, k, d_a), (n, d_a), (n,) with masked rows up to the next power of two (at least 16)."""
+    n = len(mask)
+    padded = max(16, 1 << max(n - 1, 0).bit_length())
+    extra = padded - n
+    return (np.concatenate([basis, np.zeros((extra, *basis.shape[1:]), basis.dtype)]),
+            np.concatenate([targets, np.zeros((extra, *targets.shape[1:]), targets.dtype)]),
+            np.concatenate([np.asarray(mask, bool), np.zeros(extra, bool)]))

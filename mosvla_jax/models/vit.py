@@ -120,6 +120,22 @@ class ViTBlock(nnx.Module):
         return x + (self.ls2(h) if self.ls2 is not None else h)
 
 
+def sincos_2d_position_code(side: int, width: int) -> jax.Array:
+    """A 2-D sine-cosine position code for a side x side patch grid, rows first: (side * side, width).
+
+    A quarter of the channels each hold sin(x w), cos(x w), sin(y w), cos(y w) over geometrically spaced
+    frequencies w (as in MAE); width must be a multiple of 4. Every value lies in [-1, 1].
+    """
+    if width % 4:
+        raise ValueError(f"a 2-D sine-cosine position code needs a width divisible by 4, got {width}")
+    quarter = width // 4
+    frequencies = 1.0 / (10000.0 ** (jnp.arange(quarter) / quarter))
+    ys, xs = jnp.meshgrid(jnp.arange(side, dtype=jnp.float32), jnp.arange(side, dtype=jnp.float32), indexing="ij")
+    angles_x = xs.reshape(-1, 1) * frequencies
+    angles_y = ys.reshape(-1, 1) * frequencies
+    return jnp.concatenate([jnp.sin(angles_x), jnp.cos(angles_x), jnp.sin(angles_y), jnp.cos(angles_y)], axis=1)
+
+
 class ViT(nnx.Module):
     """One Prismatic featurizer: a ViT whose features are the patch tokens of its second-to-last block.
 
@@ -169,7 +185,14 @@ class ViT(nnx.Module):
         self.embed_class = bool(cfg.class_token) and not self.num_registers
         num_pos = self.num_patches + int(self.embed_class)
         pos_init = nnx.initializers.normal(float(cfg.get("pos_embed_init_std", 0.02)))
-        self.pos_embed = nnx.Param(pos_init(rngs.params(), (1, num_pos, self.width)))
+        pos = pos_init(rngs.params(), (1, num_pos, self.width))
+        kind = str(cfg.get("pos_embed_init", "normal"))
+        if kind == "sincos":  # patches start from a 2-D sine-cosine code; a class token row keeps its draw
+            grid = sincos_2d_position_code(image_size // p, self.width)
+            pos = pos.at[0, num_pos - self.num_patches:].set(float(cfg.get("pos_embed_init_std", 1.0)) * grid)
+        elif kind != "normal":
+            raise ValueError(f"pos_embed_init={kind!r} is not an initialisation; choose 'normal' or 'sincos'")
+        self.pos_embed = nnx.Param(pos)
 
         @nnx.split_rngs(splits=self.depth)
         @nnx.vmap(in_axes=(0,), out_axes=0)

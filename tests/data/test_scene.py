@@ -5,8 +5,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from configs.tiny import get_config
 from mosvla_jax.data.labs import default_labs, lab
-from mosvla_jax.data.scene import expert_action, report_action, rollout, sample_world
+from mosvla_jax.data.scene import (
+    COLORS,
+    View,
+    expert_action,
+    render,
+    report_action,
+    rollout,
+    sample_view,
+    sample_world,
+)
 from tests.conftest import small_config
 
 
@@ -74,3 +84,57 @@ def test_held_out_labs_in_and_out_of_the_training_span(seed):
     assert residual("heldout_rot45") < 1e-5
     assert residual("heldout_rot135_inverted") < 1e-5
     assert residual("heldout_mirror") > 1e-2
+
+
+def _gripper_view(shift=(0, 0)) -> View:
+    return View(tint=np.ones(3, np.float32), camera_shift=np.asarray(shift), camera="gripper")
+
+
+def _block_centre(image: np.ndarray, color: str) -> np.ndarray:
+    """(row, col) centre of the pixels of exactly one block colour."""
+    rows, cols = np.nonzero(np.all(image == np.asarray(COLORS[color], np.uint8), axis=-1))
+    return np.array([rows.mean(), cols.mean()])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(-0.9, 0.9), st.floats(-0.9, 0.9), st.integers(0, 2**31 - 1))
+def test_gripper_camera_centres_the_gripper_and_keeps_directions(x, y, seed):
+    """The gripper camera draws the gripper at the image centre (plus the camera shift), wherever it is on the
+    table, and each block in the block's true xy direction from the gripper (the lens only compresses distance)."""
+    world = sample_world(np.random.default_rng(seed))
+    world.gripper[:2] = (x, y)
+    world.gripper[3] = 0.0  # closed: a filled square, so its pixels are easy to find
+    world.blocks[1:, :2] = world.gripper[:2]  # the other blocks hide under the gripper: only red is seen
+    image = render(world, 64, _gripper_view())
+    rows, cols = np.nonzero(np.all(image == 245, axis=-1))
+    np.testing.assert_allclose([rows.mean(), cols.mean()], [31.5, 31.5], atol=0.5)
+    red = _block_centre(image, "red")
+    offset = world.blocks[0, :2] - world.gripper[:2]
+    if np.linalg.norm(offset) > 0.3:  # far enough to be outside the gripper square
+        seen = np.array([red[1] - 31.5, 31.5 - red[0]])  # image x to the right, y up, as on the table
+        cosine = seen @ offset / np.linalg.norm(seen) / np.linalg.norm(offset)
+        assert cosine > 0.99
+
+
+def test_gripper_camera_shift_moves_the_picture_and_the_lens_saturates():
+    """A camera shift moves everything by that many pixels; a far block stays inside the image."""
+    world = sample_world(np.random.default_rng(0))
+    world.gripper[:2] = (-0.9, -0.9)
+    world.blocks[0, :2] = (0.75, 0.75)  # the farthest a block can be
+    world.blocks[1:, :2] = world.gripper[:2]  # the others hide under the gripper
+    plain, shifted = render(world, 64, _gripper_view()), render(world, 64, _gripper_view((2, -1)))
+    np.testing.assert_allclose(_block_centre(shifted, "red") - _block_centre(plain, "red"), [-1, 2])
+    row, col = _block_centre(plain, "red")
+    assert row < 16 and col > 47  # in the top-right corner of the picture ...
+    assert np.all(plain == np.asarray(COLORS["red"], np.uint8), axis=-1).sum() == 49  # ... and not cut off
+
+
+def test_unknown_camera_is_refused():
+    """A camera name that does not exist is one clear error naming the choices."""
+    generator = get_config().data.generator
+    generator.camera = "fisheye"
+    with pytest.raises(ValueError, match="top_down"):
+        sample_view(np.random.default_rng(0), default_labs().lab_rot000_g10, generator)
+    generator.camera, generator.distractors = "gripper", 3
+    with pytest.raises(ValueError, match="distractors"):
+        sample_view(np.random.default_rng(0), default_labs().lab_rot000_g10, generator)

@@ -38,6 +38,8 @@ from mosvla_jax.evaluation.closed_loop import (
 )
 
 GENERATOR = get_config("mos_vla").data.generator
+# the hash guards the top-down pictures of the data before the camera options existed
+GENERATOR.camera, GENERATOR.block_size, GENERATOR.distractors = "top_down", 3.0, 2
 LABS = default_labs()
 TRAIN_LAB = "lab_rot270_g06_inv"  # a training lab with every non-trivial part: rotation, gain and gripper flip
 HELD_OUT_LAB = "heldout_rot135_inverted"

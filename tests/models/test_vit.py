@@ -9,7 +9,7 @@ from scipy.special import erf
 
 from configs.tiny import get_config
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.models.vit import ViT, ViTBlock
+from mosvla_jax.models.vit import ViT, ViTBlock, sincos_2d_position_code
 
 jax.config.update("jax_default_matmul_precision", "highest")
 
@@ -120,3 +120,31 @@ def test_bad_inputs_are_refused(cfg, dino):
         dino(_images(size=24))
     with pytest.raises(ValueError, match="patch_size"):
         ViT(cfg.vision.dino, 30, rngs=nnx.Rngs(0))
+
+
+def test_sincos_position_code_separates_rows_and_columns():
+    """The 2-D sine-cosine code: values in [-1, 1], one distinct row per patch, and the x quarter of the channels
+    depends only on the column, the y quarter only on the row (grid rows first)."""
+    code = np.asarray(sincos_2d_position_code(4, 32))
+    assert code.shape == (16, 32) and np.abs(code).max() <= 1.0
+    assert len(np.unique(code.round(6), axis=0)) == 16
+    grid = code.reshape(4, 4, 32)
+    np.testing.assert_allclose(grid[:, :, :16], np.broadcast_to(grid[:1, :, :16], grid[:, :, :16].shape), atol=1e-6)
+    np.testing.assert_allclose(grid[:, :, 16:], np.broadcast_to(grid[:, :1, 16:], grid[:, :, 16:].shape), atol=1e-6)
+    with pytest.raises(ValueError, match="divisible by 4"):
+        sincos_2d_position_code(4, 30)
+
+
+def test_sincos_init_fills_the_patch_rows(cfg):
+    """pos_embed_init="sincos" starts the patch rows of the position embedding at std x the code; an unknown
+    initialisation name is refused."""
+    vit_cfg = cfg.vision.dino.copy_and_resolve_references()
+    vit_cfg.pos_embed_init, vit_cfg.pos_embed_init_std = "sincos", 0.5
+    vit = ViT(vit_cfg, cfg.image_size, rngs=nnx.Rngs(0))
+    side = cfg.image_size // vit_cfg.patch_size
+    pos = np.asarray(vit.pos_embed[...])[0]
+    np.testing.assert_allclose(pos[-side * side:], 0.5 * np.asarray(sincos_2d_position_code(side, vit_cfg.width)),
+                               atol=1e-6)
+    vit_cfg.pos_embed_init = "zeros"
+    with pytest.raises(ValueError, match="sincos"):
+        ViT(vit_cfg, cfg.image_size, rngs=nnx.Rngs(0))

@@ -51,7 +51,10 @@ OVERRIDES = {
     "train.steps": 20, "train.batch_size": 16, "train.log_every": 4, "train.checkpoint_every": 20,
     "calibration.every": 8, "calibration.buffer_size": 32, "calibration.forward_batch": 32,
     "mesh.min_shard_size": 1024, "model.llm.depth": 1, "model.head.num_blocks": 1,  # less to compile
-    "train.l2_warmup_steps": 0, "train.gram_weight": 1e-2,  # small_config's recipe, for the configs/tiny.py child
+    "train.l2_warmup_steps": 0, "train.l2_blend_steps": 0, "train.gram_weight": 1e-2,  # small_config's recipe
+    # timm's position init: with the tiny default's std 1.0 the float differences of the 8-device and 1-device
+    # programs grow to 1.7e-3 (relative loss) by step 20 (measured), more than the 1e-4 this comparison asks
+    "model.vision.dino.pos_embed_init_std": 0.02, "model.vision.siglip.pos_embed_init_std": 0.02,
 }
 
 

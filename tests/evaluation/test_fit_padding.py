@@ -1,0 +1,29 @@
+"""fit_alpha pads the rows it hands a jitted solver; the padding must not change the fit."""
+
+import numpy as np
+import pytest
+
+from mosvla_jax.evaluation.adaptation import _pad_rows, fit_alpha
+from mosvla_jax.skills import solve_coefficients
+
+
+@pytest.mark.parametrize("n", [5, 16, 37])
+def test_padded_lstsq_fit_equals_the_plain_one(n):
+    """Least squares on rows padded to a power of two (masked) gives the unpadded coefficients and residual."""
+    rng = np.random.default_rng(n)
+    basis = rng.normal(size=(n, 4, 7)).astype(np.float32)
+    targets = rng.normal(size=(n, 7)).astype(np.float32)
+    mask = np.ones(n, bool)
+    mask[0] = False
+    table = rng.normal(size=(3, 4)).astype(np.float32)
+    alpha, residual = fit_alpha(basis, targets, mask, "lstsq", table, 1.0, "highs")
+    plain = solve_coefficients(basis[None], targets[None], mask[None], solver="lstsq")
+    np.testing.assert_allclose(alpha, np.asarray(plain.coefficients[0]), rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(residual, float(plain.relative_residual[0]), rtol=1e-5)
+
+
+def test_pad_rows_shapes():
+    """Rows are padded with masked zeros up to the next power of two, at least 16."""
+    basis, targets, mask = _pad_rows(np.ones((17, 2, 3)), np.ones((17, 3)), np.ones(17, bool))
+    assert basis.shape == (32, 2, 3) and targets.shape == (32, 3) and mask.sum() == 17 and not mask[17:].any()
+    assert _pad_rows(np.ones((3, 2, 3)), np.ones((3, 3)), np.ones(3, bool))[2].shape == (16,)
