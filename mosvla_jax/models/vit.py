@@ -141,8 +141,9 @@ class ViT(nnx.Module):
 
     Args:
       cfg: one entry of `config.model.vision` (width, depth, heads, mlp_dim, patch_size, num_registers,
-        class_token, layerscale, mean, std, norm_eps; optional pos_embed_init_std (timm's 0.02) and
-        layerscale_init (timm's 1e-5), initialisation scales for randomly initialised models).
+        class_token, layerscale, mean, std, norm_eps; optional pos_embed_init_std (timm's 0.02),
+        pos_embed_init ("normal", or "sincos": the patch rows start at pos_embed_init_std, default 1.0, times
+        `sincos_2d_position_code`) and layerscale_init (timm's 1e-5), for randomly initialised models).
       image_size: side of the square input images (pixels); must be a multiple of `cfg.patch_size`.
       dtype: compute dtype name ("float32" / "bfloat16"); parameters are always float32.
       remat: rematerialise each block in the backward pass.
