@@ -28,7 +28,7 @@ BASE = {
     "data.generator.camera": "top_down", "data.generator.block_size": 3.0, "data.generator.train_episodes": 48,
     "model.vision.dino.pos_embed_init_std": 0.02, "model.vision.siglip.pos_embed_init_std": 0.02,
     "train.steps": 500, "train.l2_warmup_steps": 300, "train.l2_blend_steps": 0,
-    "calibration.every": 16, "calibration.buffer_size": 512,
+    "calibration.every": 16, "calibration.buffer_size": 512, "calibration.one_hot_warmup_steps": 0,
 }
 # name: (method, training labs (None = all eight), overrides)
 VARIANTS: dict[str, tuple[str, tuple[str, ...] | None, dict]] = {

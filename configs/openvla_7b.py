@@ -44,12 +44,13 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.log_every = 10
     c.train.checkpoint_every = 500
     c.calibration.forward_batch = 64
-    # The paper's schedule and loss, not the tiny CPU run's shortcuts: L1 from the first step, the table
-    # re-fitted every 16 steps on 512 samples per dataset, timm's position-embedding init for random weights.
+    # The paper's schedule and loss, not the tiny CPU run's shortcuts: L1 from the first step, the table re-fitted
+    # every 16 steps on 512 samples per dataset from step 0, timm's position-embedding init for random weights.
     c.train.l2_warmup_steps = 0
     c.train.l2_blend_steps = 0
     c.calibration.every = 16
     c.calibration.buffer_size = 512
+    c.calibration.one_hot_warmup_steps = 0
     for vit in (c.model.vision.dino, c.model.vision.siglip):
         vit.pos_embed_init_std = 0.02
     return c

@@ -43,6 +43,7 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     config.train.l2_warmup_steps = 0
     config.train.l2_blend_steps = 0
     config.calibration.every = 16
+    config.calibration.one_hot_warmup_steps = 0  # the paper's schedule; the warm-up has test_warmup_tables.py
     config.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0
     config.train.checkpoint_every = 40
     config.calibration.buffer_size = 128

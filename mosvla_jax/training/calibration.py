@@ -26,15 +26,30 @@ def evaluate_basis(basis_fn: Callable[[dict], jax.Array], frames: FrameSet, indi
     return np.concatenate(outputs)
 
 
+def weight_dimensions(basis: np.ndarray, targets: np.ndarray, dim_weights: np.ndarray | None
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """Scale action dimension d of basis (..., k, d_a) and targets (..., d_a) by dim_weights[d] (d_a,).
+
+    An L1 fit of the scaled arrays minimises sum_d w_d |y_d - sum_i a_i g_id|. Weights of 0 drop a dimension;
+    None returns the arrays unchanged.
+    """
+    if dim_weights is None:
+        return basis, targets
+    weights = np.asarray(dim_weights, np.float32)
+    return basis * weights, targets * weights
+
+
 def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[FrameSet],
                     buffers: list[tuple[np.ndarray, np.ndarray]], *, solver: str, batch_size: int,
-                    warm_start: np.ndarray | None = None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+                    warm_start: np.ndarray | None = None, dim_weights: np.ndarray | None = None
+                    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Recompute the coefficient table: one least-absolute-error fit per dataset on its buffer.
 
     Args:
       basis_fn: batch -> basis (B, k, d_a); frame_sets: D datasets; buffers: per dataset (indices (m,), mask (m,)).
       solver: a name in mosvla_jax.skills.SOLVERS; batch_size: samples per forward pass.
       warm_start: (D, k) previous table; the on-device "irls" solver starts from it, the others ignore it.
+      dim_weights: optional (d_a,) >= 0; the fit minimises sum_d w_d |residual_d| (None: all ones, the paper's).
     Returns:
       coefficients (D, k) float32 and diagnostics (each (D,)): "objective", "relative_residual".
     """
@@ -42,6 +57,7 @@ def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[Fram
     basis = np.stack([evaluate_basis(basis_fn, f, idx, batch_size) for f, (idx, _) in pairs])
     targets = np.stack([f.actions[idx] for f, (idx, _) in pairs])
     mask = np.stack([m for _, m in buffers])
+    basis, targets = weight_dimensions(basis, targets, dim_weights)
     result = solve_coefficients(basis, targets, mask, solver=solver, warm_start=warm_start)
     diagnostics = {"objective": np.asarray(result.objective), "relative_residual": np.asarray(result.relative_residual)}
     return np.asarray(result.coefficients, np.float32), diagnostics
@@ -49,7 +65,8 @@ def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[Fram
 
 def calibrate_table_across_processes(basis_fn: Callable[[jax.Array], jax.Array], frame_sets: list[FrameSet],
                                      buffers: list[tuple[np.ndarray, np.ndarray]], batch_sharding: Any, *,
-                                     solver: str, batch_size: int, warm_start: np.ndarray | None = None
+                                     solver: str, batch_size: int, warm_start: np.ndarray | None = None,
+                                     dim_weights: np.ndarray | None = None
                                      ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """`calibrate_table` split over the processes of a multi-host run, as the paper does: process p forwards
     and solves only the datasets d with d % process_count == p, then the table is gathered so that every
@@ -83,7 +100,8 @@ def calibrate_table_across_processes(basis_fn: Callable[[jax.Array], jax.Array],
         masks.append(mask)
     start_table = None if warm_start is None else np.asarray(warm_start)[[hosted[min(s, len(hosted) - 1)]
                                                                           for s in range(slots)]]
-    result = solve_coefficients(np.stack(basis), np.stack(targets), np.stack(masks), solver=solver,
+    weighted_basis, weighted_targets = weight_dimensions(np.stack(basis), np.stack(targets), dim_weights)
+    result = solve_coefficients(weighted_basis, weighted_targets, np.stack(masks), solver=solver,
                                 warm_start=start_table)
     gathered = {name: allgather(np.asarray(value)) for name, value in (
         ("coefficients", result.coefficients), ("objective", result.objective),

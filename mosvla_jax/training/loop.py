@@ -93,7 +93,15 @@ def train(config: ConfigDict, data: TrainingData | None = None,
         raise InvalidInputError(f"config.calibration.one_hot_warmup_steps needs one basis function per training "
                                 f"dataset: model.head.num_basis={config.model.head.num_basis} < {len(names)} "
                                 "datasets; raise num_basis or set one_hot_warmup_steps=0")
+    weighted_steps = int(config.calibration.get("warmup_dim_weights_steps", 0))
+    warmup_weights = np.asarray(config.calibration.get("warmup_dim_weights", ()), np.float32)
+    if weighted_steps > 0 and warmup_weights.shape != (config.model.action_dim,):
+        raise InvalidInputError(f"config.calibration.warmup_dim_weights needs {config.model.action_dim} weights (one "
+                                f"per action dimension), got {tuple(warmup_weights.tolist())}")
     on_device = bool(config.calibration.get("on_device", False))
+    if on_device and weighted_steps > 0:
+        raise InvalidInputError("config.calibration.warmup_dim_weights_steps is not supported with "
+                                "calibration.on_device; set one of them off")
     if on_device:
         if config.calibration.solver != "irls":
             raise InvalidInputError(f"config.calibration.on_device needs calibration.solver='irls' (the on-device "
@@ -110,16 +118,17 @@ def train(config: ConfigDict, data: TrainingData | None = None,
             calibrated = True
             return {"objective": distributed.local_rows(result.objective),
                     "relative_residual": distributed.local_rows(result.relative_residual)}
+        weights = warmup_weights if step < weighted_steps else None
         if process_count == 1:
             coefficients, diagnostics = calibrate_table(
                 lambda batch: basis_fn(train_state.state, batch), frame_sets, buffers,
                 solver=config.calibration.solver, batch_size=config.calibration.forward_batch,
-                warm_start=coefficients if calibrated else None)
+                warm_start=coefficients if calibrated else None, dim_weights=weights)
         else:
             coefficients, diagnostics = calibrate_table_across_processes(
                 lambda batch: basis_fn(train_state.state, batch), frame_sets, buffers, calibration_sharding,
                 solver=config.calibration.solver, batch_size=config.calibration.forward_batch // process_count,
-                warm_start=coefficients if calibrated else None)
+                warm_start=coefficients if calibrated else None, dim_weights=weights)
         calibrated = True
         return diagnostics
 
@@ -136,7 +145,8 @@ def train(config: ConfigDict, data: TrainingData | None = None,
         if uses_coefficients(config) and one_hot:
             coefficients = np.eye(len(names), config.model.head.num_basis, dtype=np.float32)
             needs_calibration = True
-        elif uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0):
+        elif uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0
+                                            or step == weighted_steps):
             t0 = time.time()
             diagnostics = recalibrate()
             calibration_seconds += time.time() - t0

@@ -49,7 +49,7 @@ def _train_command(data_dir: Path, workdir: Path) -> list[str]:
     overrides = {
         "data.data_dir": data_dir, "workdir": workdir, "train.steps": 48, "train.batch_size": 16,
         "train.checkpoint_every": 16, "train.keep_checkpoints": 5, "train.log_every": 16,
-        "calibration.buffer_size": 64, "calibration.forward_batch": 64,
+        "calibration.buffer_size": 64, "calibration.forward_batch": 64, "calibration.one_hot_warmup_steps": 0,
     }
     flags = [f"--config.{key}={value}" for key, value in overrides.items()]
     return [sys.executable, "train.py", "--config", "configs/tiny.py", *flags]

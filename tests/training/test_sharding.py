@@ -52,6 +52,7 @@ OVERRIDES = {
     "calibration.every": 8, "calibration.buffer_size": 32, "calibration.forward_batch": 32,
     "mesh.min_shard_size": 1024, "model.llm.depth": 1, "model.head.num_blocks": 1,  # less to compile
     "train.l2_warmup_steps": 0, "train.l2_blend_steps": 0, "train.gram_weight": 1e-2,  # small_config's recipe
+    "calibration.one_hot_warmup_steps": 0,
     # timm's position init: with the tiny default's std 1.0 the float differences of the 8-device and 1-device
     # programs grow to 1.7e-3 (relative loss) by step 20 (measured), more than the 1e-4 this comparison asks
     "model.vision.dino.pos_embed_init_std": 0.02, "model.vision.siglip.pos_embed_init_std": 0.02,
