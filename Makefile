@@ -11,16 +11,25 @@ export PYTHONUNBUFFERED := 1
 
 SEEDS ?= 0 1 2
 
-.PHONY: run test venv data train eval lint clean seeds
+.PHONY: run test venv venv-test data train eval lint clean seeds
 
+# make run needs the package's own dependencies only; make test adds the [test] extras (the PyTorch references
+# of the parity tests, pytest, ruff, the notebook runner), which would double the download of a fresh make run
 $(VENV)/.installed: pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -m pip install --quiet -e . 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import mosvla_jax, jax, flax, tensorflow_datasets, cvxpy"
 	touch $@
 
+$(VENV)/.installed-test: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -c "import pytest, hypothesis, torch, timm, transformers"
+	touch $@
+
 venv: $(VENV)/.installed
+
+venv-test: $(VENV)/.installed-test
 
 data: venv
 	$(PY) -m mosvla_jax.data.generate --config $(CONFIG)
@@ -43,7 +52,7 @@ seeds: data
 	    --closed_loop --output_dir runs/seeds/$$seed/eval || exit 1; \
 	done
 
-lint: venv
+lint: venv-test
 	$(VENV)/bin/ruff check .
 
 test: lint

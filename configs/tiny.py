@@ -100,10 +100,10 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
 
     # ---------------------------------------------------------------- training
     c.train = ConfigDict()
-    # MoS-VLA: 800 one-hot warm-up steps, then 400 of the method (calibration.one_hot_warmup_steps). The baseline
+    # MoS-VLA: 1200 one-hot warm-up steps, then 400 of the method (calibration.one_hot_warmup_steps). The baseline
     # stops at 800: its val L1 is no better at 1200 (0.190 against 0.185; it cannot tell the labs apart, more
     # steps only fit the training frames), and make run must finish in 15 minutes (benchmarks/README.md).
-    c.train.steps = 1200 if method == "mos_vla" else 800
+    c.train.steps = 1600 if method == "mos_vla" else 800
     c.train.batch_size = 64  # global batch
     c.train.learning_rate = 1e-3
     c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
@@ -154,9 +154,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # Why 800 here: LAD fits on a basis that cannot yet see are set by the z and gripper dimensions, which labs
     # differing only by rotation share, so their xy gradients cancel and the xy direction is never learned
     # (95 degrees median error after 800 LAD steps, 90 = chance). One head per lab learns it (38-59 degrees at
-    # 800), and LAD keeps and improves it from there (32-43 at 1200); from 400 one-hot steps it does not
-    # (benchmarks/README.md, "Third round").
-    c.calibration.one_hot_warmup_steps = 800 if method == "mos_vla" else 0
+    # 800), and LAD keeps and improves it from 600 or more one-hot steps (20-22 degrees at 1200 + 400), not from
+    # 400 (benchmarks/README.md, "Third round").
+    c.calibration.one_hot_warmup_steps = 1200 if method == "mos_vla" else 0
     # For this many first steps the LAD fit weighs action dimension d by warmup_dim_weights[d] (d_a weights; 0
     # drops it), then the paper's unweighted fit. 0 = off.
     c.calibration.warmup_dim_weights_steps = 0

@@ -1,10 +1,15 @@
 """A policy from basis functions: pi(s) = sum_i alpha[i] * g_i(s)."""
 
-import jax.numpy as jnp
+from typing import Any
+
+from mosvla_jax.skills.solvers.problem import array_module
 
 
-def combine(coefficients: jnp.ndarray, basis: jnp.ndarray) -> jnp.ndarray:
+def combine(coefficients: Any, basis: Any) -> Any:
     """Combine basis outputs with one scalar coefficient per basis function, shared by all action dims.
+
+    Numpy inputs stay in numpy (evaluation and rollouts call this with ever-changing row counts, and a jax
+    einsum outside jit compiles once per shape); any jax input, traced or not, gives a jax result.
 
     Args:
       coefficients: (..., k), broadcast against the leading axes of `basis`, e.g. (B, k) per sample or (k,).
@@ -12,4 +17,4 @@ def combine(coefficients: jnp.ndarray, basis: jnp.ndarray) -> jnp.ndarray:
     Returns:
       Actions (..., d_a).
     """
-    return jnp.einsum("...k,...kd->...d", coefficients, basis)
+    return array_module(coefficients, basis).einsum("...k,...kd->...d", coefficients, basis)

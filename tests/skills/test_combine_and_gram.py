@@ -1,5 +1,6 @@
 """combine() and the Gram regulariser on hand-worked examples."""
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 from hypothesis import given, settings
@@ -18,6 +19,18 @@ def test_combine_shapes_and_values():
     np.testing.assert_allclose(out[1], 2 * basis[1, 2])
     shared = combine(jnp.array([1.0, -1.0, 0.5]), basis)  # one alpha for every sample
     np.testing.assert_allclose(shared, basis[:, 0] - basis[:, 1] + 0.5 * basis[:, 2])
+
+
+def test_combine_keeps_numpy_in_numpy_and_jax_in_jax():
+    basis = np.arange(2 * 3 * 4, dtype=np.float32).reshape(2, 3, 4)
+    alpha = np.array([1.0, -1.0, 0.5], np.float32)
+    on_host = combine(alpha, basis)
+    assert isinstance(on_host, np.ndarray)  # no jax dispatch, so no compile per row count
+    on_device = combine(jnp.asarray(alpha), basis)
+    assert isinstance(on_device, jax.Array)
+    np.testing.assert_allclose(on_host, np.asarray(on_device), rtol=1e-6)
+    traced = jax.jit(combine)(alpha, basis)
+    np.testing.assert_allclose(on_host, np.asarray(traced), rtol=1e-6)
 
 
 def test_gram_hand_example():
