@@ -5,7 +5,8 @@
 
 Prints one line per eval folder and writes benchmarks/results/seeds.json: the mean median-L1 of the training
 labs and of each in-span held-out lab (one-shot, 512 samples, baseline), the ratios the issue targets, the
-one-shot residuals, and the closed-loop success of each method on the in-span held-out labs.
+one-shot residuals and unexplained shares (the span diagnostic), and the closed-loop success of each method on
+the in-span held-out labs.
 """
 
 from __future__ import annotations
@@ -26,8 +27,10 @@ def summarise(eval_dir: Path) -> dict[str, float]:
     fits = {r["fit"] for r in rows} - {"none"}
     main = "lad_prior" if "lad_prior" in fits else sorted(fits)[0]
     l1 = {(r["dataset"], r["calibration"]): float(r["l1"]) for r in rows if r["fit"] in (main, "none")}
-    residual = {r["dataset"]: float(r["relative_residual"]) for r in rows
-                if r["fit"] == main and r["calibration"] == "one_shot"}
+    one_shot = [r for r in rows if r["fit"] == main and r["calibration"] == "one_shot"]
+    residual = {r["dataset"]: float(r["relative_residual"]) for r in one_shot}
+    # the span diagnostic (folders written before it existed have no unexplained column)
+    unexplained = {r["dataset"]: float(r.get("unexplained") or "nan") for r in one_shot}
     train = sorted({r["dataset"] for r in rows if r["held_out"] == "false"})
     out = {"train_one_shot": np.mean([l1[(n, "one_shot")] for n in train]),
            "train_samples512": np.mean([l1[(n, "samples512")] for n in train]),
@@ -37,7 +40,10 @@ def summarise(eval_dir: Path) -> dict[str, float]:
         out[f"{name}_one_shot_over_baseline"] = l1[(name, "one_shot")] / l1[(name, "none")]
         out[f"{name}_512_over_baseline"] = l1[(name, "samples512")] / l1[(name, "none")]
         out[f"{name}_residual"] = residual[name]
+        out[f"{name}_unexplained"] = unexplained[name]
     out["heldout_mirror_residual"] = residual["heldout_mirror"]
+    out["heldout_mirror_unexplained"] = unexplained["heldout_mirror"]
+    out["train_unexplained_max"] = max(unexplained[n] for n in train)
     loop_path = eval_dir / "closed_loop.csv"
     if loop_path.exists():
         loop = [r for r in csv.DictReader(loop_path.open()) if r["dataset"] in IN_SPAN]

@@ -106,6 +106,29 @@ def fit_alpha(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, fit: str
     return np.asarray(result.coefficients[0], np.float32), float(result.relative_residual[0])
 
 
+def unexplained_share(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, alpha: np.ndarray) -> float:
+    """The span diagnostic of one fit: the share of the samples' spread that alpha leaves unexplained.
+
+    sum |y - sum_i alpha_i g_i| / sum |y - median(y)| over the valid samples, the median taken per action
+    dimension: 0 for an exact fit, 1 for a fit no better than the best constant action (an L1 analogue of
+    1 - R^2). Unlike the solver's relative residual (divided by sum |y|), it does not depend on where a lab's
+    actions sit (an inverted gripper reports 1 where another lab reports 0) or on its gain.
+
+    Args:
+      basis: (n, k, d_a); targets: (n, d_a); mask: (n,) bool; alpha: (k,).
+    Returns:
+      The share (a float >= 0; above 1 when a constant would fit better); 0 when the valid targets are constant
+      and fitted exactly, inf when they are constant and not.
+    """
+    rows = np.asarray(mask, bool)
+    y = np.asarray(targets, np.float64)[rows]
+    error = np.abs(y - np.einsum("k,nkd->nd", np.asarray(alpha, np.float64), np.asarray(basis, np.float64)[rows]))
+    spread = np.abs(y - np.median(y, axis=0)).sum()
+    if spread == 0:
+        return 0.0 if error.sum() == 0 else float("inf")
+    return float(error.sum() / spread)
+
+
 JITTED_SOLVERS = ("lstsq", "irls")  # compiled per input shape; every demonstration has its own length
 
 

@@ -13,7 +13,13 @@ import numpy as np
 
 from mosvla_jax.data.frames import FrameSet
 from mosvla_jax.data.scene import task_family
-from mosvla_jax.evaluation.adaptation import CalibrationSet, draw_calibration, episode_tasks, fit_alpha
+from mosvla_jax.evaluation.adaptation import (
+    CalibrationSet,
+    draw_calibration,
+    episode_tasks,
+    fit_alpha,
+    unexplained_share,
+)
 from mosvla_jax.evaluation.trained_run import TrainedRun
 from mosvla_jax.skills import combine
 from mosvla_jax.training.calibration import evaluate_basis
@@ -34,6 +40,7 @@ class ResultRow:
     draws: int = 1
     fit: str = "none"
     relative_residual: float = float("nan")
+    unexplained: float = float("nan")  # median over the draws of adaptation.unexplained_share
 
 
 def frame_tasks(frames: FrameSet) -> np.ndarray:
@@ -86,13 +93,14 @@ class Adapted:
     tasks: list[str | None]
     l1s: np.ndarray
     residuals: np.ndarray
+    unexplained: np.ndarray
     num_calib: int
 
 
 def adapt(run: TrainedRun, lab: LabBasis, calibration: CalibrationSet, fit: str, draws: int) -> Adapted:
     """Fit `draws` draws of one calibration set with `fit` and score each on the val split."""
     seed = run.config.seed + 1  # a different draw from the training buffers
-    alphas, tasks, l1s, residuals, used = [], [], [], [], []
+    alphas, tasks, l1s, residuals, unexplained, used = [], [], [], [], [], []
     for draw in range(draws):
         indices, mask, task = draw_calibration(lab.train.name, lab.train.episode_ids, lab.train_tasks, calibration,
                                                draw, seed, run.config.eval.one_shot_min_steps)
@@ -102,9 +110,10 @@ def adapt(run: TrainedRun, lab: LabBasis, calibration: CalibrationSet, fit: str,
         tasks.append(task)
         l1s.append(lab.val_l1(alpha, task))
         residuals.append(residual)
+        unexplained.append(unexplained_share(lab.train_basis[indices], lab.train.actions[indices], mask, alpha))
         used.append(int(mask.sum()))
     return Adapted(calibration, fit, np.stack(alphas), tasks, np.asarray(l1s), np.asarray(residuals),
-                   int(np.median(used)))
+                   np.asarray(unexplained), int(np.median(used)))
 
 
 def result_row(name: str, held_out: bool, method: str, adapted: Adapted) -> ResultRow:
@@ -113,7 +122,8 @@ def result_row(name: str, held_out: bool, method: str, adapted: Adapted) -> Resu
     return ResultRow(dataset=name, held_out=held_out, method=method, calibration=adapted.calibration.name,
                      num_calib=adapted.num_calib, l1=float(median), l1_q25=float(q25), l1_q75=float(q75),
                      draws=len(adapted.l1s), fit=adapted.fit,
-                     relative_residual=float(np.median(adapted.residuals)))
+                     relative_residual=float(np.median(adapted.residuals)),
+                     unexplained=float(np.median(adapted.unexplained)))
 
 
 def baseline_row(run: TrainedRun, name: str, held_out: bool, lab: LabBasis) -> ResultRow:

@@ -24,7 +24,7 @@ from mosvla_jax.evaluation.closed_loop import (  # noqa: E402
 from mosvla_jax.evaluation.l1_table import ResultRow  # noqa: E402
 
 COLUMNS = ("dataset", "held_out", "method", "calibration", "num_calib", "l1", "l1_q25", "l1_q75", "draws", "fit",
-           "relative_residual")
+           "relative_residual", "unexplained")
 TABLE_CALIBRATIONS = ("samples512", "one_shot", "none")  # the columns of the main table, when present
 
 
@@ -39,41 +39,44 @@ def main_rows(rows: list[ResultRow], fit: str) -> list[ResultRow]:
 
 def write_csv(rows: list[ResultRow], path: Path) -> None:
     """results.csv: one line per (dataset, method, calibration, fit) with the columns of COLUMNS; l1 is the median
-    over the draws, l1_q25 / l1_q75 its quartiles, relative_residual the median residual of the fits."""
+    over the draws, l1_q25 / l1_q75 its quartiles, relative_residual the median of the fits' sum|residual| /
+    sum|y|, unexplained the median of their unexplained shares (adaptation.unexplained_share)."""
     with path.open("w", newline="") as handle:
         writer = csv.DictWriter(handle, fieldnames=COLUMNS)
         writer.writeheader()
         for row in rows:
             record = dataclasses.asdict(row)
             record["held_out"] = str(row.held_out).lower()
-            for key in ("l1", "l1_q25", "l1_q75", "relative_residual"):
+            for key in ("l1", "l1_q25", "l1_q75", "relative_residual", "unexplained"):
                 record[key] = f"{record[key]:.6f}"
             writer.writerow(record)
 
 
 def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None = TABLE_CALIBRATIONS) -> str:
     """A markdown table: one line per dataset, one column per method variant (only the `calibrations` given,
-    None for all), median L1 (lower is better), and the median relative residual of the one-shot fits (the span
-    diagnostic: high when a lab's demonstrations do not lie in the learned span)."""
+    None for all), median L1 (lower is better), and two diagnostics of the one-shot fits (medians): the relative
+    residual sum|r| / sum|y| and the unexplained share sum|r| / sum|y - median(y)| (the span diagnostic: high
+    when a lab's demonstrations do not lie in the learned span; see adaptation.unexplained_share)."""
     if calibrations is not None:
         rows = [r for r in rows if r.calibration in calibrations]
     variants = list(dict.fromkeys(_variant(r) for r in rows))
     datasets = list(dict.fromkeys(r.dataset for r in sorted(rows, key=lambda r: (r.held_out, r.dataset))))
     value = {(r.dataset, _variant(r)): r.l1 for r in rows}
     held = {r.dataset: r.held_out for r in rows}
-    residual = {r.dataset: r.relative_residual for r in rows if r.calibration == "one_shot"}
-    lines = ["| dataset | held out | " + " | ".join(variants) + " | one-shot residual |",
-             "|---|---|" + "---|" * (len(variants) + 1)]
+    one_shot = {r.dataset: r for r in rows if r.calibration == "one_shot"}
+    lines = ["| dataset | held out | " + " | ".join(variants) + " | one-shot residual | one-shot unexplained |",
+             "|---|---|" + "---|" * (len(variants) + 2)]
     for name in datasets:
         cells = [f"{value[(name, v)]:.4f}" if (name, v) in value else "" for v in variants]
-        cells.append(f"{residual[name]:.3f}" if name in residual else "")
+        cells.append(f"{one_shot[name].relative_residual:.3f}" if name in one_shot else "")
+        cells.append(f"{one_shot[name].unexplained:.3f}" if name in one_shot else "")
         lines.append(f"| {name} | {'yes' if held[name] else 'no'} | " + " | ".join(cells) + " |")
     for label, keep in (("mean (training labs)", False), ("mean (held-out labs)", True)):
         cells = []
         for v in variants:
             vals = [value[(n, v)] for n in datasets if held[n] == keep and (n, v) in value]
             cells.append(f"{np.mean(vals):.4f}" if vals else "")
-        lines.append(f"| **{label}** | | " + " | ".join(cells) + " | |")
+        lines.append(f"| **{label}** | | " + " | ".join(cells) + " | | |")
     return "\n".join(lines)
 
 
@@ -168,8 +171,8 @@ def write_report(rows: list[ResultRow], output_dir: Path, fit: str = "lad",
         text += ["", "## Closed-loop success", "", closed_loop_markdown(closed_loop)]
     if rollouts:
         # the held-out lab whose one-shot fits lie best in the learned span (the mirror lab lies outside it)
-        residual = {r.dataset: r.relative_residual for r in main if r.calibration == "one_shot"}
-        name = min(sorted(rollouts), key=lambda n: residual.get(n, np.inf))
+        unexplained = {r.dataset: r.unexplained for r in main if r.calibration == "one_shot"}
+        name = min(sorted(rollouts), key=lambda n: unexplained.get(n, np.inf))
         strips = {label: per_task[0].episode(0) for label, per_task in rollouts[name].items()}
         instruction = next(iter(rollouts[name].values()))[0].instructions[0]
         paths["filmstrip"] = output_dir / "closed_loop.png"

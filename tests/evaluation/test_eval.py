@@ -36,6 +36,7 @@ def test_mos_vla_beats_baseline_on_in_span_held_out_labs(trained_runs, tmp_path)
         assert int(demos2["num_calib"]) > int(one_shot["num_calib"])
         assert float(one_shot["l1_q25"]) <= float(one_shot["l1"]) <= float(one_shot["l1_q75"])
         assert 0.0 < float(one_shot["relative_residual"]) < 2.0
+        assert 0.0 < float(one_shot["unexplained"]) < 2.0
         assert int(main[(name, "samples128")]["num_calib"]) == 128
     assert np.isfinite([float(r["l1"]) for r in records]).all()
 
