@@ -29,8 +29,10 @@ def summarise(eval_dir: Path) -> dict[str, float]:
     l1 = {(r["dataset"], r["calibration"]): float(r["l1"]) for r in rows if r["fit"] in (main, "none")}
     one_shot = [r for r in rows if r["fit"] == main and r["calibration"] == "one_shot"]
     residual = {r["dataset"]: float(r["relative_residual"]) for r in one_shot}
-    # the span diagnostic (folders written before it existed have no unexplained column)
-    unexplained = {r["dataset"]: float(r.get("unexplained") or "nan") for r in one_shot}
+    # the span diagnostic (folders written before it existed have no unexplained column), of one demonstration
+    # and of 512 samples: one straight demonstration cannot show a reflection, many samples can
+    unexplained = {(r["dataset"], r["calibration"]): float(r.get("unexplained") or "nan") for r in rows
+                   if r["fit"] == main and r["calibration"] in ("one_shot", "samples512")}
     train = sorted({r["dataset"] for r in rows if r["held_out"] == "false"})
     out = {"train_one_shot": np.mean([l1[(n, "one_shot")] for n in train]),
            "train_samples512": np.mean([l1[(n, "samples512")] for n in train]),
@@ -40,10 +42,11 @@ def summarise(eval_dir: Path) -> dict[str, float]:
         out[f"{name}_one_shot_over_baseline"] = l1[(name, "one_shot")] / l1[(name, "none")]
         out[f"{name}_512_over_baseline"] = l1[(name, "samples512")] / l1[(name, "none")]
         out[f"{name}_residual"] = residual[name]
-        out[f"{name}_unexplained"] = unexplained[name]
     out["heldout_mirror_residual"] = residual["heldout_mirror"]
-    out["heldout_mirror_unexplained"] = unexplained["heldout_mirror"]
-    out["train_unexplained_max"] = max(unexplained[n] for n in train)
+    for calibration in ("one_shot", "samples512"):
+        for name in (*IN_SPAN, "heldout_mirror"):
+            out[f"{name}_unexplained_{calibration}"] = unexplained[(name, calibration)]
+        out[f"train_unexplained_{calibration}_max"] = max(unexplained[(n, calibration)] for n in train)
     loop_path = eval_dir / "closed_loop.csv"
     if loop_path.exists():
         loop = [r for r in csv.DictReader(loop_path.open()) if r["dataset"] in IN_SPAN]

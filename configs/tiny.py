@@ -107,6 +107,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.batch_size = 64  # global batch
     c.train.learning_rate = 1e-3
     c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
+    c.train.lr_decay_steps = 0  # >0: the rate falls linearly to 0 over the last this many steps (0: constant)
     # weight of sum_ij (<g_i,g_j> - delta_ij)^2; at 1e-2 it stalls even a single lab's learning (benchmarks/README)
     c.train.gram_weight = 1e-4 if method == "mos_vla" else 0.0
     # the action term is the mean squared error for this many first steps, then the mean L1 (the method's loss):

@@ -54,29 +54,36 @@ def write_csv(rows: list[ResultRow], path: Path) -> None:
 
 def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None = TABLE_CALIBRATIONS) -> str:
     """A markdown table: one line per dataset, one column per method variant (only the `calibrations` given,
-    None for all), median L1 (lower is better), and two diagnostics of the one-shot fits (medians): the relative
-    residual sum|r| / sum|y| and the unexplained share sum|r| / sum|y - median(y)| (the span diagnostic: high
-    when a lab's demonstrations do not lie in the learned span; see adaptation.unexplained_share)."""
+    None for all), median L1 (lower is better), then the span diagnostics (medians over the draws): the relative
+    residual sum|r| / sum|y| of the one-shot fits, and the unexplained share sum|r| / sum|y - median(y)| of the
+    one-shot fits and of the largest sample set's (adaptation.unexplained_share: high when a lab does not lie
+    in the learned span; one straight demonstration cannot show a reflection, many samples can)."""
     if calibrations is not None:
         rows = [r for r in rows if r.calibration in calibrations]
     variants = list(dict.fromkeys(_variant(r) for r in rows))
     datasets = list(dict.fromkeys(r.dataset for r in sorted(rows, key=lambda r: (r.held_out, r.dataset))))
     value = {(r.dataset, _variant(r)): r.l1 for r in rows}
     held = {r.dataset: r.held_out for r in rows}
-    one_shot = {r.dataset: r for r in rows if r.calibration == "one_shot"}
-    lines = ["| dataset | held out | " + " | ".join(variants) + " | one-shot residual | one-shot unexplained |",
-             "|---|---|" + "---|" * (len(variants) + 2)]
+    fitted = {(r.dataset, r.calibration): r for r in rows if r.fit != "none"}
+    samples = sorted({c for _, c in fitted if c.startswith("samples")}, key=lambda c: int(c[len("samples"):]))
+    diagnosed = [c for c in ("one_shot", *samples[-1:]) if any(c == k for _, k in fitted)]
+    header = [*variants, *(["one-shot residual"] if "one_shot" in diagnosed else []),
+              *(f"unexplained ({c})" for c in diagnosed)]
+    lines = ["| dataset | held out | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
     for name in datasets:
         cells = [f"{value[(name, v)]:.4f}" if (name, v) in value else "" for v in variants]
-        cells.append(f"{one_shot[name].relative_residual:.3f}" if name in one_shot else "")
-        cells.append(f"{one_shot[name].unexplained:.3f}" if name in one_shot else "")
+        if "one_shot" in diagnosed:
+            cells.append(f"{fitted[(name, 'one_shot')].relative_residual:.3f}" if (name, "one_shot") in fitted
+                         else "")
+        cells += [f"{fitted[(name, c)].unexplained:.3f}" if (name, c) in fitted else "" for c in diagnosed]
         lines.append(f"| {name} | {'yes' if held[name] else 'no'} | " + " | ".join(cells) + " |")
     for label, keep in (("mean (training labs)", False), ("mean (held-out labs)", True)):
         cells = []
         for v in variants:
             vals = [value[(n, v)] for n in datasets if held[n] == keep and (n, v) in value]
             cells.append(f"{np.mean(vals):.4f}" if vals else "")
-        lines.append(f"| **{label}** | | " + " | ".join(cells) + " | | |")
+        cells += [""] * (len(header) - len(variants))
+        lines.append(f"| **{label}** | | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -170,8 +177,12 @@ def write_report(rows: list[ResultRow], output_dir: Path, fit: str = "lad",
         write_closed_loop_csv(closed_loop, paths["closed_loop_csv"])
         text += ["", "## Closed-loop success", "", closed_loop_markdown(closed_loop)]
     if rollouts:
-        # the held-out lab whose one-shot fits lie best in the learned span (the mirror lab lies outside it)
-        unexplained = {r.dataset: r.unexplained for r in main if r.calibration == "one_shot"}
+        # the held-out lab that lies best in the learned span by the largest sample set's fits (the mirror lab
+        # lies outside it; a single demonstration cannot tell, see markdown_table)
+        fitted = [r for r in main if r.fit != "none"]
+        largest = max((r.calibration for r in fitted), key=lambda c: (c.startswith("samples"),
+                                                                      int("".join(filter(str.isdigit, c)) or 1)))
+        unexplained = {r.dataset: r.unexplained for r in fitted if r.calibration == largest}
         name = min(sorted(rollouts), key=lambda n: unexplained.get(n, np.inf))
         strips = {label: per_task[0].episode(0) for label, per_task in rollouts[name].items()}
         instruction = next(iter(rollouts[name].values()))[0].instructions[0]

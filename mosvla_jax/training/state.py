@@ -18,12 +18,20 @@ from mosvla_jax.training import distributed
 
 
 def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
-    """Linear warm-up from 0 over `warmup_steps`, then constant `learning_rate` (the paper's schedule)."""
-    return optax.join_schedules(
-        [optax.linear_schedule(0.0, train_config.learning_rate, max(train_config.warmup_steps, 1)),
-         optax.constant_schedule(train_config.learning_rate)],
-        boundaries=[max(train_config.warmup_steps, 1)],
-    )
+    """Linear warm-up from 0 over `warmup_steps`, then constant `learning_rate` (the paper's schedule).
+
+    With `lr_decay_steps` > 0 (optional field, default 0) the rate then falls linearly to 0 over the last that
+    many of the run's `steps`.
+    """
+    rate, warmup = train_config.learning_rate, max(train_config.warmup_steps, 1)
+    decay = int(train_config.get("lr_decay_steps", 0))
+    if decay <= 0:
+        return optax.join_schedules([optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate)],
+                                    boundaries=[warmup])
+    start = max(int(train_config.steps) - decay, warmup)
+    return optax.join_schedules([optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate),
+                                 optax.linear_schedule(rate, 0.0, max(int(train_config.steps) - start, 1))],
+                                boundaries=[warmup, start])
 
 
 def make_optimizer(model: MoSVLA, config: ConfigDict) -> nnx.Optimizer:
