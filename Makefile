@@ -1,6 +1,6 @@
 # Two commands on a fresh machine:
 #   make run    set up .venv, generate the default dataset, train MoS-VLA and the baseline, evaluate both
-#   make test   set up .venv, ruff check, run the test suite
+#   make test   set up .venv, ruff check, run the test suite (make test-fast: the inner-loop tier)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -11,7 +11,7 @@ export PYTHONUNBUFFERED := 1
 
 SEEDS ?= 0 1 2
 
-.PHONY: run test venv venv-test data train eval lint clean seeds
+.PHONY: run test test-fast venv venv-test data train eval lint clean seeds
 
 # make run needs the package's own dependencies only; make test adds the [test] extras (the PyTorch references
 # of the parity tests, pytest, ruff, the notebook runner), which would double the download of a fresh make run
@@ -57,6 +57,16 @@ lint: venv-test
 
 test: lint
 	$(PY) -m pytest -q
+
+# the inner-loop tier (~6 of the suite's ~20 minutes on 2 cores): everything but the multi-process, sharding,
+# kill-and-resume, end-to-end evaluation, benchmark, notebook and long training tests, which make test runs
+SLOW_TESTS := tests/training/test_multihost.py tests/training/test_sharding.py tests/training/test_guard_and_resume.py \
+	tests/training/test_stream_training.py tests/training/test_warmup_tables.py tests/training/test_device_calibration.py \
+	tests/training/test_train_on_bridge.py tests/evaluation/test_eval.py tests/models/test_lora.py tests/test_notebooks.py \
+	tests/parity/test_converter.py tests/test_benchmark_backbone.py tests/test_benchmark_scale.py \
+	tests/test_benchmark_checkpoint.py tests/test_benchmark_data.py
+test-fast: lint
+	$(PY) -m pytest -q $(foreach t,$(SLOW_TESTS),--ignore=$(t))
 
 clean:
 	rm -rf $(RUNS) data/generated

@@ -28,6 +28,7 @@ from mosvla_jax.skills.solvers.simplex import finish_at_vertex
 
 DEFAULT_ITERATIONS = 5
 DEFAULT_PIVOTS = 48
+PIVOT_ROUNDS = 2  # rounds of pivots, each on the smallest residuals at its start
 EPS_MIN = 1e-6  # smoothing floor, relative to the mean |target|
 RIDGE = 1e-6  # relative to each diagonal entry of the weighted Gram; keeps rank-deficient bases solvable
 MAX_STEP = 4.0  # line-search bracket [0, MAX_STEP] in units of the IRLS step
@@ -92,7 +93,12 @@ def _irls_single(G: jax.Array, y: jax.Array, n_valid: jax.Array, start: jax.Arra
     a, _ = jax.lax.fori_loop(0, iterations, step, (a, r))
     taken = jnp.zeros((), jnp.int32)
     if pivots > 0:
-        a, taken = finish_at_vertex(G, y, a, gram, pivots)
+        # The pivots work on the rows with the smallest residuals at their start; when IRLS stopped far from the
+        # optimum a row outside that set may have to change sign, so a second round re-selects the set around
+        # the first round's vertex (it ends after one pricing where the first round already was optimal).
+        for _ in range(PIVOT_ROUNDS):
+            a, more = finish_at_vertex(G, y, a, gram, pivots)
+            taken = taken + more
     # An all-zero basis column does not affect the fit; report 0 rather than round-off.
     return jnp.where(jnp.diagonal(gram) > 0, a, 0.0), iterations + taken
 
