@@ -17,7 +17,7 @@ import zlib
 import numpy as np
 
 from mosvla_jax.data.buffers import calibration_picks
-from mosvla_jax.skills import affine_span, solve_coefficients
+from mosvla_jax.skills import affine_span, combine, solve_coefficients
 
 FITS = ("lad", "lad_prior", "lad_span", "lstsq")
 
@@ -122,7 +122,7 @@ def unexplained_share(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, 
     """
     rows = np.asarray(mask, bool)
     y = np.asarray(targets, np.float64)[rows]
-    error = np.abs(y - np.einsum("k,nkd->nd", np.asarray(alpha, np.float64), np.asarray(basis, np.float64)[rows]))
+    error = np.abs(y - combine(np.asarray(alpha, np.float64), np.asarray(basis, np.float64)[rows]))
     spread = np.abs(y - np.median(y, axis=0)).sum()
     if spread == 0:
         return 0.0 if error.sum() == 0 else float("inf")

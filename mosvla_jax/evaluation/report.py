@@ -52,6 +52,12 @@ def write_csv(rows: list[ResultRow], path: Path) -> None:
             writer.writerow(record)
 
 
+def largest_sample_set(calibrations) -> str | None:
+    """The "samples<N>" name with the largest N among `calibrations` (names such as "one_shot"), or None."""
+    samples = [c for c in calibrations if c.startswith("samples")]
+    return max(samples, key=lambda c: int(c[len("samples"):])) if samples else None
+
+
 def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None = TABLE_CALIBRATIONS) -> str:
     """A markdown table: one line per dataset, one column per method variant (only the `calibrations` given,
     None for all), median L1 (lower is better), then the span diagnostics (medians over the draws): the relative
@@ -65,8 +71,8 @@ def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None =
     value = {(r.dataset, _variant(r)): r.l1 for r in rows}
     held = {r.dataset: r.held_out for r in rows}
     fitted = {(r.dataset, r.calibration): r for r in rows if r.fit != "none"}
-    samples = sorted({c for _, c in fitted if c.startswith("samples")}, key=lambda c: int(c[len("samples"):]))
-    diagnosed = [c for c in ("one_shot", *samples[-1:]) if any(c == k for _, k in fitted)]
+    present = {c for _, c in fitted}
+    diagnosed = [c for c in ("one_shot", largest_sample_set(present)) if c in present]
     header = [*variants, *(["one-shot residual"] if "one_shot" in diagnosed else []),
               *(f"unexplained ({c})" for c in diagnosed)]
     lines = ["| dataset | held out | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
@@ -180,8 +186,7 @@ def write_report(rows: list[ResultRow], output_dir: Path, fit: str = "lad",
         # the held-out lab that lies best in the learned span by the largest sample set's fits (the mirror lab
         # lies outside it; a single demonstration cannot tell, see markdown_table)
         fitted = [r for r in main if r.fit != "none"]
-        largest = max((r.calibration for r in fitted), key=lambda c: (c.startswith("samples"),
-                                                                      int("".join(filter(str.isdigit, c)) or 1)))
+        largest = largest_sample_set({r.calibration for r in fitted})
         unexplained = {r.dataset: r.unexplained for r in fitted if r.calibration == largest}
         name = min(sorted(rollouts), key=lambda n: unexplained.get(n, np.inf))
         strips = {label: per_task[0].episode(0) for label, per_task in rollouts[name].items()}
