@@ -24,7 +24,7 @@ $(VENV)/.installed: pyproject.toml
 
 $(VENV)/.installed-test: $(VENV)/.installed
 	$(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -c "import pytest, hypothesis, torch, timm, transformers"
+	$(PY) -c "import pytest, hypothesis; import tests.parity.torch_setup"  # timm needs the torchvision workaround there
 	touch $@
 
 venv: $(VENV)/.installed
