@@ -21,6 +21,9 @@ def main(argv: list[str]) -> None:
 
     config = flags.FLAGS.config
     summary = train(config)
+    if summary["already_complete"]:
+        print(f"checkpoints: {summary['checkpoint_dir']}")
+        return
     metrics = summary["final_metrics"]
     print(f"trained {config.method} for {summary['step']} steps in {summary['total_seconds']:.0f} s "
           f"(calibration {summary['calibration_seconds']:.0f} s); final loss {metrics.get('loss', float('nan')):.4f}, "

@@ -116,11 +116,15 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.l2_blend_steps = 200  # then move from the squared error to L1 linearly over this many steps (0: at once)
     c.train.log_every = 50  # one metrics line every this many steps
     c.train.checkpoint_every = 250  # orbax checkpoint every this many steps and at the end
-    c.train.keep_checkpoints = 2  # how many recent checkpoints to keep
+    c.train.keep_checkpoints = 2  # how many recent checkpoints to keep (at least 1)
     c.train.keep_every = 0  # also keep every checkpoint whose step is a multiple of this (0: none)
     # A step with a NaN/inf loss or gradient is skipped (nothing changes); more than this many in a row stop
     # the run with the last good checkpoint intact. 0 turns the check (a device sync per step) off.
     c.train.max_bad_steps_in_a_row = 5
+    # A run resumes only with the config of its checkpoint. True accepts compatible changes (more steps, the
+    # learning rate, logging, saving, calibration schedule, data location, mesh), recorded in the checkpoints'
+    # config_history; architecture, seed, method, data and losses never change (training/config_changes.py).
+    c.train.allow_config_change = False
 
     # ---------------------------------------------------------------- devices
     # A mesh of all devices with axes ("data", "fsdp"); batches are split over both, large weights over fsdp.

@@ -32,7 +32,9 @@ def parse_flags(argv: list[str]) -> list[str]:
 
     argv = [argv[0]] + [_underscore_flag_name(a) for a in argv[1:]]
     try:
-        return flags.FLAGS(argv)
+        remaining = flags.FLAGS(argv)
+        _fail_on_unloaded_config(flags.FLAGS)
+        return remaining
     except (AttributeError, KeyError) as error:
         key = next((a.split("=")[0].lstrip("-") for a in argv[1:] if a.startswith("--config.")), "?")
         hint = re.findall(r'Did you mean "([^"]+)"', str(error))
@@ -41,6 +43,16 @@ def parse_flags(argv: list[str]) -> list[str]:
     except (ValueError, TypeError, flags.Error) as error:
         _fail(f"bad flag or config: {str(error).splitlines()[-1].strip()}")
     return []
+
+
+def _fail_on_unloaded_config(parsed: object) -> None:
+    """ml_collections defers a config file's load error (a missing file) to the first access; report it now."""
+    for name in parsed:  # type: ignore[attr-defined]
+        value = parsed[name].value  # type: ignore[index]
+        if type(value).__name__ == "_ErrorConfig":  # the placeholder config_flags leaves when loading failed
+            error = str(vars(value).get("_error", "")).strip().splitlines() or ["unreadable"]
+            _fail(f"cannot load the config file of --{name} ({error[-1].strip()}); pass an existing file such as "
+                  "configs/tiny.py (or configs/tiny.py:baseline)")
 
 
 def _underscore_flag_name(arg: str) -> str:

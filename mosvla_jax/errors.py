@@ -30,3 +30,15 @@ class SolverError(MosVlaError, RuntimeError):
 
 class TrainingDivergedError(MosVlaError, RuntimeError):
     """Too many consecutive train steps with a non-finite loss or gradient."""
+
+
+class WorkdirLockedError(MosVlaError, RuntimeError):
+    """Another live training process holds the workdir."""
+
+
+class CheckpointError(MosVlaError, RuntimeError):
+    """No checkpoint of a run restores, or saving one failed."""
+
+
+class ConfigMismatchError(MosVlaError, ValueError):
+    """A resumed run's config differs from the one its checkpoints were trained with."""

@@ -126,7 +126,7 @@ def convert_openvla(src: str | Path, dst: str | Path, *, vision_heads: tuple[int
     """
     from orbax.checkpoint.experimental.v1 import partial
 
-    src, dst = Path(src), Path(dst)
+    src, dst = Path(src), Path(dst).absolute()  # orbax writes only to absolute paths
     if not src.is_dir():
         raise InvalidInputError(f"SRC {src} is not a directory; pass the directory of an OpenVLA checkpoint")
     absent = [f for f in REQUIRED_FILES if not (src / f).is_file()]
@@ -135,8 +135,8 @@ def convert_openvla(src: str | Path, dst: str | Path, *, vision_heads: tuple[int
                                 f"{list(REQUIRED_FILES)} and its safetensors shards")
     if dst.exists():
         raise FileExistsError(f"DST {dst} already exists; remove it or choose another path")
-    hf_config = json.loads((src / "config.json").read_text())
-    statistics = json.loads((src / "dataset_statistics.json").read_text())
+    hf_config = _read_json(src / "config.json", "an OpenVLA config.json")
+    statistics = _read_json(src / "dataset_statistics.json", "OpenVLA's dataset_statistics.json")
     shapes = tensor_shapes(src)
     model_cfg = openvla_config.model_config(hf_config, shapes, vision_heads=vision_heads, llm_heads=llm_heads,
                                             llm_kv_heads=llm_kv_heads)
@@ -179,6 +179,17 @@ def convert_openvla(src: str | Path, dst: str | Path, *, vision_heads: tuple[int
         raise
     return {"tensors": len(mapping), "bytes": total_bytes, "seconds": time.perf_counter() - start,
             "unused_tensors": unused, "model": model_cfg.to_dict()}
+
+
+def _read_json(path: Path, what: str) -> dict[str, Any]:
+    """The JSON object in `path`; InvalidInputError naming the file if it is not one."""
+    try:
+        value = json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        raise InvalidInputError(f"{path} is not valid JSON ({error}); SRC must hold {what}") from None
+    if not isinstance(value, dict):
+        raise InvalidInputError(f"{path} holds a JSON {type(value).__name__}, not an object; SRC must hold {what}")
+    return value
 
 
 def _np_dtype(safetensors_dtype: str) -> Any:

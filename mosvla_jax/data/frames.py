@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import logging
 from pathlib import Path
 
 import numpy as np
@@ -10,6 +11,9 @@ import numpy as np
 from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
 from mosvla_jax.data.stream.frames import resize_uint8
 from mosvla_jax.data.tf_setup import tf
+from mosvla_jax.errors import InvalidInputError
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass
@@ -64,35 +68,57 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
 
 
 def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int, max_tokens: int,
-                tokenizer: Tokenizer, statistics: dict | None = None) -> FrameSet:
+                tokenizer: Tokenizer, statistics: dict | None = None, on_bad_data: str = "error",
+                num_parallel_reads: int = 4) -> FrameSet:
     """Read one split of one RLDS dataset into memory as a FrameSet.
 
     Args:
       data_dir: TFDS data_dir; name: dataset name; split: "train", "val" or "all" (see stream.reader).
       image_size: model resolution S; max_tokens: prompt length L; tokenizer: encodes the prompts.
       statistics: when given (see stream.pipeline.dataset_statistics), actions are BOUNDS_Q99-normalised.
+      on_bad_data / num_parallel_reads: as `config.data` (see stream.pipeline.StreamConfig).
       Episodes go through the same standardisation and validation as the streaming pipeline
-      (mosvla_jax.data.oxe registry, or the generated-lab layout).
+      (mosvla_jax.data.oxe registry, or the generated-lab layout), and images must have the size that
+      features.json declares.
     Raises:
-      DataNotFoundError for a missing dataset; InvalidInputError for NaN/inf actions or empty instructions.
+      DataNotFoundError for a missing dataset; InvalidInputError (on_bad_data="error") for NaN/inf actions,
+      empty instructions or a mis-sized image; with "skip" those episodes (frames) are dropped with a warning.
     """
-    from mosvla_jax.data.stream.pipeline import StreamConfig, ordered_trajectories
+    from mosvla_jax.data.stream.pipeline import StreamConfig, declared_image_size, ordered_trajectories
     from mosvla_jax.data.stream.validate import numpy_items
 
-    cfg = StreamConfig(data_dir=str(data_dir), datasets=((name, 1.0),), image_size=image_size, batch_size=1)
+    cfg = StreamConfig(data_dir=str(data_dir), datasets=((name, 1.0),), image_size=image_size, batch_size=1,
+                       on_bad_data=on_bad_data, num_parallel_reads=num_parallel_reads)
+    declared = declared_image_size(cfg, name)
     instructions: list[str] = []
     images, actions, prompt_ids, episode_ids = [], [], [], []
-    # standardising may empty an episode
-    episodes = [t for t in numpy_items(ordered_trajectories(cfg, name, split, statistics)) if len(t["action"])]
-    for index, episode in enumerate(episodes):
+    trajectories = numpy_items(ordered_trajectories(cfg, name, split, statistics), (cfg.data_dir, [name]))
+    episodes = [t for t in trajectories if len(t["action"])]  # standardising may empty an episode
+    dropped = 0
+    for episode in episodes:
+        pictures = [tf.io.decode_image(b, channels=3, expand_animations=False).numpy() for b in episode["image"]]
+        keep = np.asarray([declared is None or p.shape[:2] == declared for p in pictures], bool)
+        if not keep.all() and on_bad_data == "error":
+            shape = next(p.shape[:2] for p in pictures if p.shape[:2] != declared)
+            raise InvalidInputError(f"an image's size differs from what features.json declares: dataset {name!r} "
+                                    f"declares (H, W) {declared}, got {shape} - fix the data or set "
+                                    "config.data.on_bad_data='skip'")
+        dropped += int((~keep).sum())
+        if not keep.any():
+            continue
         instruction = episode["instruction"][0].decode("utf-8")
         if instruction not in instructions:
             instructions.append(instruction)
-        images.append(np.stack([tf.io.decode_image(b, channels=3, expand_animations=False).numpy()
-                                for b in episode["image"]]))
-        actions.append(episode["action"])
-        prompt_ids.append(np.full(len(episode["action"]), instructions.index(instruction), np.int32))
-        episode_ids.append(np.full(len(episode["action"]), index, np.int32))
+        images.append(np.stack([p for p, k in zip(pictures, keep, strict=True) if k]))
+        actions.append(episode["action"][keep])
+        prompt_ids.append(np.full(int(keep.sum()), instructions.index(instruction), np.int32))
+        episode_ids.append(np.full(int(keep.sum()), len(episode_ids), np.int32))
+    if dropped:
+        log.warning("skipped %d frames of dataset %s whose image size differs from features.json's %s", dropped,
+                    name, declared)
+    if not actions:
+        raise InvalidInputError(f"dataset {name!r} split {split!r} has no usable frames (on_bad_data="
+                                f"{on_bad_data!r}); check the data")
     tokens, token_mask = tokenize_prompts(instructions, tokenizer, max_tokens)
     return FrameSet(
         name=name, images=resize_images(np.concatenate(images), image_size), actions=np.concatenate(actions),

@@ -17,6 +17,8 @@ from pathlib import Path
 import numpy as np
 import sentencepiece as spm
 
+from mosvla_jax.errors import InvalidInputError
+
 PAD_ID, BOS_ID, EOS_ID, UNK_ID = 0, 1, 2, 3  # ids of the generated tokenizer (`train_prompt_tokenizer`)
 TOKENIZER_FILE = "tokenizer.model"
 EMPTY_PIECE = "\u2581"  # "▁", sentencepiece's word-boundary piece
@@ -60,7 +62,7 @@ class Tokenizer:
         self._sp = spm.SentencePieceProcessor(model_file=str(path))
         self.bos_id, self.eos_id = self._sp.bos_id(), self._sp.eos_id()
         if self.bos_id < 0:
-            raise ValueError(f"the tokenizer model {str(path)!r} defines no bos token; prompts start with bos")
+            raise InvalidInputError(f"the tokenizer model {str(path)!r} defines no bos token; prompts start with bos")
         self.pad_id = self._sp.pad_id() if self._sp.pad_id() >= 0 else int(pad_id)
         specials = (self.pad_id, self.bos_id, self.eos_id, self._sp.unk_id())
         self._special = frozenset(i for i in specials if i >= 0)
@@ -115,7 +117,7 @@ def tokenize_prompts(instructions: list[str], tokenizer: Tokenizer, max_tokens: 
     for row, instruction in enumerate(instructions):
         ids = tokenizer.encode(build_prompt(instruction))
         if len(ids) > max_tokens:
-            raise ValueError(f"the prompt for {instruction!r} has {len(ids)} tokens, more than "
+            raise InvalidInputError(f"the prompt for {instruction!r} has {len(ids)} tokens, more than "
                              f"data.max_prompt_tokens={max_tokens}; raise data.max_prompt_tokens")
         tokens[row, : len(ids)] = ids
         mask[row, : len(ids)] = True

@@ -14,6 +14,8 @@ import dataclasses
 import numpy as np
 from ml_collections import ConfigDict
 
+from mosvla_jax.errors import InvalidInputError
+
 COLORS: dict[str, tuple[int, int, int]] = {"red": (220, 40, 40), "green": (40, 190, 60), "blue": (40, 80, 230)}
 TASKS = ("pick up the {color} block", "touch the {color} block", "move above the {color} block")
 ACTION_DIM = 7
@@ -178,13 +180,13 @@ def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict
     the same way for every lab (so the look never identifies the lab), times / plus the lab's own fixed offset."""
     camera = str(generator.get("camera", "top_down"))
     if camera not in CAMERAS:
-        raise ValueError(f"config.data.generator.camera={camera!r} is not a camera; choose one of {CAMERAS}")
+        raise InvalidInputError(f"config.data.generator.camera={camera!r} is not a camera; choose one of {CAMERAS}")
     tint = np.asarray(generator.tints[int(rng.integers(len(generator.tints)))], np.float32)
     shift = rng.integers(-generator.max_camera_shift, generator.max_camera_shift + 1, size=2)
     distractors = int(generator.get("distractors", 2))
     if not 0 <= distractors <= 2:
-        raise ValueError(f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks besides the "
-                         "target that the camera shows)")
+        raise InvalidInputError(f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks "
+                                "besides the target that the camera shows)")
     return View(tint=tint * np.asarray(lab.tint, np.float32), camera_shift=shift + np.asarray(lab.camera_shift),
                 camera=camera, distractors=distractors, block_size=float(generator.get("block_size", 3.0)))
 

@@ -17,6 +17,7 @@ import zlib
 import numpy as np
 
 from mosvla_jax.data.buffers import calibration_picks
+from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.skills import affine_span, combine, solve_coefficients
 
 FITS = ("lad", "lad_prior", "lad_span", "lstsq")
@@ -40,7 +41,7 @@ class CalibrationSet:
 def calibration_sets(demo_counts: tuple[int, ...], sample_counts: tuple[int, ...]) -> list[CalibrationSet]:
     """The calibration sets of `config.eval.demo_counts` and `config.eval.sample_counts`, in that order."""
     if any(int(n) < 1 for n in (*demo_counts, *sample_counts)):
-        raise ValueError(f"eval.demo_counts and eval.sample_counts must be positive, got {demo_counts} and "
+        raise InvalidInputError(f"eval.demo_counts and eval.sample_counts must be positive, got {demo_counts} and "
                          f"{sample_counts}")
     return [CalibrationSet(demos=int(n)) for n in demo_counts] + [CalibrationSet(samples=int(n))
                                                                     for n in sample_counts]
@@ -94,7 +95,7 @@ def fit_alpha(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, fit: str
       the demonstration does not lie in the learned span).
     """
     if fit not in FITS:
-        raise ValueError(f"unknown fit {fit!r}; choose one of {FITS}")
+        raise InvalidInputError(f"unknown fit {fit!r}; choose one of {FITS}")
     args = dict(solver="lstsq" if fit == "lstsq" else solver)
     if fit == "lad_prior":
         args.update(prior=table.mean(axis=0), prior_weight=float(prior_weight))

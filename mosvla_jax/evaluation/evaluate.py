@@ -8,11 +8,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
 from mosvla_jax.evaluation.trained_run import TrainedRun, load_trained_run
+from mosvla_jax.training.config_checks import validate_eval_config
 from mosvla_jax.training.lab_data import check_dataset_names, lab_names, load_split, load_tokenizer
 
 CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
@@ -29,6 +31,19 @@ class Evaluation:
     fit: str  # the main fit (config.eval.fit of the MoS-VLA run; "lad" without one)
 
 
+def run_labels(methods: list[str], workdirs: list[str | Path]) -> list[str]:
+    """One label per run for the tables: its method, or "method:workdir" for methods that several runs share.
+
+    Raises:
+      InvalidInputError if a workdir is given twice.
+    """
+    paths = [str(Path(w)) for w in workdirs]
+    repeated = sorted({p for p in paths if paths.count(p) > 1})
+    if repeated:
+        raise InvalidInputError(f"--workdirs names {repeated} more than once; give each run once")
+    return [m if methods.count(m) == 1 else f"{m}:{p}" for m, p in zip(methods, paths, strict=True)]
+
+
 def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CALIBRATIONS,
                   datasets: list[str] | None = None, data_dir: str | None = None, closed_loop: bool = False
                   ) -> Evaluation:
@@ -40,17 +55,21 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
     the generated world on every lab (`eval.closed_loop_episodes` per task); the held-out labs are recorded.
 
     Args:
-      workdirs: run directories holding checkpoints (at most one MoS-VLA and one baseline run for closed loop).
+      workdirs: run directories holding checkpoints. Runs that share a method are told apart by the "run"
+        column (`run_labels`); closed loop acts with the first MoS-VLA and the first baseline run.
       datasets: lab names to evaluate (default: every lab of the first run's config); data_dir overrides the
         runs' data_dir.
     """
     for calibration in calibrations:
         if calibration not in CALIBRATIONS:
-            raise ValueError(f"unknown calibration {calibration!r}; choose from {CALIBRATIONS}")
+            raise InvalidInputError(f"unknown calibration {calibration!r}; choose from {CALIBRATIONS}")
     if closed_loop and "one_shot" not in calibrations:
-        raise ValueError("closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
+        raise InvalidInputError("closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
                          "(--calibration both or one_shot)")
     runs = [load_trained_run(w, data_dir=data_dir) for w in workdirs]
+    labels = run_labels([r.method for r in runs], workdirs)
+    for run in runs:
+        validate_eval_config(run.config)
     data_config = runs[0].config.data
     names = datasets or lab_names(data_config)
     check_dataset_names(data_config, names)
@@ -70,10 +89,10 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
     for name in tqdm(names, desc="evaluate", unit="dataset"):
         held_out = bool(data_config.labs[name].held_out)
         adapted = {}
-        for run in runs:
+        for run, label in zip(runs, labels, strict=True):
             lab = LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
             if run.method != "mos_vla":
-                rows.append(baseline_row(run, name, held_out, lab))
+                rows.append(dataclasses.replace(baseline_row(run, name, held_out, lab), run=label))
                 continue
             ev = run.config.eval
             sets = calibration_sets(tuple(ev.demo_counts) if "one_shot" in calibrations else (),
@@ -82,7 +101,7 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
                 for calibration in sets:
                     draws = ev.draws if calibration.demos else ev.sample_draws
                     result = adapt(run, lab, calibration, fit, draws)
-                    rows.append(result_row(name, held_out, run.method, result))
+                    rows.append(dataclasses.replace(result_row(name, held_out, run.method, result), run=label))
                     if fit == ev.fit and run is mos:
                         adapted[calibration.name] = result
         if closed_loop and "one_shot" in adapted:

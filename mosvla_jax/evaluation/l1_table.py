@@ -13,6 +13,7 @@ import numpy as np
 
 from mosvla_jax.data.frames import FrameSet
 from mosvla_jax.data.scene import task_family
+from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import (
     CalibrationSet,
     draw_calibration,
@@ -41,6 +42,7 @@ class ResultRow:
     fit: str = "none"
     relative_residual: float = float("nan")
     unexplained: float = float("nan")  # median over the draws of adaptation.unexplained_share
+    run: str = ""  # which evaluated run: its method, or "method:workdir" when several runs share a method
 
 
 def frame_tasks(frames: FrameSet) -> np.ndarray:
@@ -77,7 +79,7 @@ class LabBasis:
         """Mean |alpha . g(s) - y| over the scored val frames (of `task` only, when given) and action dims."""
         rows = np.flatnonzero(self.val_tasks == task) if task is not None else np.arange(len(self.val_actions))
         if len(rows) == 0:
-            raise ValueError(f"{self.train.name}: the val split has no episode of task {task!r}; generate more "
+            raise InvalidInputError(f"{self.train.name}: the val split has no episode of task {task!r}; generate more "
                              "val episodes (config.data.generator.val_episodes)")
         predictions = np.asarray(combine(alpha, self.val_basis[rows]))
         return float(np.mean(np.abs(predictions - self.val_actions[rows])))

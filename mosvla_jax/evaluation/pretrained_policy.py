@@ -30,13 +30,34 @@ from mosvla_jax.models.pretrained import PretrainedInfo, load_pretrained
 from mosvla_jax.models.token_actions import predict_actions
 
 
+def check_instructions(instructions: list[str]) -> None:
+    """Raise InvalidInputError unless `instructions` is a non-empty list (or tuple) of strings."""
+    if isinstance(instructions, str | bytes):
+        raise InvalidInputError(f"instructions must be a list of strings, one per image, got the bare string "
+                                f"{instructions!r}; wrap it: [{instructions!r}]")
+    if not isinstance(instructions, list | tuple) or not all(isinstance(i, str) for i in instructions):
+        raise InvalidInputError(f"instructions must be a list of strings, got {type(instructions).__name__}")
+    if not instructions:
+        raise InvalidInputError("the batch is empty: pass at least one instruction")
+
+
 def preprocess_images(images: np.ndarray, size: int) -> np.ndarray:
     """OpenVLA's image preprocessing: (B, H, W, 3) uint8 RGB -> (B, size, size, 3) float32 in [0, 1], each
     image resized with PIL bicubic interpolation (float input in [0, 1] is converted to uint8 first)."""
     images = np.asarray(images)
     if images.ndim != 4 or images.shape[-1] != 3:
         raise InvalidInputError(f"images must be (B, H, W, 3) RGB, got shape {images.shape}")
+    if not len(images):
+        raise InvalidInputError("the batch is empty: pass at least one (H, W, 3) image")
     if images.dtype != np.uint8:
+        if not np.issubdtype(images.dtype, np.floating):
+            raise InvalidInputError(f"images must be uint8 in [0, 255] or float in [0, 1], got dtype {images.dtype}")
+        if not np.isfinite(images).all():
+            raise InvalidInputError("images hold NaN or inf values")
+        low, high = float(images.min()), float(images.max())
+        if low < 0.0 or high > 1.0:
+            raise InvalidInputError(f"float images must lie in [0, 1], got values in [{low:.3g}, {high:.3g}]; "
+                                    "pass uint8 images, or divide by 255")
         images = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
     out = [np.asarray(Image.fromarray(im).resize((size, size), Image.BICUBIC), np.float32) / 255.0
            for im in images]
@@ -73,6 +94,7 @@ class PretrainedPolicy:
         return tokens, mask
 
     def _inputs(self, images: np.ndarray, instructions: list[str]) -> tuple[jax.Array, jax.Array, jax.Array]:
+        check_instructions(instructions)
         if len(instructions) != len(images):
             raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
         tokens, mask = self.prompt_tokens(instructions)

@@ -23,13 +23,13 @@ from mosvla_jax.evaluation.closed_loop import (  # noqa: E402
 )
 from mosvla_jax.evaluation.l1_table import ResultRow  # noqa: E402
 
-COLUMNS = ("dataset", "held_out", "method", "calibration", "num_calib", "l1", "l1_q25", "l1_q75", "draws", "fit",
+COLUMNS = ("dataset", "held_out", "method", "run", "calibration", "num_calib", "l1", "l1_q25", "l1_q75", "draws", "fit",
            "relative_residual", "unexplained")
 TABLE_CALIBRATIONS = ("samples512", "one_shot", "none")  # the columns of the main table, when present
 
 
 def _variant(row: ResultRow) -> str:
-    return variant_label(row.method, row.calibration)
+    return variant_label(row.run or row.method, row.calibration)
 
 
 def main_rows(rows: list[ResultRow], fit: str) -> list[ResultRow]:
@@ -97,16 +97,17 @@ def fit_ablation_table(rows: list[ResultRow]) -> str:
     """Median L1 over the held-out and the training labs, one line per (calibration, fit) of MoS-VLA: the
     ablation of the fit (plain LAD, LAD with a prior pull, LAD on the table's span, least squares)."""
     mos = [r for r in rows if r.fit != "none"]
-    keys = list(dict.fromkeys((r.calibration, r.fit) for r in mos))
-    lines = ["| calibration | fit | training labs | held-out labs (in span) | heldout_mirror |",
-             "|---|---|---|---|---|"]
-    for calibration, fit in keys:
-        group = [r for r in mos if (r.calibration, r.fit) == (calibration, fit)]
+    keys = list(dict.fromkeys((r.run, r.calibration, r.fit) for r in mos))
+    several = len({r.run for r in mos}) > 1
+    lines = [f"| {'run | ' if several else ''}calibration | fit | training labs | held-out labs (in span) | "
+             "heldout_mirror |", "|---|---|---|---|---|" + ("---|" if several else "")]
+    for run, calibration, fit in keys:
+        group = [r for r in mos if (r.run, r.calibration, r.fit) == (run, calibration, fit)]
         train = [r.l1 for r in group if not r.held_out]
         span = [r.l1 for r in group if r.held_out and "mirror" not in r.dataset]
         mirror = [r.l1 for r in group if "mirror" in r.dataset]
         cells = [f"{np.mean(v):.4f}" if v else "" for v in (train, span, mirror)]
-        lines.append(f"| {calibration} | {fit} | " + " | ".join(cells) + " |")
+        lines.append(f"| {run + ' | ' if several else ''}{calibration} | {fit} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import shutil
+import sys
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -12,7 +16,9 @@ import orbax.checkpoint as ocp
 from flax import nnx
 from ml_collections import ConfigDict
 
-from mosvla_jax.errors import CheckpointNotFoundError
+from mosvla_jax.errors import CheckpointError, CheckpointNotFoundError, InvalidInputError
+
+DAMAGED_DIR = "damaged_checkpoints"  # where a training run moves the checkpoints that fail to restore
 
 
 def checkpoint_dir(workdir: str | Path) -> Path:
@@ -24,7 +30,14 @@ def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool 
                  asynchronous: bool = True) -> ocp.CheckpointManager:
     """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints and every
     `train_config.keep_every`-th step (0: none); asynchronous saves unless `asynchronous=False`.
-    `create=False` for readers."""
+    `create=False` for readers.
+
+    Raises:
+      InvalidInputError if keep_checkpoints < 1 (orbax would then delete every checkpoint, a resumed run's too).
+    """
+    if int(train_config.keep_checkpoints) < 1:
+        raise InvalidInputError(f"config.train.keep_checkpoints={train_config.keep_checkpoints} would delete every "
+                                "checkpoint; keep at least 1")
     options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=create,
                                            keep_period=train_config.keep_every or None,
                                            enable_async_checkpointing=asynchronous)
@@ -44,13 +57,18 @@ def save(manager: ocp.CheckpointManager, step: int, state: nnx.State, coefficien
     ))
 
 
-def latest_step(workdir: str | Path) -> int | None:
-    """The newest checkpoint step under `workdir`, or None if there is none."""
+def checkpoint_steps(workdir: str | Path) -> list[int]:
+    """The checkpoint steps under `workdir`, newest first ([] if none)."""
     folder = checkpoint_dir(workdir)
     if not folder.is_dir():
-        return None
-    steps = [int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit()]
-    return max(steps) if steps else None
+        return []
+    return sorted((int(p.name) for p in folder.iterdir() if p.is_dir() and p.name.isdigit()), reverse=True)
+
+
+def latest_step(workdir: str | Path) -> int | None:
+    """The newest checkpoint step under `workdir`, or None if there is none."""
+    steps = checkpoint_steps(workdir)
+    return steps[0] if steps else None
 
 
 def read_meta(workdir: str | Path, step: int | None = None) -> dict[str, Any]:
@@ -81,6 +99,110 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
         meta=ocp.args.JsonRestore(),
     ))
     return restored["state"], np.asarray(restored["coefficients"]["table"]), restored["meta"]
+
+
+@dataclasses.dataclass
+class Restored:
+    """A checkpoint that restored: its step, state, coefficient table (D, k), meta, and the newer steps that
+    did not restore, as {step: reason}."""
+
+    step: int
+    state: nnx.State
+    coefficients: np.ndarray
+    meta: dict[str, Any]
+    skipped: dict[int, str]
+
+
+def _reason(error: BaseException) -> str:
+    text = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    return f"{type(error).__name__}: {text[:200]}" if text else type(error).__name__
+
+
+def warn_skipped(workdir: str | Path, step: int, reason: str) -> None:
+    """Print that checkpoint `step` of `workdir` was skipped, and why, on stderr."""
+    print(f"warning: checkpoint step {step} in {str(checkpoint_dir(workdir))!r} does not restore, using an older "
+          f"one ({reason})", file=sys.stderr)
+
+
+def restore_newest_intact(workdir: str | Path, train_config: ConfigDict, abstract_state: nnx.State, *,
+                          check_meta: Callable[[dict[str, Any], int], None] | None = None,
+                          on_skip: Callable[[int, str], None] | None = None) -> Restored | None:
+    """Restore the newest checkpoint of `workdir` that restores, newest first.
+
+    Args:
+      train_config: the run's `config.train` (only for the reader's options); abstract_state: as `restore`.
+      check_meta(meta, step): called with the first readable metadata before its arrays are read; an error it
+        raises (e.g. a config mismatch) propagates, since an older checkpoint of the same run would fail it too.
+      on_skip(step, reason): told of each checkpoint that fails (default: `warn_skipped`).
+    Returns:
+      the Restored checkpoint, or None if `workdir` holds none.
+    Raises:
+      CheckpointError if none of the checkpoints restores (every step and its reason listed).
+    """
+    steps = checkpoint_steps(workdir)
+    if not steps:
+        return None
+    on_skip = on_skip or (lambda step, reason: warn_skipped(workdir, step, reason))
+    manager = make_manager(workdir, train_config, create=False, asynchronous=False)
+    skipped: dict[int, str] = {}
+    checked = False
+    for step in steps:
+        try:
+            meta = read_meta(workdir, step)
+        except (OSError, ValueError) as error:
+            skipped[step] = f"unreadable metadata, {_reason(error)}"
+            on_skip(step, skipped[step])
+            continue
+        if check_meta is not None and not checked:
+            check_meta(meta, step)
+            checked = True
+        try:
+            state, coefficients, meta = restore(manager, step, abstract_state)
+        except Exception as error:  # noqa: BLE001 - damaged files surface as any exception type of TensorStore
+            skipped[step] = _reason(error)
+            on_skip(step, skipped[step])
+            continue
+        manager.close()
+        return Restored(step, state, coefficients, meta, skipped)
+    manager.close()
+    raise CheckpointError(f"no checkpoint in {str(checkpoint_dir(workdir))!r} restores: "
+                          + "; ".join(f"step {s}: {r}" for s, r in skipped.items())
+                          + ". Move the folder aside to train from scratch")
+
+
+def set_aside(workdir: str | Path, steps: list[int]) -> list[Path]:
+    """Move the checkpoint folders of `steps` to `workdir/damaged_checkpoints/` (kept for inspection, out of
+    the manager's way so that training can save those steps again). Returns the new paths."""
+    target = Path(workdir) / DAMAGED_DIR
+    target.mkdir(parents=True, exist_ok=True)
+    moved = []
+    for step in steps:
+        destination, n = target / str(step), 1
+        while destination.exists():
+            destination, n = target / f"{step}-{n}", n + 1
+        shutil.move(str(checkpoint_dir(workdir) / str(step)), destination)
+        moved.append(destination)
+    return moved
+
+
+def raise_if_save_failed(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
+    """Raise CheckpointError at once if an asynchronous save of `manager` has failed."""
+    try:
+        manager.check_for_errors()
+    except Exception as error:  # noqa: BLE001 - orbax re-raises whatever its background thread hit
+        raise CheckpointError(f"saving a checkpoint to {str(checkpoint_dir(workdir))!r} failed ({_reason(error)}); "
+                              "training stopped. Free disk space or fix the folder's permissions, then rerun to "
+                              "resume from the last checkpoint") from None
+
+
+def finish_saves(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
+    """Wait for `manager`'s pending saves; raise CheckpointError (one line) if one failed."""
+    try:
+        manager.wait_until_finished()
+    except Exception as error:  # noqa: BLE001 - as raise_if_save_failed
+        raise CheckpointError(f"saving a checkpoint to {str(checkpoint_dir(workdir))!r} failed ({_reason(error)}); "
+                              "free disk space or fix the folder's permissions, then rerun to resume") from None
+    raise_if_save_failed(manager, workdir)
 
 
 def config_from_meta(meta: dict[str, Any]) -> ConfigDict:

@@ -23,6 +23,7 @@ from tqdm import tqdm
 from mosvla_jax.data.buffers import calibration_indices
 from mosvla_jax.data.frames import FrameSet
 from mosvla_jax.data.mixture import MixtureSampler
+from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.training.lab_data import dataset_statistics_for, lab_names, load_split, load_tokenizer
 
 SOURCES = ("memory", "stream")
@@ -122,8 +123,8 @@ def stream_config(config: ConfigDict, names: list[str], process_index: int = 0, 
 
     data = config.data
     if config.train.batch_size % process_count:
-        raise ValueError(f"config.train.batch_size={config.train.batch_size} does not split over {process_count} "
-                         "processes")
+        raise InvalidInputError(f"config.train.batch_size={config.train.batch_size} does not split over "
+                                f"{process_count} processes")
     return StreamConfig(
         data_dir=str(data.data_dir), datasets=tuple((n, float(data.labs[n].weight)) for n in names),
         image_size=int(config.model.image_size), batch_size=config.train.batch_size // process_count,
@@ -147,7 +148,7 @@ def make_training_data(config: ConfigDict, process_index: int = 0, process_count
     will be that of `start_step` (a resumed run's step; the memory source can start anywhere)."""
     source = config.data.get("source", "memory")
     if source not in SOURCES:
-        raise ValueError(f"config.data.source={source!r}; use one of {SOURCES}")
+        raise InvalidInputError(f"config.data.source={source!r}; use one of {SOURCES}")
     names = lab_names(config.data, held_out=False)
     if source == "memory":
         return InMemoryData(config, names)

@@ -64,4 +64,5 @@ def load_split(config: ConfigDict, names: list[str], split: str,
         statistics = dataset_statistics_for(config, names)
     return [load_frames(config.data.data_dir, name, split, image_size=config.model.image_size,
                         max_tokens=config.data.max_prompt_tokens, tokenizer=tokenizer,
-                        statistics=statistics.get(name)) for name in names]
+                        statistics=statistics.get(name), on_bad_data=config.data.on_bad_data,
+                        num_parallel_reads=config.data.num_parallel_reads) for name in names]

@@ -18,10 +18,13 @@ from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError, TrainingDivergedError
 from mosvla_jax.training import checkpoints, distributed
 from mosvla_jax.training.calibration import calibrate_table, calibrate_table_across_processes
+from mosvla_jax.training.config_changes import check_resume_config
+from mosvla_jax.training.config_checks import validate_against_devices, validate_config
 from mosvla_jax.training.data_source import TrainingData, make_training_data
 from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, shard_batch, state_shardings
 from mosvla_jax.training.state import TrainState, abstract_train_state, create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration, make_train_step
+from mosvla_jax.training.workdir_lock import WorkdirLock
 
 
 def uses_coefficients(config: ConfigDict) -> bool:
@@ -40,42 +43,86 @@ def train(config: ConfigDict, data: TrainingData | None = None,
 
     Returns:
       {"workdir", "step", "final_metrics" (last logged metrics), "checkpoint_dir", "calibration_seconds",
-       "total_seconds"}.
+       "total_seconds"}, and "already_complete": True when the workdir's checkpoint had reached
+      config.train.steps (nothing trained).
+    Raises:
+      InvalidInputError for a bad config value or an unwritable workdir; WorkdirLockedError while another run
+      trains in the workdir; ConfigMismatchError when resuming with another config; CheckpointError when no
+      checkpoint restores or a save fails; TrainingDivergedError.
     """
     start_time = time.time()
+    validate_config(config)
     process_index, process_count = distributed.initialize(config)
-    lead = process_index == 0  # the process that prints, logs and shows the progress bar
+    validate_against_devices(config, jax.device_count(), process_count)
     workdir = Path(config.workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+        lock = WorkdirLock(workdir, process_index).acquire()
+    except OSError as error:
+        raise InvalidInputError(f"config.workdir={str(workdir)!r} cannot be written ({error.strerror or error}); "
+                                "choose a writable directory") from None
+    try:
+        if lock.previous_holder and process_index == 0:
+            tqdm.write(f"took over the workdir lock of a run that stopped without releasing it "
+                       f"(pid {lock.previous_holder.get('pid')}, started {lock.previous_holder.get('started')})")
+        return _train_in_workdir(config, workdir, process_index, process_count, start_time, data, log_callback)
+    finally:
+        lock.release()
 
+
+def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, process_count: int, start_time: float,
+                      data: TrainingData | None, log_callback: Callable[[int, dict[str, float]], None] | None
+                      ) -> dict[str, Any]:
+    """train() once the config is checked and the workdir locked."""
+    lead = process_index == 0  # the process that prints, logs and shows the progress bar
+
+    # ------------------------------------------------------------------ state (restored or fresh)
+    mesh = make_mesh(config)
+    abstract = abstract_train_state(config)
+    shardings = state_shardings(abstract.state, mesh, config.mesh.min_shard_size)
+    targets = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), abstract.state, shardings)
+    config_history: list[dict[str, Any]] = []
+
+    def check_stored_config(stored_meta: dict[str, Any], stored_step: int) -> None:
+        nonlocal config_history
+        if stored_step < config.train.steps:  # a finished run is only reported, whatever the config
+            config_history = check_resume_config(stored_meta, config, stored_step)
+
+    restored = checkpoints.restore_newest_intact(workdir, config.train, targets, check_meta=check_stored_config)
+    if restored is not None and restored.step >= config.train.steps:
+        if lead:
+            tqdm.write(f"the run in {str(workdir)!r} is already complete: its checkpoint is at step {restored.step} "
+                       f"and config.train.steps={config.train.steps}; nothing to train")
+        return {"workdir": str(workdir), "step": restored.step, "final_metrics": {}, "already_complete": True,
+                "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)), "calibration_seconds": 0.0,
+                "total_seconds": time.time() - start_time}
+    if restored is not None and restored.skipped:
+        if lead:
+            moved = checkpoints.set_aside(workdir, sorted(restored.skipped))
+            tqdm.write(f"moved the checkpoints that do not restore to {str(moved[0].parent)!r}")
+        if process_count > 1:
+            from jax.experimental import multihost_utils
+
+            multihost_utils.sync_global_devices("damaged checkpoints set aside")
     manager = checkpoints.make_manager(workdir, config.train)
-    restored_step = manager.latest_step()
+    restored_step = restored.step if restored is not None else None
 
     # ------------------------------------------------------------------ data
     data = data or make_training_data(config, process_index, process_count, start_step=restored_step or 0)
     names, frame_sets, buffers = data.names, data.frame_sets, data.buffers
 
-    # ------------------------------------------------------------------ state (fresh or restored)
-    mesh = make_mesh(config)
-    if config.train.batch_size % mesh.size:
-        raise InvalidInputError(f"config.train.batch_size={config.train.batch_size} is not divisible by the "
-                                f"{mesh.size} devices of the mesh; use a multiple of {mesh.size}")
     step = 0
     coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
-    abstract = abstract_train_state(config)
-    shardings = state_shardings(abstract.state, mesh, config.mesh.min_shard_size)
-    if restored_step is not None:  # no initialisation: the checkpoint fills the arrays
-        targets = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
-                               abstract.state, shardings)
-        state, coefficients, _ = checkpoints.restore(manager, restored_step, targets)
-        train_state, step = TrainState(abstract.graphdef, state), restored_step
+    if restored is not None:  # no initialisation: the checkpoint filled the arrays
+        train_state, step, coefficients = TrainState(abstract.graphdef, restored.state), restored.step, \
+            restored.coefficients
         if lead:
             tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
     else:  # one jitted init whose outputs land in their shardings (each process fills its own devices)
         train_state = create_train_state(config, shardings)
     calibrated = restored_step is not None  # the table holds a real fit (usable as a warm start)
     meta = {"config": config.to_json(), "datasets": names, "method": config.method,
-            "dataset_statistics": data.statistics}
+            "dataset_statistics": data.statistics, "config_history": config_history}
 
     train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
                                  learning_rate_schedule(config.train),
@@ -89,23 +136,10 @@ def train(config: ConfigDict, data: TrainingData | None = None,
     writer = tf.summary.create_file_writer(str(workdir / "tensorboard")) if lead else tf.summary.create_noop_writer()
 
     one_hot_steps = int(config.calibration.get("one_hot_warmup_steps", 0))
-    if uses_coefficients(config) and one_hot_steps > 0 and config.model.head.num_basis < len(names):
-        raise InvalidInputError(f"config.calibration.one_hot_warmup_steps needs one basis function per training "
-                                f"dataset: model.head.num_basis={config.model.head.num_basis} < {len(names)} "
-                                "datasets; raise num_basis or set one_hot_warmup_steps=0")
     weighted_steps = int(config.calibration.get("warmup_dim_weights_steps", 0))
     warmup_weights = np.asarray(config.calibration.get("warmup_dim_weights", ()), np.float32)
-    if weighted_steps > 0 and warmup_weights.shape != (config.model.action_dim,):
-        raise InvalidInputError(f"config.calibration.warmup_dim_weights needs {config.model.action_dim} weights (one "
-                                f"per action dimension), got {tuple(warmup_weights.tolist())}")
     on_device = bool(config.calibration.get("on_device", False))
-    if on_device and weighted_steps > 0:
-        raise InvalidInputError("config.calibration.warmup_dim_weights_steps is not supported with "
-                                "calibration.on_device; set one of them off")
     if on_device:
-        if config.calibration.solver != "irls":
-            raise InvalidInputError(f"config.calibration.on_device needs calibration.solver='irls' (the on-device "
-                                    f"solver), not {config.calibration.solver!r}")
         device_calibration, device_buffers = _device_calibration(config, train_state.graphdef, shardings, mesh,
                                                                  frame_sets, buffers)
 
@@ -164,7 +198,7 @@ def train(config: ConfigDict, data: TrainingData | None = None,
             skipped_total += int(skipped)
             if bad_in_a_row > config.train.max_bad_steps_in_a_row:
                 bar.close()
-                manager.wait_until_finished()
+                checkpoints.finish_saves(manager, workdir)
                 raise TrainingDivergedError(
                     f"{bad_in_a_row} steps in a row had a NaN/inf loss or gradient (at step {step}); stopped. "
                     f"The last good checkpoint is intact in {checkpoints.checkpoint_dir(workdir)} (step "
@@ -190,10 +224,11 @@ def train(config: ConfigDict, data: TrainingData | None = None,
             recalibrate()  # the saved table then matches the saved parameters
         if step % config.train.checkpoint_every == 0 or step == config.train.steps:
             checkpoints.save(manager, step, train_state.state, coefficients, {**meta, "step": step})
+        checkpoints.raise_if_save_failed(manager, workdir)
     bar.close()
-    manager.wait_until_finished()
+    checkpoints.finish_saves(manager, workdir)
     writer.flush()
-    return {"workdir": str(workdir), "step": step, "final_metrics": logged,
+    return {"workdir": str(workdir), "step": step, "final_metrics": logged, "already_complete": False,
             "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
             "calibration_seconds": calibration_seconds, "total_seconds": time.time() - start_time}
 

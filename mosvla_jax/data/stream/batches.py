@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from mosvla_jax.data.damaged_files import data_loss_error
 from mosvla_jax.data.oxe.mixtures import mixture_probabilities, unique_entries
 from mosvla_jax.data.prompts import Tokenizer, build_prompt
 from mosvla_jax.data.stream.pipeline import (
@@ -41,6 +42,7 @@ class Mixture:
     probabilities: np.ndarray
     statistics: dict[str, dict[str, Any]]
     skips: SkipCounter
+    data_dir: str = ""  # where the datasets' files are (named in a damaged-file error)
 
 
 def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = True,
@@ -92,7 +94,7 @@ def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = T
     options = tf.data.Options()
     options.autotune.ram_budget = RAM_BUDGET_BYTES
     options.deterministic = True
-    return Mixture(batches.with_options(options), names, probabilities, statistics, counter)
+    return Mixture(batches.with_options(options), names, probabilities, statistics, counter, cfg.data_dir)
 
 
 def pad_proprio(per_dataset: list[tf.data.Dataset]) -> list[tf.data.Dataset]:
@@ -132,6 +134,8 @@ class BatchIterator:
             batch = next(self._iterator)
         except tf.errors.InvalidArgumentError as error:
             raise pipeline_error(error) from None
+        except tf.errors.DataLossError as error:
+            raise data_loss_error(error, self.mixture.data_dir, self.mixture.names) from None
         self.mixture.skips.log_new()
         tokens, mask = self._tokenize(batch["instruction"].numpy())
         return {"images": batch["image"].numpy(), "tokens": tokens, "token_mask": mask,

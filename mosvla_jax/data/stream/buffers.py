@@ -21,14 +21,14 @@ from mosvla_jax.data.tf_setup import tf
 def episode_lengths(cfg: StreamConfig, name: str, split: str) -> np.ndarray:
     """Steps per episode (E,) of `name`/`split` after standardisation, in file order (images not decoded)."""
     ds = ordered_trajectories(cfg, name, split).map(lambda t: tf.shape(t["action"])[0])
-    return np.fromiter(numpy_items(ds), np.int64)
+    return np.fromiter(numpy_items(ds, (cfg.data_dir, [name])), np.int64)
 
 
 def _gather(cfg: StreamConfig, name: str, split: str, picks: dict[int, np.ndarray], statistics: dict | None,
             tokenizer: Tokenizer, max_tokens: int) -> dict[str, np.ndarray]:
     """Frames picks[episode] (step indices) of the chosen episodes as one model batch (in file order)."""
     images, actions, proprios, instructions = [], [], [], []
-    for index, t in enumerate(numpy_items(ordered_trajectories(cfg, name, split, statistics))):
+    for index, t in enumerate(numpy_items(ordered_trajectories(cfg, name, split, statistics), (cfg.data_dir, [name]))):
         if index not in picks:
             continue
         steps = picks[index]

@@ -123,7 +123,7 @@ def dataset_statistics(cfg: StreamConfig, name: str, *, counter: SkipCounter | N
 
     def compute() -> dict[str, Any]:
         ds = standardized_trajectories(unsharded, name, "all", shuffle_files=False, counter=counter, spec=spec)
-        return compute_statistics(ds, name=name, progress=progress)
+        return compute_statistics(ds, name=name, progress=progress, data_dir=cfg.data_dir)
 
     stats = cached_statistics(dataset_path(cfg.data_dir, name), name, standardization_text(spec), compute,
                               cache_dir=cfg.statistics_cache or None)

@@ -27,9 +27,17 @@ STATISTICS_REVISION = 1  # bump when the way statistics are computed changes
 USER_CACHE = Path(os.environ.get("MOSVLA_CACHE", Path.home() / ".cache" / "mosvla_jax"))
 
 
+def default_file_mode() -> int:
+    """The permissions a plain `open(path, "w")` would give a new file here (0o666 less the umask)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
+
+
 def compute_statistics(trajectories: tf.data.Dataset, *, name: str = "", total: int | None = None,
-                       progress: bool = True) -> dict[str, Any]:
-    """One pass over standardised trajectories ({"action": (T, 7), "proprio": (T, P), ...}).
+                       progress: bool = True, data_dir: str = "") -> dict[str, Any]:
+    """One pass over standardised trajectories ({"action": (T, 7), "proprio": (T, P), ...}) of dataset `name`
+    (under `data_dir`, named in the error if a file is damaged).
 
     Returns {"action": {mean, std, max, min, q01, q99}, "proprio": {same}, "num_transitions",
     "num_trajectories"}, every vector a list of floats (JSON-ready). Empty input raises ValueError.
@@ -37,7 +45,8 @@ def compute_statistics(trajectories: tf.data.Dataset, *, name: str = "", total: 
     slim = trajectories.map(lambda t: {"action": t["action"], "proprio": t["proprio"]},
                             num_parallel_calls=tf.data.AUTOTUNE)
     actions, proprios, count = [], [], 0
-    for t in tqdm(numpy_items(slim), total=total, desc=f"statistics {name}", unit="episode", disable=not progress):
+    items = numpy_items(slim, (data_dir, [name]))
+    for t in tqdm(items, total=total, desc=f"statistics {name}", unit="episode", disable=not progress):
         actions.append(t["action"])
         proprios.append(t["proprio"])
         count += 1
@@ -82,6 +91,7 @@ def cached_statistics(builder_dir: Path, name: str, standardization: str, comput
             path.parent.mkdir(parents=True, exist_ok=True)
             with tempfile.NamedTemporaryFile("w", dir=path.parent, delete=False, suffix=".tmp") as f:
                 json.dump(stats, f)
+            os.chmod(f.name, default_file_mode())  # mkstemp's 0600 would hide the cache from other users
             os.replace(f.name, path)
             return stats
         except OSError:

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from mosvla_jax.data.damaged_files import data_loss_error
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
 
@@ -142,10 +143,13 @@ def pipeline_error(error: Exception) -> InvalidInputError:
     return InvalidInputError(text.strip().splitlines()[0])
 
 
-def numpy_items(dataset: tf.data.Dataset) -> Iterator[Any]:
+def numpy_items(dataset: tf.data.Dataset, source: tuple[str, Sequence[str]] | None = None) -> Iterator[Any]:
     """Iterate `dataset` as numpy; a bad-data assertion raised inside tf.data comes out as one InvalidInputError
-    (`pipeline_error`)."""
+    (`pipeline_error`), and so does a damaged file, named when `source` = (data_dir, dataset names) says where
+    the dataset's files are (`damaged_files.data_loss_error`)."""
     try:
         yield from dataset.as_numpy_iterator()
     except tf.errors.InvalidArgumentError as error:
         raise pipeline_error(error) from None
+    except tf.errors.DataLossError as error:
+        raise data_loss_error(error, *(source or ("", []))) from None
