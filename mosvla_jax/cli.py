@@ -6,6 +6,7 @@ import os
 import re
 import sys
 from collections.abc import Callable
+from typing import Any
 
 from mosvla_jax.errors import MosVlaError
 
@@ -16,6 +17,12 @@ def quiet_logs() -> None:
     from absl import logging
 
     logging.set_verbosity(logging.WARNING)
+    logging.get_absl_logger().addFilter(_drop_orbax_tracebacks)
+
+
+def _drop_orbax_tracebacks(record: Any) -> bool:
+    """orbax logs a failed background save with its traceback; train() re-raises it as one clear line."""
+    return not (record.exc_info and "orbax" in str(record.pathname))
 
 
 def _fail(message: str) -> None:

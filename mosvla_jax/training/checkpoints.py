@@ -46,15 +46,19 @@ def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool 
 
 def save(manager: ocp.CheckpointManager, step: int, state: nnx.State, coefficients: np.ndarray,
          meta: dict[str, Any]) -> None:
-    """Save one checkpoint (asynchronously; call `manager.wait_until_finished()` before exiting).
+    """Save one checkpoint (asynchronously; call `finish_saves` before exiting).
 
-    meta holds JSON-serialisable facts of the run: the config, dataset names, method, step.
+    meta holds JSON-serialisable facts of the run: the config, dataset names, method, step, config history.
+    Raises CheckpointError (one line) if the save cannot start, or the previous asynchronous one failed.
     """
-    manager.save(step, args=ocp.args.Composite(
-        state=ocp.args.StandardSave(state),
-        coefficients=ocp.args.StandardSave({"table": np.asarray(coefficients)}),
-        meta=ocp.args.JsonSave(meta),
-    ))
+    try:
+        manager.save(step, args=ocp.args.Composite(
+            state=ocp.args.StandardSave(state),
+            coefficients=ocp.args.StandardSave({"table": np.asarray(coefficients)}),
+            meta=ocp.args.JsonSave(meta),
+        ))
+    except Exception as error:  # noqa: BLE001 - as raise_if_save_failed; the previous save may be the one failing
+        raise _save_failed(manager.directory, error) from None
 
 
 def checkpoint_steps(workdir: str | Path) -> list[int]:
@@ -114,7 +118,9 @@ class Restored:
 
 
 def _reason(error: BaseException) -> str:
+    """One short line for an exception raised by orbax / TensorStore (their texts run to pages)."""
     text = str(error).strip().splitlines()[0] if str(error).strip() else ""
+    text = text.split(" See full TensorStore details")[0]
     return f"{type(error).__name__}: {text[:200]}" if text else type(error).__name__
 
 
@@ -186,23 +192,27 @@ def set_aside(workdir: str | Path, steps: list[int]) -> list[Path]:
 
 
 def raise_if_save_failed(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
-    """Raise CheckpointError at once if an asynchronous save of `manager` has failed."""
+    """Raise CheckpointError at once if an asynchronous save of `manager` has failed (cheap: call it every step)."""
     try:
         manager.check_for_errors()
+        if not manager.is_saving_in_progress():
+            manager.wait_until_finished()  # returns at once; re-raises what a finished background commit hit
     except Exception as error:  # noqa: BLE001 - orbax re-raises whatever its background thread hit
-        raise CheckpointError(f"saving a checkpoint to {str(checkpoint_dir(workdir))!r} failed ({_reason(error)}); "
-                              "training stopped. Free disk space or fix the folder's permissions, then rerun to "
-                              "resume from the last checkpoint") from None
+        raise _save_failed(checkpoint_dir(workdir), error) from None
 
 
 def finish_saves(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
     """Wait for `manager`'s pending saves; raise CheckpointError (one line) if one failed."""
     try:
         manager.wait_until_finished()
+        manager.check_for_errors()
     except Exception as error:  # noqa: BLE001 - as raise_if_save_failed
-        raise CheckpointError(f"saving a checkpoint to {str(checkpoint_dir(workdir))!r} failed ({_reason(error)}); "
-                              "free disk space or fix the folder's permissions, then rerun to resume") from None
-    raise_if_save_failed(manager, workdir)
+        raise _save_failed(checkpoint_dir(workdir), error) from None
+
+
+def _save_failed(folder: str | Path, error: BaseException) -> CheckpointError:
+    return CheckpointError(f"saving a checkpoint to {str(folder)!r} failed ({_reason(error)}); training stopped. "
+                           "Free disk space or fix the folder, then rerun to resume from the last checkpoint")
 
 
 def config_from_meta(meta: dict[str, Any]) -> ConfigDict:

@@ -70,6 +70,7 @@ def validate_config(config: ConfigDict) -> None:
     Raises:
       InvalidInputError naming the first bad field, its value and what it accepts.
     """
+    _no_empty_fields(config)
     method = _choice(config, "method", METHODS)
     _integer(config, "seed", 0)
     _check_workdir(config)
@@ -81,6 +82,47 @@ def validate_config(config: ConfigDict) -> None:
     validate_eval_config(config)
 
 
+def _no_empty_fields(config: ConfigDict, prefix: str = "") -> None:
+    for key, value in config.items():
+        if value is None:
+            raise InvalidInputError(f"config.{prefix}{key} is None; give it a value (the config file documents it)")
+        if isinstance(value, ConfigDict):
+            _no_empty_fields(value, f"{prefix}{key}.")
+
+
+def _flag(config: ConfigDict, field: str) -> bool:
+    value = _lookup(config, field)
+    if not isinstance(value, bool):
+        _fail(field, value, "True or False")
+    return value
+
+
+def _text(config: ConfigDict, field: str, *, non_empty: bool = False) -> str:
+    value = _lookup(config, field)
+    if not isinstance(value, str) or (non_empty and not value.strip()):
+        _fail(field, value, "a non-empty string" if non_empty else "a string")
+    return value
+
+
+def _numbers(config: ConfigDict, field: str, length: int, minimum: float, *, strictly_above: bool = False
+             ) -> tuple[float, ...]:
+    value = _lookup(config, field)
+    ok = isinstance(value, list | tuple) and len(value) == length and all(
+        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+        and (v > minimum if strictly_above else v >= minimum) for v in value)
+    if not ok:
+        _fail(field, value, f"{length} finite numbers {'>' if strictly_above else '>='} {minimum}")
+    return tuple(value)
+
+
+def _counts(config: ConfigDict, field: str) -> tuple[int, ...]:
+    value = _lookup(config, field)
+    if not isinstance(value, list | tuple) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1
+                                                      for n in value):
+        _fail(field, value, "a tuple of integers >= 1")
+    return tuple(value)
+
+
 def _check_workdir(config: ConfigDict) -> None:
     workdir = _lookup(config, "workdir")
     if not isinstance(workdir, str) or not workdir.strip():
@@ -88,7 +130,7 @@ def _check_workdir(config: ConfigDict) -> None:
     path = Path(workdir)
     if path.exists() and not path.is_dir():
         raise InvalidInputError(f"config.workdir={workdir!r} is a file, not a directory; choose another workdir")
-    for parent in path.absolute().parents:
+    for parent in path.absolute().parents:  # the first existing ancestor must be a folder
         if parent.exists():
             if not parent.is_dir():
                 raise InvalidInputError(f"config.workdir={workdir!r} cannot be created: {str(parent)!r} is a file")
@@ -96,9 +138,11 @@ def _check_workdir(config: ConfigDict) -> None:
 
 
 def _check_data(config: ConfigDict) -> None:
-    data_dir = _lookup(config, "data.data_dir")
-    if not isinstance(data_dir, str) or not data_dir.strip():
-        _fail("data.data_dir", data_dir, "a directory path")
+    _text(config, "data.data_dir", non_empty=True)
+    for field in ("tokenizer", "statistics_cache"):
+        _text(config, f"data.{field}")
+    for field in ("normalize_actions", "augment"):
+        _flag(config, f"data.{field}")
     _integer(config, "data.image_size", 1)
     _integer(config, "data.max_prompt_tokens", 2)
     _choice(config, "data.source", SOURCES)
@@ -123,8 +167,18 @@ def _check_model(config: ConfigDict) -> None:
     _integer(config, "model.action_dim", 1)
     _integer(config, "model.proprio_dim", 0)
     _choice(config, "model.dtype", DTYPES)
+    _flag(config, "model.remat")
+    _text(config, "model.pretrained")
     for encoder in _lookup(config, "model.vision"):
         prefix = f"model.vision.{encoder}"
+        for field in ("class_token", "layerscale"):
+            _flag(config, f"{prefix}.{field}")
+        _numbers(config, f"{prefix}.mean", 3, 0.0)
+        _numbers(config, f"{prefix}.std", 3, 0.0, strictly_above=True)
+        _number(config, f"{prefix}.norm_eps", 0.0, strictly_above=True)
+        _choice(config, f"{prefix}.pos_embed_init", ("normal", "sincos"))
+        _number(config, f"{prefix}.pos_embed_init_std", 0.0)
+        _number(config, f"{prefix}.layerscale_init", 0.0)
         width = _integer(config, f"{prefix}.width", 1)
         _integer(config, f"{prefix}.depth", 1)
         heads = _integer(config, f"{prefix}.heads", 1)
@@ -171,6 +225,7 @@ def _check_train(config: ConfigDict) -> None:
         _integer(config, f"train.{field}", 1)
     # 0 would make orbax delete every checkpoint, the resumed run's included
     _integer(config, "train.keep_checkpoints", 1)
+    _flag(config, "train.allow_config_change")
 
 
 def _check_mesh_and_hosts(config: ConfigDict) -> None:
@@ -181,8 +236,7 @@ def _check_mesh_and_hosts(config: ConfigDict) -> None:
     _integer(config, "mesh.min_shard_size", 1)
     _integer(config, "distributed.num_processes", 0, allowed=(-1,))
     _integer(config, "distributed.process_id", 0, allowed=(-2,))
-    if not isinstance(_lookup(config, "distributed.coordinator_address"), str):
-        _fail("distributed.coordinator_address", config.distributed.coordinator_address, "a host:port string")
+    _text(config, "distributed.coordinator_address")
 
 
 def _check_calibration(config: ConfigDict, method: str) -> None:
@@ -194,13 +248,10 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
     _integer(config, "calibration.forward_batch", 1)
     one_hot = _integer(config, "calibration.one_hot_warmup_steps", 0)
     weighted = _integer(config, "calibration.warmup_dim_weights_steps", 0)
-    weights = tuple(_lookup(config, "calibration.warmup_dim_weights"))
-    action_dim = config.model.action_dim
-    if weighted and (len(weights) != action_dim or not all(isinstance(w, int | float) and math.isfinite(w)
-                                                           and w >= 0 for w in weights)):
-        _fail("calibration.warmup_dim_weights", weights, f"{action_dim} finite weights >= 0 (one per action "
-              "dimension)")
-    on_device = bool(_lookup(config, "calibration.on_device"))
+    if weighted:
+        _numbers(config, "calibration.warmup_dim_weights", config.model.action_dim, 0.0)
+    _flag(config, "calibration.on_restore")
+    on_device = _flag(config, "calibration.on_device")
     if on_device and solver != "irls":
         raise InvalidInputError(f"config.calibration.on_device needs calibration.solver='irls' (the on-device "
                                 f"solver), not {solver!r}")
@@ -223,16 +274,14 @@ def validate_eval_config(config: ConfigDict) -> None:
     from mosvla_jax.evaluation.adaptation import FITS
 
     for field in ("demo_counts", "sample_counts"):
-        counts = _lookup(config, f"eval.{field}")
-        if not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in counts):
-            _fail(f"eval.{field}", counts, "a tuple of integers >= 1")
+        _counts(config, f"eval.{field}")
     for field in ("draws", "sample_draws", "one_shot_min_steps", "max_val_samples", "batch_size",
                   "closed_loop_episodes", "closed_loop_max_steps"):
         _integer(config, f"eval.{field}", 1)
     _choice(config, "eval.fit", FITS)
     _number(config, "eval.prior_weight", 0.0)
-    fits = tuple(_lookup(config, "eval.ablation_fits"))
-    if any(fit not in FITS for fit in fits):
+    fits = _lookup(config, "eval.ablation_fits")
+    if not isinstance(fits, list | tuple) or any(fit not in FITS for fit in fits):
         _fail("eval.ablation_fits", fits, f"a tuple of fits from {FITS}")
 
 

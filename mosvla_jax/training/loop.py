@@ -174,58 +174,59 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     bad_in_a_row, skipped_total = 0, 0
     bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step", disable=not lead,
                dynamic_ncols=True)
-    while step < config.train.steps:
-        one_hot = step < one_hot_steps
-        if uses_coefficients(config) and one_hot:
-            coefficients = np.eye(len(names), config.model.head.num_basis, dtype=np.float32)
-            needs_calibration = True
-        elif uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0
-                                            or step == weighted_steps):
-            t0 = time.time()
-            diagnostics = recalibrate()
-            calibration_seconds += time.time() - t0
-            interval_calibration += time.time() - t0
-            needs_calibration = False
-            with writer.as_default(step=step):
-                for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
-                    tf.summary.scalar(f"calibration_residual/{name}", float(residual))
-        batch = shard_batch(data.batch(step), mesh, process_local=getattr(data, "process_local", False))
-        train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
-        history.append(metrics)
-        if config.train.max_bad_steps_in_a_row > 0:  # reading the flag syncs with the device, so only if guarded
-            skipped = bool(metrics["skipped"])
-            bad_in_a_row = bad_in_a_row + 1 if skipped else 0
-            skipped_total += int(skipped)
-            if bad_in_a_row > config.train.max_bad_steps_in_a_row:
-                bar.close()
-                checkpoints.finish_saves(manager, workdir)
-                raise TrainingDivergedError(
-                    f"{bad_in_a_row} steps in a row had a NaN/inf loss or gradient (at step {step}); stopped. "
-                    f"The last good checkpoint is intact in {checkpoints.checkpoint_dir(workdir)} (step "
-                    f"{manager.latest_step()}); lower train.learning_rate or check the data, then rerun to resume")
-        step += 1
-        bar.update(1)
-        if step % config.train.log_every == 0 or step == config.train.steps:
-            logged = {k: float(np.mean([float(m[k]) for m in history])) for k in history[0]}
-            logged["step_seconds"] = (time.time() - interval_start - interval_calibration) / len(history)
-            logged["samples_per_second"] = config.train.batch_size / max(logged["step_seconds"], 1e-9)
-            logged["calibration_share"] = calibration_seconds / max(time.time() - start_time, 1e-9)
-            logged["skipped_steps_total"] = float(skipped_total)
-            history, interval_start, interval_calibration = [], time.time(), 0.0
-            with writer.as_default(step=step):
-                for key, value in logged.items():
-                    tf.summary.scalar(key, value)
-            bar.set_postfix(loss=f"{logged['loss']:.4f}")
-            if log_callback is not None:
-                log_callback(step, logged)
-            if lead:
-                tqdm.write(f"step {step:6d} | " + " | ".join(f"{k} {v:.4g}" for k, v in logged.items()))
-        if step == config.train.steps and uses_coefficients(config):
-            recalibrate()  # the saved table then matches the saved parameters
-        if step % config.train.checkpoint_every == 0 or step == config.train.steps:
-            checkpoints.save(manager, step, train_state.state, coefficients, {**meta, "step": step})
-        checkpoints.raise_if_save_failed(manager, workdir)
-    bar.close()
+    try:  # the bar ends its line before any error is printed
+        while step < config.train.steps:
+            one_hot = step < one_hot_steps
+            if uses_coefficients(config) and one_hot:
+                coefficients = np.eye(len(names), config.model.head.num_basis, dtype=np.float32)
+                needs_calibration = True
+            elif uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0
+                                                or step == weighted_steps):
+                t0 = time.time()
+                diagnostics = recalibrate()
+                calibration_seconds += time.time() - t0
+                interval_calibration += time.time() - t0
+                needs_calibration = False
+                with writer.as_default(step=step):
+                    for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
+                        tf.summary.scalar(f"calibration_residual/{name}", float(residual))
+            batch = shard_batch(data.batch(step), mesh, process_local=getattr(data, "process_local", False))
+            train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
+            history.append(metrics)
+            if config.train.max_bad_steps_in_a_row > 0:  # reading the flag syncs with the device, so only if guarded
+                skipped = bool(metrics["skipped"])
+                bad_in_a_row = bad_in_a_row + 1 if skipped else 0
+                skipped_total += int(skipped)
+                if bad_in_a_row > config.train.max_bad_steps_in_a_row:
+                    checkpoints.finish_saves(manager, workdir)
+                    raise TrainingDivergedError(
+                        f"{bad_in_a_row} steps in a row had a NaN/inf loss or gradient (at step {step}); stopped. "
+                        f"The last good checkpoint is intact in {checkpoints.checkpoint_dir(workdir)} (step "
+                        f"{manager.latest_step()}); lower train.learning_rate or check the data, then rerun to resume")
+            step += 1
+            bar.update(1)
+            if step % config.train.log_every == 0 or step == config.train.steps:
+                logged = {k: float(np.mean([float(m[k]) for m in history])) for k in history[0]}
+                logged["step_seconds"] = (time.time() - interval_start - interval_calibration) / len(history)
+                logged["samples_per_second"] = config.train.batch_size / max(logged["step_seconds"], 1e-9)
+                logged["calibration_share"] = calibration_seconds / max(time.time() - start_time, 1e-9)
+                logged["skipped_steps_total"] = float(skipped_total)
+                history, interval_start, interval_calibration = [], time.time(), 0.0
+                with writer.as_default(step=step):
+                    for key, value in logged.items():
+                        tf.summary.scalar(key, value)
+                bar.set_postfix(loss=f"{logged['loss']:.4f}")
+                if log_callback is not None:
+                    log_callback(step, logged)
+                if lead:
+                    tqdm.write(f"step {step:6d} | " + " | ".join(f"{k} {v:.4g}" for k, v in logged.items()))
+            if step == config.train.steps and uses_coefficients(config):
+                recalibrate()  # the saved table then matches the saved parameters
+            if step % config.train.checkpoint_every == 0 or step == config.train.steps:
+                checkpoints.save(manager, step, train_state.state, coefficients, {**meta, "step": step})
+            checkpoints.raise_if_save_failed(manager, workdir)
+    finally:
+        bar.close()
     checkpoints.finish_saves(manager, workdir)
     writer.flush()
     return {"workdir": str(workdir), "step": step, "final_metrics": logged, "already_complete": False,

@@ -108,15 +108,20 @@ def test_bf16_checkpoint_keeps_bf16_and_loads_exactly(parity: Parity, tmp_path: 
 
 
 def test_command_line(parity: Parity, tmp_path: Path) -> None:
-    ok = subprocess.run([sys.executable, "-m", "mosvla_jax.convert.openvla", str(parity.source), str(tmp_path / "o"),
+    """The README's command, with a destination relative to the working directory (orbax wants absolute)."""
+    ok = subprocess.run([sys.executable, "-m", "mosvla_jax.convert.openvla", str(parity.source), "o",
                          "--vision_heads", ",".join(map(str, VISION_HEADS)), "--quiet"],
-                        cwd=REPO, capture_output=True, text=True, timeout=300)
+                        cwd=tmp_path, capture_output=True, text=True, timeout=300)
     assert ok.returncode == 0, ok.stderr
     assert "converted" in ok.stdout and (tmp_path / "o" / "params").is_dir()
-    bad = subprocess.run([sys.executable, "-m", "mosvla_jax.convert.openvla", str(tmp_path / "missing"),
-                          str(tmp_path / "p")], cwd=REPO, capture_output=True, text=True, timeout=300)
-    assert bad.returncode == 2
-    assert bad.stderr.strip().startswith("error:") and len(bad.stderr.strip().splitlines()) == 1
+    garbled = Path(shutil.copytree(parity.source, tmp_path / "garbled"))
+    (garbled / "config.json").write_text('{"arch_specifier": "no-align+fused-gelu-mlp", ')
+    for source, needle in ((tmp_path / "missing", "is not a directory"), (garbled, "config.json is not valid JSON")):
+        bad = subprocess.run([sys.executable, "-m", "mosvla_jax.convert.openvla", str(source), str(tmp_path / "p")],
+                             cwd=REPO, capture_output=True, text=True, timeout=300)
+        assert bad.returncode == 2
+        assert bad.stderr.strip().startswith("error:") and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        assert needle in bad.stderr and not (tmp_path / "p").exists()
 
 
 def test_training_starts_from_the_converted_backbone(parity: Parity) -> None:

@@ -1,0 +1,229 @@
+"""Checkpoints are never lost to a setting, a second process or a damaged file; a resumed run keeps its config.
+
+Each behaviour of train.py / eval.py is checked through the real CLI as a subprocess: exit status 2 with one
+`error:` line and no traceback for a user error, and the checkpoints left as they were.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mosvla_jax.errors import WorkdirLockedError
+from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.training import checkpoints
+from mosvla_jax.training.config_changes import config_differences
+from mosvla_jax.training.workdir_lock import WorkdirLock
+from tests.test_cli_errors import assert_clear_error
+
+ROOT = Path(__file__).resolve().parents[2]
+STEPS = 8
+
+
+def _overrides(data_dir: Path, workdir: Path, **changes) -> list[str]:
+    settings = {"data.data_dir": data_dir, "workdir": workdir, "train.steps": STEPS, "train.batch_size": 16,
+                "train.checkpoint_every": 4, "train.keep_checkpoints": 3, "train.log_every": 4,
+                "calibration.every": 4, "calibration.buffer_size": 32, "calibration.forward_batch": 32,
+                "calibration.one_hot_warmup_steps": 0, "train.l2_warmup_steps": 0, "train.l2_blend_steps": 0}
+    settings.update(changes)
+    return [f"--config.{key}={value}" for key, value in settings.items()]
+
+
+def train_cli(data_dir: Path, workdir: Path, **changes) -> subprocess.CompletedProcess:
+    command = [sys.executable, "train.py", "--config", "configs/tiny.py", *_overrides(data_dir, workdir, **changes)]
+    return subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def finished_run(data_dir: Path, tmp_path_factory) -> Path:
+    """A MoS-VLA run of STEPS steps trained through train.py (checkpoints at 4 and 8)."""
+    workdir = tmp_path_factory.mktemp("finished") / "run"
+    result = train_cli(data_dir, workdir)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return workdir
+
+
+def _copy(run: Path, tmp_path: Path) -> Path:
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    return copy
+
+
+def _snapshot(workdir: Path) -> dict[str, bytes]:
+    folder = checkpoints.checkpoint_dir(workdir)
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_keep_checkpoints_below_one_is_refused_and_nothing_is_deleted(finished_run, data_dir, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    before = _snapshot(run)
+    result = train_cli(data_dir, run, **{"train.steps": STEPS + 2, "train.keep_checkpoints": 0})
+    assert_clear_error(result, "config.train.keep_checkpoints=0")
+    assert _snapshot(run) == before
+
+
+def test_a_finished_run_says_so_and_exits_0(finished_run, data_dir, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    before = _snapshot(run)
+    result = train_cli(data_dir, run)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "already complete" in result.stdout and "nan" not in result.stdout
+    assert _snapshot(run) == before
+
+
+def test_resuming_with_another_architecture_is_refused_with_the_fields(finished_run, data_dir, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    before = _snapshot(run)
+    result = train_cli(data_dir, run, **{"train.steps": STEPS + 4, "model.head.hidden": 64, "seed": 3,
+                                         "train.allow_config_change": True})
+    assert_clear_error(result, "cannot change on resume", "model.head.hidden: 128 -> 64", "seed: 0 -> 3")
+    assert "train.steps" not in result.stderr  # compatible with the flag: not listed among the refused
+    assert _snapshot(run) == before
+
+
+def test_compatible_changes_need_the_flag_and_are_recorded(finished_run, data_dir, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    changes = {"train.steps": STEPS + 4, "train.learning_rate": 5e-4}
+    refused = train_cli(data_dir, run, **changes)
+    assert_clear_error(refused, "train.steps: 8 -> 12", "train.learning_rate: 0.001 -> 0.0005",
+                       "allow_config_change=True")
+    accepted = train_cli(data_dir, run, **changes, **{"train.allow_config_change": True})
+    assert accepted.returncode == 0, accepted.stderr[-3000:]
+    assert f"resumed from {checkpoints.checkpoint_dir(run)} at step {STEPS}" in accepted.stdout + accepted.stderr
+    meta = checkpoints.read_meta(run)
+    assert meta["step"] == STEPS + 4
+    assert meta["config_history"] == [{"step": STEPS, "changes": {"train.learning_rate": [1e-3, 5e-4],
+                                                                   "train.steps": [STEPS, STEPS + 4]}}]
+
+
+def test_a_second_training_process_on_a_workdir_is_refused(data_dir, tmp_path):
+    workdir = tmp_path / "run"
+    first = subprocess.Popen([sys.executable, "train.py", "--config", "configs/tiny.py",
+                              *_overrides(data_dir, workdir, **{"train.steps": 100_000})], cwd=ROOT,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        lock_file, deadline = workdir / ".train-lock.0", time.time() + 300
+        while not (lock_file.is_file() and lock_file.read_text()) and time.time() < deadline:
+            assert first.poll() is None, "the first run ended early"
+            time.sleep(0.1)
+        second = train_cli(data_dir, workdir, **{"seed": 1})
+        assert_clear_error(second, "is in use by a training run", f"pid {first.pid}")
+    finally:
+        first.send_signal(signal.SIGKILL)
+        first.wait()
+
+
+def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
+    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; "
+                               "from mosvla_jax.training.workdir_lock import WorkdirLock; "
+                               f"lock = WorkdirLock({str(tmp_path)!r}).acquire(); print('held', flush=True); "
+                               "time.sleep(600)"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    with pytest.raises(WorkdirLockedError, match=f"pid {holder.pid}"):
+        WorkdirLock(tmp_path).acquire()
+    holder.send_signal(signal.SIGKILL)
+    holder.wait()
+    lock = WorkdirLock(tmp_path).acquire()
+    try:
+        assert lock.previous_holder is not None and lock.previous_holder["pid"] == holder.pid
+        with pytest.raises(WorkdirLockedError):
+            WorkdirLock(tmp_path).acquire()  # held again, by this process now
+    finally:
+        lock.release()
+    WorkdirLock(tmp_path).acquire().release()  # released: free for the next run, with no stale holder
+    assert WorkdirLock(tmp_path).acquire().previous_holder is None
+
+
+def _damage(workdir: Path, step: int) -> None:
+    shutil.rmtree(checkpoints.checkpoint_dir(workdir) / str(step) / "state" / "ocdbt.process_0")
+
+
+def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tmp_path, capsys):
+    run = _copy(finished_run, tmp_path)
+    _damage(run, STEPS)
+    restored = load_trained_run(run)
+    assert restored.step == STEPS // 2
+    warning = capsys.readouterr().err
+    assert f"checkpoint step {STEPS} in" in warning and "does not restore" in warning
+    manager = checkpoints.make_manager(run, restored.config.train, create=False)
+    from mosvla_jax.training.state import abstract_train_state
+
+    _, table, _ = checkpoints.restore(manager, STEPS // 2, abstract_train_state(restored.config).state)
+    np.testing.assert_array_equal(restored.coefficients, table)
+
+
+def test_resume_skips_a_damaged_checkpoint_and_ends_like_the_uninterrupted_run(finished_run, data_dir, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    _damage(run, STEPS)
+    result = train_cli(data_dir, run)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"checkpoint step {STEPS}" in result.stderr and "does not restore" in result.stderr
+    assert f"at step {STEPS // 2}" in result.stdout + result.stderr
+    assert (run / checkpoints.DAMAGED_DIR / str(STEPS) / "meta").is_dir()  # kept aside for inspection
+    again, original = load_trained_run(run), load_trained_run(finished_run)
+    assert again.step == original.step == STEPS
+    np.testing.assert_allclose(again.coefficients, original.coefficients, rtol=1e-4, atol=1e-5)
+
+
+def test_no_restorable_checkpoint_is_one_clear_error(finished_run, data_dir, tmp_path):
+    run = _copy(finished_run, tmp_path)
+    for step in checkpoints.checkpoint_steps(run):
+        _damage(run, step)
+    result = train_cli(data_dir, run)
+    assert_clear_error(result, "restores", f"step {STEPS}:", f"step {STEPS // 2}:")
+
+
+def test_a_failed_asynchronous_save_stops_the_run(data_dir, tmp_path):
+    """The background part of the step-16 save fails (as on a full disk: orbax's final rename raises): the run
+    stops with one line as soon as that is known, before the next save (step 24) and the end (step 40); the
+    step-8 checkpoint stays intact."""
+    workdir = tmp_path / "run"
+    command = [sys.executable, "-c", _SAVE_FAILS, str(data_dir), str(workdir)]
+    result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    assert_clear_error(result, "saving a checkpoint to", "No space left on device", "training stopped")
+    steps = [int(line.split()[1]) for line in result.stdout.splitlines() if line.startswith("at step ")]
+    assert 16 <= max(steps) < 24, steps
+    assert checkpoints.checkpoint_steps(workdir) == [8]
+
+
+# train() through the CLI wrapper, with orbax's commit of the step-16 checkpoint made to fail in its thread
+_SAVE_FAILS = """
+import sys
+from pathlib import Path
+from orbax.checkpoint._src.path import atomicity
+from mosvla_jax.cli import run_main
+from mosvla_jax.training.loop import train
+from tests.conftest import small_config
+
+commit = atomicity.AtomicRenameTemporaryPath.finalize
+
+async def full_disk(self, *args, **kwargs):
+    if self._final_path.name == "16":
+        raise OSError(28, "No space left on device")
+    return await commit(self, *args, **kwargs)
+
+atomicity.AtomicRenameTemporaryPath.finalize = full_disk
+config = small_config("mos_vla", Path(sys.argv[1]), Path(sys.argv[2]))
+config.train.steps, config.train.checkpoint_every, config.train.log_every = 40, 8, 1
+config.train.keep_checkpoints = 5
+run_main(lambda argv: train(config, log_callback=lambda step, _: print(f"at step {step}", flush=True)))([])
+"""
+
+
+def test_config_differences_ignore_where_the_run_lives():
+    from configs.tiny import get_config
+
+    stored, moved = get_config(), get_config()
+    moved.workdir, moved.distributed.process_id = "elsewhere", 3
+    assert config_differences(stored.to_json(), moved) == {}
+    moved.train.steps = 7
+    assert config_differences(stored.to_json(), moved) == {"train.steps": (stored.train.steps, 7)}
+    assert json.loads(stored.to_json())["train"]["steps"] == stored.train.steps
