@@ -41,3 +41,34 @@ def test_checkpoint_dir_without_checkpoint(tmp_path):
 def test_unknown_dataset_lists_known_ones(trained_runs):
     result = run_cli("eval.py", f"--workdirs={trained_runs['mos_vla']['workdir']}", "--datasets=lab_on_mars")
     assert_clear_error(result, "lab_on_mars", "heldout_rot45", "lab_rot000_g10")
+
+
+def test_missing_config_file_is_named():
+    result = run_cli("train.py", "--config", "configs/no_such_config.py")
+    assert_clear_error(result, "cannot load the config file", "configs/no_such_config.py")
+
+
+@pytest.mark.parametrize("override,needle", [
+    ("--config.model.head.num_basis=0", "config.model.head.num_basis=0"),
+    ("--config.data.source=bogus", "config.data.source='bogus'"),
+    ("--config.train.steps=0", "config.train.steps=0"),
+])
+def test_a_bad_value_is_refused_before_anything_is_written(tmp_path, override, needle):
+    result = run_cli("train.py", "--config", "configs/tiny.py", override, f"--config.workdir={tmp_path / 'run'}",
+                     f"--config.data.data_dir={tmp_path / 'no_data'}")
+    assert_clear_error(result, needle)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_workdir_that_is_a_file_or_unwritable_is_refused(tmp_path):
+    (tmp_path / "file").write_text("x")
+    result = run_cli("train.py", "--config", "configs/tiny.py", f"--config.workdir={tmp_path / 'file'}")
+    assert_clear_error(result, "is a file, not a directory")
+    # /sys refuses new folders even to root (permissions alone would not stop a test running as root)
+    result = run_cli("train.py", "--config", "configs/tiny.py", "--config.workdir=/sys/mosvla_jax_test_run")
+    assert_clear_error(result, "cannot be written")
+
+
+def test_closed_loop_without_demonstrations_is_refused(tmp_path):
+    result = run_cli("eval.py", f"--workdirs={tmp_path}", "--calibration=samples", "--closed_loop")
+    assert_clear_error(result, "closed loop acts with one-shot coefficients")

@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import json
+import os
 import shutil
 import sys
+import tempfile
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -163,7 +167,12 @@ def restore_newest_intact(workdir: str | Path, train_config: ConfigDict, abstrac
             check_meta(meta, step)
             checked = True
         try:
-            state, coefficients, meta = restore(manager, step, abstract_state)
+            with _native_stderr_held() as held:
+                try:
+                    state, coefficients, meta = restore(manager, step, abstract_state)
+                except Exception:
+                    held.discard()
+                    raise
         except Exception as error:  # noqa: BLE001 - damaged files surface as any exception type of TensorStore
             skipped[step] = _reason(error)
             on_skip(step, skipped[step])
@@ -174,6 +183,51 @@ def restore_newest_intact(workdir: str | Path, train_config: ConfigDict, abstrac
     raise CheckpointError(f"no checkpoint in {str(checkpoint_dir(workdir))!r} restores: "
                           + "; ".join(f"step {s}: {r}" for s, r in skipped.items())
                           + ". Move the folder aside to train from scratch")
+
+
+class _native_stderr_held:  # noqa: N801 - used as a context manager, like contextlib's lower-case ones
+    """Hold what is written to file descriptor 2 during a restore, and pass it on afterwards unless discarded.
+
+    When one read of a damaged checkpoint fails, orbax closes its event loop while TensorStore's other reads are
+    still in flight; their completion callbacks then fail, and TensorStore's native code prints one traceback per
+    read to stderr (hundreds for a large state). The failure itself is reported in one line by the caller.
+    """
+
+    exit_hook_registered = False
+    SETTLE_SECONDS = 0.5  # lets the in-flight reads of a failed restore finish while their noise is still held
+
+    def __enter__(self) -> _native_stderr_held:
+        sys.stderr.flush()
+        self._saved = os.dup(2)
+        self._held = tempfile.TemporaryFile()
+        os.dup2(self._held.fileno(), 2)
+        self._keep = True
+        return self
+
+    def discard(self) -> None:
+        """Drop what was held (a failed restore's noise), and the rest of that noise, which the interpreter's
+        final clean-up prints (after every atexit handler has run)."""
+        time.sleep(self.SETTLE_SECONDS)
+        self._keep = False
+        if not _native_stderr_held.exit_hook_registered:
+            atexit.register(_silence_native_stderr)
+            _native_stderr_held.exit_hook_registered = True
+
+    def __exit__(self, *exc: object) -> None:
+        sys.stderr.flush()
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        if self._keep:
+            self._held.seek(0)
+            sys.stderr.write(self._held.read().decode(errors="replace"))
+        self._held.close()
+
+
+def _silence_native_stderr() -> None:
+    sys.stdout.flush()
+    sys.stderr.flush()
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, 2)
 
 
 def set_aside(workdir: str | Path, steps: list[int]) -> list[Path]:

@@ -189,7 +189,7 @@ def test_a_failed_asynchronous_save_stops_the_run(data_dir, tmp_path):
     command = [sys.executable, "-c", _SAVE_FAILS, str(data_dir), str(workdir)]
     result = subprocess.run(command, cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert_clear_error(result, "saving a checkpoint to", "No space left on device", "training stopped")
-    steps = [int(line.split()[1]) for line in result.stdout.splitlines() if line.startswith("at step ")]
+    steps = [int(line.split()[2]) for line in result.stdout.splitlines() if line.startswith("at step ")]
     assert 16 <= max(steps) < 24, steps
     assert checkpoints.checkpoint_steps(workdir) == [8]
 
