@@ -5,6 +5,8 @@ import sys
 from pathlib import Path
 
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -72,3 +74,35 @@ def test_a_workdir_that_is_a_file_or_unwritable_is_refused(tmp_path):
 def test_closed_loop_without_demonstrations_is_refused(tmp_path):
     result = run_cli("eval.py", f"--workdirs={tmp_path}", "--calibration=samples", "--closed_loop")
     assert_clear_error(result, "closed loop acts with one-shot coefficients")
+
+
+def test_generator_and_param_count_refuse_bad_values(tmp_path):
+    result = run_cli("-m", "mosvla_jax.data.generate", "--config.data.generator.train_episodes=-1",
+                     f"--data_dir={tmp_path / 'data'}")
+    assert_clear_error(result, "config.data.generator.train_episodes=-1")
+    assert not (tmp_path / "data").exists()
+    result = run_cli("-m", "mosvla_jax.models.param_count", "--config.model.llm.heads=3")
+    assert_clear_error(result, "config.model.llm.heads=3")
+
+
+RUN_FIELDS = ("train.steps", "train.batch_size", "calibration.every", "calibration.buffer_size", "train.log_every",
+              "train.checkpoint_every", "model.head.num_basis", "calibration.forward_batch", "train.keep_checkpoints",
+              "mesh.data", "calibration.one_hot_warmup_steps", "train.warmup_steps")
+
+
+@settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
+@given(field=st.sampled_from(RUN_FIELDS), value=st.one_of(st.integers(-2, 3), st.sampled_from(["x", "1.5", "-0"])))
+def test_garbage_in_a_field_is_exit_2_or_a_run_never_a_traceback(data_dir, tmp_path_factory, field, value):
+    """The real CLI on the test data, 2 steps: a value is refused with one line (exit 2) or the run trains."""
+    workdir = tmp_path_factory.mktemp("garbage") / "run"
+    base = {"train.steps": 2, "train.batch_size": 8, "calibration.buffer_size": 16, "calibration.forward_batch": 16,
+            "calibration.one_hot_warmup_steps": 0, "train.log_every": 1}
+    flags = [f"--config.{k}={v}" for k, v in {**base, field: value}.items()]
+    result = run_cli("train.py", "--config", "configs/tiny.py", f"--config.data.data_dir={data_dir}",
+                     f"--config.workdir={workdir}", *flags)
+    assert "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert result.returncode in (0, 2), result.stderr[-3000:]
+    if result.returncode == 2:
+        assert result.stderr.strip().splitlines()[-1].startswith("error:")
+    else:
+        assert "trained mos_vla" in result.stdout or "already complete" in result.stdout

@@ -168,7 +168,10 @@ def main() -> None:
 
     def run(argv: list[str]) -> None:
         del argv
+        from mosvla_jax.training.config_checks import validate_generator_config
+
         config = flags.FLAGS.config
+        validate_generator_config(config)
         start = time.time()
         written = generate_default_dataset(config.data, flags.FLAGS.data_dir)
         root = flags.FLAGS.data_dir or config.data.data_dir

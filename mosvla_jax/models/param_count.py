@@ -40,6 +40,9 @@ def main() -> None:
 
     def run(argv: list[str]) -> None:
         del argv
+        from mosvla_jax.training.config_checks import validate_model_config
+
+        validate_model_config(flags.FLAGS.config)
         counts = parameter_counts(flags.FLAGS.config.model)
         for part, count in counts.items():
             print(f"{part:10s} {count:>15,d}  ({count / 1e9:.3f} B)")

@@ -75,7 +75,7 @@ def validate_config(config: ConfigDict) -> None:
     _integer(config, "seed", 0)
     _check_workdir(config)
     _check_data(config)
-    _check_model(config)
+    validate_model_config(config)
     _check_train(config)
     _check_mesh_and_hosts(config)
     _check_calibration(config, method)
@@ -162,7 +162,12 @@ def _check_data(config: ConfigDict) -> None:
             _fail(f"data.labs.{name}.weight", weight, "a finite number > 0 for a training dataset")
 
 
-def _check_model(config: ConfigDict) -> None:
+def validate_model_config(config: ConfigDict) -> None:
+    """Check the `config.model` fields (and the tokenizer size against the vocabulary).
+
+    Raises:
+      InvalidInputError naming the first bad field.
+    """
     size = _integer(config, "model.image_size", 1)
     _integer(config, "model.action_dim", 1)
     _integer(config, "model.proprio_dim", 0)
@@ -263,6 +268,47 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
         raise InvalidInputError(f"config.calibration.one_hot_warmup_steps needs one basis function per training "
                                 f"dataset: model.head.num_basis={config.model.head.num_basis} < {training} "
                                 "datasets; raise num_basis or set one_hot_warmup_steps=0")
+
+
+def validate_generator_config(config: ConfigDict) -> None:
+    """Check what the dataset generator reads: `config.data` (image size, data_dir), `config.data.generator`
+    and every lab's convention fields (mosvla_jax/data/labs.py).
+
+    Raises:
+      InvalidInputError naming the first bad field.
+    """
+    _no_empty_fields(config)
+    _text(config, "data.data_dir", non_empty=True)
+    _integer(config, "data.image_size", 8)
+    _integer(config, "data.tokenizer_vocab_size", 64)
+    for field, minimum in (("seed", 0), ("train_episodes", 1), ("val_episodes", 1), ("max_episode_steps", 2),
+                           ("max_camera_shift", 0)):
+        _integer(config, f"data.generator.{field}", minimum)
+    _choice(config, "data.generator.camera", ("top_down", "gripper"))
+    distractors = _integer(config, "data.generator.distractors", 0)
+    if distractors > 2:
+        _fail("data.generator.distractors", distractors, "0, 1 or 2")
+    _number(config, "data.generator.block_size", 0.0, strictly_above=True)
+    tints = _lookup(config, "data.generator.tints")
+    if not isinstance(tints, list | tuple) or not tints or not all(
+            isinstance(t, list | tuple) and len(t) == 3 and all(isinstance(v, int | float) and math.isfinite(v)
+                                                                  and v >= 0 for v in t) for t in tints):
+        _fail("data.generator.tints", tints, "a non-empty tuple of RGB multipliers (3 finite numbers >= 0 each)")
+    labs = _lookup(config, "data.labs")
+    if not isinstance(labs, ConfigDict) or not labs:
+        _fail("data.labs", labs, "a non-empty mapping of dataset name to its settings")
+    for name in labs:
+        prefix = f"data.labs.{name}"
+        _number(config, f"{prefix}.rotation_deg", -math.inf)
+        _number(config, f"{prefix}.gain", 0.0, strictly_above=True)
+        _number(config, f"{prefix}.action_noise", 0.0)
+        for field in ("mirror_x", "gripper_inverted", "held_out"):
+            _flag(config, f"{prefix}.{field}")
+        _numbers(config, f"{prefix}.tint", 3, 0.0)
+        shift = _lookup(config, f"{prefix}.camera_shift")
+        if not isinstance(shift, list | tuple) or len(shift) != 2 or not all(
+                isinstance(v, int) and not isinstance(v, bool) for v in shift):
+            _fail(f"{prefix}.camera_shift", shift, "two integers (pixels in x and y)")
 
 
 def validate_eval_config(config: ConfigDict) -> None:

@@ -16,7 +16,7 @@ from configs.oxe_magic_soup import get_config as oxe_config
 from configs.tiny import get_config
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.training.config_changes import flatten
-from mosvla_jax.training.config_checks import validate_against_devices, validate_config
+from mosvla_jax.training.config_checks import validate_against_devices, validate_config, validate_generator_config
 from mosvla_jax.training.loop import train
 
 BAD_VALUES = [
@@ -97,3 +97,30 @@ def test_garbage_in_any_field_is_refused_or_accepted_never_a_crash(field, value)
         validate_config(config)
     except InvalidInputError as error:
         assert "config." in str(error)
+
+
+GENERATOR_FIELDS = sorted(f for f in FIELDS if f.startswith(("data.generator.", "data.labs.", "data.image_size")))
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(field=st.sampled_from(GENERATOR_FIELDS), value=GARBAGE)
+def test_garbage_for_the_generator_is_refused_or_accepted_never_a_crash(field, value):
+    config = get_config()
+    try:
+        _set(config, field, value)
+    except (TypeError, ValueError, KeyError):
+        return
+    try:
+        validate_generator_config(config)
+    except InvalidInputError as error:
+        assert "config." in str(error)
+
+
+@pytest.mark.parametrize("field,value", [("data.generator.train_episodes", 0), ("data.generator.distractors", 3),
+                                         ("data.labs.lab_rot000_g10.gain", 0.0), ("data.generator.camera", "side")])
+def test_a_bad_generator_value_is_named(field, value):
+    config = get_config()
+    _set(config, field, value)
+    with pytest.raises(InvalidInputError, match=re.escape(f"config.{field}")):
+        validate_generator_config(config)
+    validate_generator_config(get_config())
