@@ -6,11 +6,7 @@ import json
 import math
 from pathlib import Path
 
-import pytest
-
 from benchmarks import backbone
-
-CONVERTER = Path(__file__).resolve().parents[1] / "mosvla_jax" / "convert" / "openvla.py"
 
 
 def _positive(value: float) -> bool:
@@ -28,7 +24,7 @@ def test_real_shapes_match_openvla_7b_size():
 
 def test_benchmark_small_setting(tmp_path: Path):
     output = tmp_path / "backbone.json"
-    parts = "A,B,C" if CONVERTER.is_file() else "A,B"
+    parts = "A,B,C"
     result = backbone.main(["--parts", parts, "--matmul_sizes", "64,128", "--matmul_repeats", "2", "--models",
                             "tiny", "--steps", "2", "--batch_size", "4", "--llm_layers", "1", "--width_divisor",
                             "8", "--vocab_size", "512", "--workdir", str(tmp_path), "--output", str(output)])
@@ -45,8 +41,6 @@ def test_benchmark_small_setting(tmp_path: Path):
     # a train step does about 3x a forward's matmuls (backward: 2x)
     assert 2 < row["train_step"]["flops_matmul"] / row["forward"]["flops_matmul"] < 4
 
-    if not CONVERTER.is_file():
-        pytest.skip("mosvla_jax/convert/openvla.py does not exist yet: converter part not run")
     converter = result["converter"]
     assert "skipped" not in converter, converter
     (run,) = converter["runs"]

@@ -1,5 +1,6 @@
 """Every notebook in notebooks/ executes on the tiny config without error."""
 
+import re
 from pathlib import Path
 
 import nbformat
@@ -16,4 +17,5 @@ def test_notebook_runs(path):
                             resources={"metadata": {"path": str(path.parent)}})
     client.execute()
     outputs = "".join(o.get("text", "") for cell in notebook.cells for o in cell.get("outputs", []))
-    assert "val L1" in outputs
+    scores = [float(v) for v in re.findall(r"val L1 = ([0-9.]+)", outputs)]
+    assert scores and all(0.0 < v < 2.0 for v in scores), outputs[-2000:]  # one finite L1 per lab it adapts

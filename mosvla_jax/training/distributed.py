@@ -20,12 +20,21 @@ from ml_collections import ConfigDict
 from mosvla_jax.errors import InvalidInputError
 
 
-def _setting(config: ConfigDict, key: str, env: str, default: Any) -> Any:
-    section = config.get("distributed") or {}
-    value = section.get(key, None) if hasattr(section, "get") else None
-    if value not in (None, "", -2):
+def _setting(config: ConfigDict, key: str, env: str, unset: Any) -> Any:
+    """config.distributed.<key>, or the environment variable `env` while the field holds its `unset` value."""
+    value = config.distributed.get(key, unset) if "distributed" in config else unset
+    if value != unset:
         return value
-    return type(default)(os.environ[env]) if env in os.environ else default
+    return type(unset)(os.environ[env]) if env in os.environ else unset
+
+
+def resolve_distributed(config: ConfigDict) -> tuple[int, str, int]:
+    """(num_processes, coordinator_address, process_id) of a run: each config.distributed field, or while it
+    holds its unset value (0, "", -2) the environment's MOSVLA_NUM_PROCESSES, MOSVLA_COORDINATOR_ADDRESS,
+    MOSVLA_PROCESS_ID. Unset everywhere: (0, "", -2), one process."""
+    return (int(_setting(config, "num_processes", "MOSVLA_NUM_PROCESSES", 0)),
+            str(_setting(config, "coordinator_address", "MOSVLA_COORDINATOR_ADDRESS", "")),
+            int(_setting(config, "process_id", "MOSVLA_PROCESS_ID", -2)))
 
 
 def initialize(config: ConfigDict) -> tuple[int, int]:
@@ -33,15 +42,13 @@ def initialize(config: ConfigDict) -> tuple[int, int]:
 
     Returns (process_index, process_count). Raises InvalidInputError for an incomplete setting.
     """
-    count = int(_setting(config, "num_processes", "MOSVLA_NUM_PROCESSES", 0))
+    count, address, process_id = resolve_distributed(config)
     if count in (0, 1) or jax.distributed.is_initialized():
         return jax.process_index(), jax.process_count()
     jax.config.update("jax_cpu_collectives_implementation", "gloo")  # only the CPU backend reads it
     if count == -1:
         jax.distributed.initialize()
     else:
-        address = str(_setting(config, "coordinator_address", "MOSVLA_COORDINATOR_ADDRESS", ""))
-        process_id = int(_setting(config, "process_id", "MOSVLA_PROCESS_ID", -1))
         if not address or not 0 <= process_id < count:
             raise InvalidInputError(f"distributed run of {count} processes needs config.distributed."
                                     f"coordinator_address (host:port, got {address!r}) and process_id in "

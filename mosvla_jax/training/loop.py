@@ -44,7 +44,7 @@ def train(config: ConfigDict, data: TrainingData | None = None,
     Returns:
       {"workdir", "step", "final_metrics" (last logged metrics), "checkpoint_dir", "calibration_seconds",
        "total_seconds"}, and "already_complete": True when the workdir's checkpoint had reached
-      config.train.steps (nothing trained).
+      config.train.steps (nothing trained); "resumed_from": the restored step (None for a fresh run).
     Raises:
       InvalidInputError for a bad config value or an unwritable workdir; WorkdirLockedError while another run
       trains in the workdir; ConfigMismatchError when resuming with another config; CheckpointError when no
@@ -94,6 +94,7 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
             tqdm.write(f"the run in {str(workdir)!r} is already complete: its checkpoint is at step {restored.step} "
                        f"and config.train.steps={config.train.steps}; nothing to train")
         return {"workdir": str(workdir), "step": restored.step, "final_metrics": {}, "already_complete": True,
+                "resumed_from": restored.step,
                 "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)), "calibration_seconds": 0.0,
                 "total_seconds": time.time() - start_time}
     if restored is not None and restored.skipped:
@@ -230,6 +231,7 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     checkpoints.finish_saves(manager, workdir)
     writer.flush()
     return {"workdir": str(workdir), "step": step, "final_metrics": logged, "already_complete": False,
+            "resumed_from": restored_step,
             "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
             "calibration_seconds": calibration_seconds, "total_seconds": time.time() - start_time}
 

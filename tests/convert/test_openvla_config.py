@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from configs import openvla_7b
-from mosvla_jax.convert import openvla_config, openvla_names
-from mosvla_jax.convert.openvla import backbone_parameter_shapes, plan_conversion
+from mosvla_jax.convert import openvla_config
+from mosvla_jax.convert.openvla import plan_conversion
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.models.pretrained import check_architecture
 
@@ -18,25 +18,21 @@ HF_CONFIG = {
     "timm_override_act_layers": [None, None], "pad_to_multiple_of": 64, "n_action_bins": 256,
     "text_config": {"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16", "vocab_size": 32064},
 }
-PREFIXES = {"dino": "vision_backbone.featurizer", "siglip": "vision_backbone.fused_featurizer"}
+
+
+ATTENTION_POOL = [f"vision_backbone.fused_featurizer.attn_pool.{n}" for n in (
+    "latent", "q.weight", "q.bias", "kv.weight", "kv.bias", "proj.weight", "proj.bias", "norm.weight", "norm.bias",
+    "mlp.fc1.weight", "mlp.fc1.bias", "mlp.fc2.weight", "mlp.fc2.bias")]
+FINAL_NORMS = [f"vision_backbone.{p}.norm.{n}" for p in ("featurizer", "fused_featurizer") for n in ("weight", "bias")]
 
 
 @pytest.fixture(scope="module")
 def real_shapes() -> dict:
-    """{tensor name: (torch shape, "BF16")} of OpenVLA-7B, derived from configs/openvla_7b.py without weights,
-    plus the unused SigLIP pooling head and final norms the real checkpoint carries."""
-    model_cfg = openvla_7b.get_config().model
-    patch = {name: int(v.patch_size) for name, v in model_cfg.vision.items()}
-    shapes = {}
-    for path, shape in backbone_parameter_shapes(model_cfg).items():
-        name = openvla_names.source_name(path, PREFIXES)
-        shapes[name] = (openvla_names.expected_torch_shape(path, shape, patch.get(path[1])), "BF16")
-    for prefix, width in (("vision_backbone.featurizer", 1024), ("vision_backbone.fused_featurizer", 1152)):
-        shapes[f"{prefix}.norm.weight"] = ((width,), "BF16")
-        shapes[f"{prefix}.norm.bias"] = ((width,), "BF16")
-    shapes["vision_backbone.fused_featurizer.attn_pool.latent"] = ((1, 1, 1152), "BF16")
-    shapes["vision_backbone.fused_featurizer.attn_pool.kv.weight"] = ((2304, 1152), "BF16")
-    return shapes
+    """{tensor name: (torch shape, "BF16")} of OpenVLA-7B from the list written out by hand in
+    benchmarks/backbone.py (independent of the converter's name mapping)."""
+    from benchmarks.backbone import openvla_tensor_shapes
+
+    return {name: (shape, "BF16") for name, shape in openvla_tensor_shapes().items()}
 
 
 def test_inferred_config_is_openvla_7b(real_shapes: dict) -> None:
@@ -45,7 +41,8 @@ def test_inferred_config_is_openvla_7b(real_shapes: dict) -> None:
     assert inferred.vision.siglip.mlp_dim == 4304 and inferred.vision.dino.num_registers == 4
     assert inferred.llm.norm_eps == 1e-6 and inferred.llm.heads == 32 and inferred.llm.kv_heads == 32
     mapping, unused = plan_conversion(HF_CONFIG, real_shapes, inferred)
-    assert len(mapping) == len(real_shapes) - len(unused) and len(unused) == 6
+    assert sorted(unused) == sorted(ATTENTION_POOL + FINAL_NORMS)  # all 17 unused tensors, each named
+    assert len(mapping) == len(real_shapes) - len(unused)
     assert sum(1 for n in mapping if n.startswith("language_model.model.layers.")) == 32 * 9
 
 

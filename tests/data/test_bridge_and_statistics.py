@@ -80,3 +80,30 @@ def test_constant_dims_normalise_to_zero():
     actions = np.array([[0.1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0], [0.3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
     normalized = normalize_bounds_q99(actions, action_statistics(actions, 1), EEF_POS_MASK)
     assert (normalized[:, 1:] == 0).all()  # constant dims, the gripper included, become 0
+
+
+# q01 / q99 written out: dim 0 spans [-1, 3], dim 1 [0, 10] (constant min = max on dim 2), gripper [0, 1]
+HAND_STATS = {"q01": [-1.0, 0.0, 0.5] + [0.0] * 3 + [0.0], "q99": [3.0, 10.0, 0.5] + [1.0] * 3 + [1.0],
+              "min": [-2.0, 0.0, 0.5] + [0.0] * 3 + [0.0], "max": [4.0, 12.0, 0.5] + [1.0] * 3 + [1.0]}
+
+
+def test_bounds_q99_forward_by_hand():
+    """y = 2 (x - q01) / (q99 - q01) - 1, clipped to [-1, 1]; a constant dim is 0; the gripper passes through."""
+    x = np.array([[1.0, 2.5, 0.5, 0.25, 0.0, 1.0, 1.0], [5.0, -3.0, 0.5, 0.5, 0.5, 0.5, 0.0]], np.float32)
+    expected = np.array([[0.0, -0.5, 0.0, -0.5, -1.0, 1.0, 1.0], [1.0, -1.0, 0.0, 0.0, 0.0, 0.0, 0.0]])
+    np.testing.assert_allclose(normalize_bounds_q99(x, HAND_STATS, EEF_POS_MASK), expected, atol=1e-6)
+
+
+def test_pipeline_normalises_actions_and_proprio_by_hand():
+    """The tf.data path (stream.pipeline.normalize) gives the hand values for actions (gripper excluded) and for
+    proprio (every dim normalised)."""
+    import tensorflow as tf
+
+    from mosvla_jax.data.stream.pipeline import normalize
+
+    x = np.array([[1.0, 2.5, 0.5, 0.25, 0.0, 1.0, 0.25]], np.float32)
+    stats = {"action": {**HAND_STATS, "mask": EEF_POS_MASK.tolist()}, "proprio": HAND_STATS}
+    trajectory = tf.data.Dataset.from_tensors({"action": x, "proprio": x})
+    out = next(iter(normalize(trajectory, stats)))
+    np.testing.assert_allclose(out["action"].numpy(), [[0.0, -0.5, 0.0, -0.5, -1.0, 1.0, 0.25]], atol=1e-6)
+    np.testing.assert_allclose(out["proprio"].numpy(), [[0.0, -0.5, 0.0, -0.5, -1.0, 1.0, -0.5]], atol=1e-6)

@@ -78,3 +78,14 @@ def test_one_shot_is_one_whole_episode(frame_sets):
     np.testing.assert_array_equal(indices, np.flatnonzero(frames.episode_ids == episode))
     longest = np.bincount(frames.episode_ids).max()
     assert len(one_shot_indices(frames, seed=3, min_steps=longest)) == longest
+
+
+def test_every_sampled_frame_carries_its_own_datasets_id(frame_sets):
+    """Row r of a batch is a frame of frame_sets[dataset_id[r]]: its action row and image occur there (the two
+    labs' frames differ, so a mixed-up pairing shows)."""
+    batch = MixtureSampler(frame_sets, [1.0, 1.0], batch_size=256, seed=4).batch(3)
+    assert set(np.unique(batch["dataset_id"])) == {0, 1}
+    for row in range(len(batch["actions"])):
+        frames = frame_sets[batch["dataset_id"][row]]
+        same = np.flatnonzero((frames.actions == batch["actions"][row]).all(1))
+        assert any(np.array_equal(frames.images[i], batch["images"][row]) for i in same), row

@@ -84,3 +84,18 @@ def test_frozen_base_stored_in_bf16_keeps_the_trained_parameters_float32():
     merge_lora(model)
     assert {x.dtype for x in jax.tree.leaves(nnx.state(model, nnx.All(nnx.Param, nnx.Not(trainable))))} == {
         jnp.dtype("bfloat16")}
+
+
+def test_lora_layer_is_the_base_plus_alpha_over_rank_times_the_factors():
+    """x W + b + (alpha / r) x A B written out, and merge_lora's W + (alpha / r) A B."""
+    rng = np.random.default_rng(0)
+    base = nnx.Linear(5, 3, rngs=nnx.Rngs(0))
+    layer = LoRALinear(base, rank=2, alpha=8.0, rngs=nnx.Rngs(1))
+    W, b = np.asarray(base.kernel[...]), np.asarray(base.bias[...])
+    A, B = rng.normal(size=(5, 2)).astype(np.float32), rng.normal(size=(2, 3)).astype(np.float32)
+    layer.lora_a[...], layer.lora_b[...] = jnp.asarray(A), jnp.asarray(B)
+    x = rng.normal(size=(4, 5)).astype(np.float32)
+    np.testing.assert_allclose(layer(jnp.asarray(x)), x @ W + b + 4.0 * (x @ A) @ B, rtol=1e-5, atol=1e-5)
+    merge_lora(layer)
+    np.testing.assert_allclose(layer.kernel[...], W + 4.0 * A @ B, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(layer.lora_b[...], np.zeros_like(B))

@@ -161,7 +161,10 @@ def test_bfloat16_compute_stays_close(parity: Parity) -> None:
     hidden = model.action_hidden_states(*inputs)
     assert hidden.dtype == jnp.bfloat16
     assert 1e-4 < _max_error(hidden, theirs) < 0.1  # really computed in bf16, and still close
-    logits = causal_logits(model, *inputs)
-    assert np.isfinite(np.asarray(logits, np.float32)).all()
+    logits = np.asarray(causal_logits(model, *inputs), np.float32)
+    full, _ = load_pretrained(parity.converted)
+    reference = np.asarray(causal_logits(full, *inputs), np.float32)
+    error = np.abs(logits - reference).max()
+    assert 0 < error < 0.05 * np.abs(reference).max()  # bf16 rounding, not another function
     ids, _ = generate_action_tokens(model, *inputs)
     assert ids.shape == (3, 7)

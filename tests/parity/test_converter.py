@@ -17,6 +17,7 @@ from mosvla_jax.convert.openvla import convert_openvla
 from mosvla_jax.convert.safetensors_io import INDEX_NAME, iter_tensors, tensor_shapes, write_sharded
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.models.pretrained import load_pretrained, read_backbone_params
+from tests.convert.test_openvla_config import ATTENTION_POOL, FINAL_NORMS
 from tests.parity.conftest import VISION_HEADS, Parity
 
 REPO = Path(__file__).resolve().parents[2]
@@ -43,9 +44,7 @@ def _convert_fails(src: Path, dst: Path, *needles: str) -> str:
 def test_unused_tensors_are_named_and_skipped(parity: Parity) -> None:
     meta = json.loads((parity.converted / "config.json").read_text())
     unused = meta["unused_tensors"]
-    assert "vision_backbone.fused_featurizer.attn_pool.latent" in unused
-    assert "vision_backbone.featurizer.norm.weight" in unused
-    assert not any(name.startswith("language_model") for name in unused)
+    assert sorted(unused) == sorted(ATTENTION_POOL + FINAL_NORMS)  # timm's SigLIP pooling head, the final norms
     assert meta["openvla"]["action_vocab_size"] == parity.torch_model.vocab_size - 64
     assert (parity.converted / "tokenizer.model").read_bytes() == (parity.source / "tokenizer.model").read_bytes()
     assert json.loads((parity.converted / "dataset_statistics.json").read_text()) == json.loads(

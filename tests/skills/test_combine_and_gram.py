@@ -48,3 +48,23 @@ def test_gram_loss_is_zero_for_orthonormal_basis(k, seed):
     basis = jnp.asarray(q[:k])[None]  # one sample whose k basis rows are orthonormal in R^7
     assert float(gram_loss(basis)) < 1e-10
     assert float(gram_loss(2 * basis)) > 1.0
+
+
+def test_gram_gradient_matches_finite_differences_and_descends():
+    """jax.grad of the Gram loss against central differences (float64 numpy, the formula written out), and one
+    small step against the gradient lowers the loss (a sign error on the term would raise it)."""
+    rng = np.random.default_rng(1)
+    basis = rng.normal(size=(5, 3, 2))
+
+    def by_hand(b: np.ndarray) -> float:
+        gram = np.einsum("bid,bjd->ij", b, b) / len(b)
+        return float(np.sum((gram - np.eye(3)) ** 2))
+
+    grad = np.asarray(jax.grad(gram_loss)(jnp.asarray(basis, jnp.float32)))
+    numeric = np.zeros_like(basis)
+    for index in np.ndindex(basis.shape):
+        step = np.zeros_like(basis)
+        step[index] = 1e-5
+        numeric[index] = (by_hand(basis + step) - by_hand(basis - step)) / 2e-5
+    np.testing.assert_allclose(grad, numeric, rtol=1e-3, atol=1e-3)
+    assert by_hand(basis - 1e-3 * grad) < by_hand(basis)

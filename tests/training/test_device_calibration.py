@@ -6,8 +6,11 @@ from __future__ import annotations
 
 import numpy as np
 
+from mosvla_jax.data.buffers import calibration_indices
+from mosvla_jax.evaluation.trained_run import load_trained_run
 from mosvla_jax.training.calibration import calibrate_table
 from mosvla_jax.training.data_source import InMemoryData
+from mosvla_jax.training.lab_data import load_split
 from mosvla_jax.training.loop import _device_calibration, train
 from mosvla_jax.training.sharding import make_mesh, state_shardings
 from mosvla_jax.training.state import create_train_state
@@ -44,3 +47,10 @@ def test_training_with_on_device_calibration(data_dir, tmp_path):
     config.calibration.every = 4
     summary = train(config)
     assert summary["step"] == 8 and np.isfinite(summary["final_metrics"]["loss"])
+    # the saved table is the on-device fit of the saved parameters: the host path with the same solver agrees
+    run = load_trained_run(tmp_path)
+    frames = load_split(config, run.datasets, "train")
+    buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in frames]
+    host, _ = calibrate_table(run.basis, frames, buffers, solver="irls", batch_size=64)
+    np.testing.assert_allclose(run.coefficients, host, rtol=1e-2, atol=1e-3)  # warm-started vs cold irls
+    assert not np.allclose(run.coefficients, 1.0)

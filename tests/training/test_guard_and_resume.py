@@ -1,6 +1,7 @@
 """The non-finite guard skips bad batches; a run killed with SIGKILL and restarted ends where an uninterrupted
 run ends."""
 
+import re
 import signal
 import subprocess
 import sys
@@ -70,7 +71,10 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(data_dir, tmp_path):
     finished = sorted(p.name for p in (killed / "checkpoints").iterdir() if p.name.isdigit())
     assert "48" not in finished
 
-    subprocess.run(_train_command(data_dir, killed), cwd=ROOT, check=True, capture_output=True, timeout=600)
+    restart = subprocess.run(_train_command(data_dir, killed), cwd=ROOT, check=True, capture_output=True, text=True,
+                             timeout=600)
+    resumed_at = int(re.search(r"resumed from \S+ at step (\d+)", restart.stdout + restart.stderr).group(1))
+    assert resumed_at in (16, 32)  # from a checkpoint the killed run wrote, not from scratch
     a, b = load_trained_run(reference), load_trained_run(killed)
     assert a.step == b.step == 48
     config = small_config("mos_vla", data_dir, tmp_path)

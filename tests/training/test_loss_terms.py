@@ -46,6 +46,13 @@ def test_each_sample_uses_its_own_datasets_row():
     np.testing.assert_allclose(metrics["l1"], (0 + 3 + 2 + 4) / 4, rtol=1e-6)
 
 
+def test_the_frozen_table_gets_no_gradient():
+    """The coefficient table is fitted by LAD, not trained: the loss's gradient with respect to it is zero."""
+    b = batch([[0.0, 0.0], [0.0, 4.0]], [0, 1])
+    grad = jax.grad(lambda table: loss_terms(fixed_basis(BASIS), b, table, gram_weight=0.1)[0])(jnp.asarray(TABLE))
+    np.testing.assert_array_equal(np.asarray(grad), np.zeros_like(TABLE))
+
+
 def test_gram_term_adds_with_its_weight():
     b = batch([[0.0, 0.0], [0.0, 4.0]], [0, 1])
     # <g_i, g_j> = mean over samples: diag (1 + 4) / 2 = 2.5, off-diagonal 0 -> sum (2.5 - 1)^2 * 2 = 4.5

@@ -98,7 +98,8 @@ def test_two_processes_train_like_one(data_dir: Path, tmp_path: Path) -> None:
         assert two_batches[p] == {key: d for key, d in expected.items() if key[1] == p}
     # Numerics: Adam's first steps move near-zero-gradient entries (zero-initialised biases) by about
     # lr * sign(rounding noise), so on these batches even one process with 4 or with 2 devices differs by ~3% in
-    # a few bias entries after 4 steps. Loss and table are compared at that noise floor (measured: 1e-4 and 1e-3).
+    # a few bias entries after 4 steps. Loss and table are compared just above that noise floor (measured: 1e-4
+    # and 1e-3).
     np.testing.assert_allclose(losses[0]["stream"], reference["stream"], rtol=1e-3)
     np.testing.assert_allclose(_final(tmp_path / "two" / "stream")["table"],
-                               _final(tmp_path / "one" / "stream")["table"], atol=1e-2)
+                               _final(tmp_path / "one" / "stream")["table"], atol=3e-3)

@@ -227,3 +227,26 @@ def test_config_differences_ignore_where_the_run_lives():
     moved.train.steps = 7
     assert config_differences(stored.to_json(), moved) == {"train.steps": (stored.train.steps, 7)}
     assert json.loads(stored.to_json())["train"]["steps"] == stored.train.steps
+
+
+def test_a_resumed_run_trains_only_the_steps_after_its_checkpoint(data_dir, tmp_path):
+    """Resume evidence, not end states only: the second call restores step 6 and runs steps 7-9 alone (a loop
+    that retrained from step 0 would log 9 steps); its end equals an uninterrupted 9-step run's."""
+    from mosvla_jax.training.loop import train
+    from tests.conftest import small_config
+
+    def config(workdir: Path, steps: int):
+        c = small_config("mos_vla", data_dir, workdir)
+        c.train.steps, c.train.log_every, c.train.checkpoint_every, c.calibration.every = steps, 1, 3, 3
+        c.train.allow_config_change = True
+        return c
+
+    first = train(config(tmp_path / "split", 6))
+    assert first["resumed_from"] is None and first["step"] == 6
+    logged: list[int] = []
+    second = train(config(tmp_path / "split", 9), log_callback=lambda step, _: logged.append(step))
+    assert second["resumed_from"] == 6 and logged == [7, 8, 9]
+    whole = train(config(tmp_path / "whole", 9))
+    a, b = load_trained_run(tmp_path / "split"), load_trained_run(tmp_path / "whole")
+    np.testing.assert_allclose(a.coefficients, b.coefficients, rtol=1e-4, atol=1e-5)
+    assert whole["step"] == 9

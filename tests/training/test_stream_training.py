@@ -42,6 +42,6 @@ def test_stream_training_resumes_exactly(data_dir, tmp_path):
     longer = _stream_config(data_dir, tmp_path / "split", 12)
     longer.train.allow_config_change = True  # more steps than the checkpoint's run asked for
     resumed = train(longer)
-    assert resumed["step"] == 12 and not resumed["already_complete"]
+    assert resumed["step"] == 12 and resumed["resumed_from"] == 8 and not resumed["already_complete"]
     for a, b in zip(_params(tmp_path / "whole"), _params(tmp_path / "split"), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

@@ -9,6 +9,7 @@ from mosvla_jax.data.generate import write_tokenizer
 from mosvla_jax.data.labs import lab
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.loop import train
+from mosvla_jax.training.state import abstract_train_state
 from tests.conftest import small_config
 from tests.data.test_bridge_and_statistics import BRIDGE, needs_bridge
 
@@ -25,8 +26,14 @@ def test_tiny_model_trains_and_calibrates_on_real_bridge(tmp_path):
     config.train.steps = 24
     config.train.checkpoint_every = 24
     config.calibration.every = 8
-    summary = train(config)
-    assert summary["step"] == 24 and np.isfinite(summary["final_metrics"]["loss"])
+    config.train.log_every = 4
+    l1 = []
+    summary = train(config, log_callback=lambda step, metrics: l1.append(metrics["l1"]))
+    assert summary["step"] == 24 and len(l1) == 6
+    assert np.mean(l1[-2:]) < l1[0]  # it learns from the real frames
+    table = checkpoints.restore(checkpoints.make_manager(config.workdir, config.train, create=False), 24,
+                                abstract_train_state(config).state)[1]
+    assert table.shape == (1, config.model.head.num_basis) and not np.allclose(table, 1.0)  # fitted, not the init
     meta = checkpoints.read_meta(config.workdir)
     stats = meta["dataset_statistics"]["bridge_dataset"]
     assert stats["num_trajectories"] == 50 and stats["action"]["mask"] == [True] * 6 + [False]

@@ -59,5 +59,5 @@ def test_finished_run_resumes_without_training(trained_runs):
     batch = _batch(run)
     before = np.asarray(load_trained_run(run["workdir"]).basis(batch))
     summary = train(run["config"])
-    assert summary["step"] == run["config"].train.steps
+    assert summary["step"] == summary["resumed_from"] == run["config"].train.steps and summary["already_complete"]
     np.testing.assert_array_equal(before, np.asarray(load_trained_run(run["workdir"]).basis(batch)))

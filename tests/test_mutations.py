@@ -1,0 +1,98 @@
+"""Mutation check: each deliberate bug below, injected alone into a copy of the package, must make at least one
+of the tests named for it fail. A test that still passes on its mutant cannot catch the bug it is named for.
+
+Only each mutant's own tests run (in a subprocess, on the copy), so the whole check takes a few minutes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+COPIED = ("mosvla_jax", "configs", "tests", "pyproject.toml", "train.py", "eval.py")
+
+
+@dataclasses.dataclass(frozen=True)
+class Mutant:
+    """`old` (found exactly once in `path`) replaced by `new`; `tests` are pytest node ids that must fail."""
+
+    name: str
+    path: str
+    old: str
+    new: str
+    tests: tuple[str, ...]
+
+
+MUTANTS = (
+    Mutant("gram term subtracted", "mosvla_jax/training/step.py", "loss = action_loss + gram_weight * gram",
+           "loss = action_loss - gram_weight * gram",
+           ("tests/training/test_loss_terms.py::test_gram_term_adds_with_its_weight",)),
+    Mutant("gram pulled to minus the identity", "mosvla_jax/skills/gram.py",
+           "jnp.sum((gram - jnp.eye(gram.shape[0], dtype=gram.dtype)) ** 2)",
+           "jnp.sum((gram + jnp.eye(gram.shape[0], dtype=gram.dtype)) ** 2)",
+           ("tests/skills/test_combine_and_gram.py::test_gram_gradient_matches_finite_differences_and_descends",)),
+    Mutant("LoRA scale alpha * r", "mosvla_jax/models/lora.py", "self.scale = alpha / rank",
+           "self.scale = alpha * rank",
+           ("tests/models/test_lora.py::test_lora_layer_is_the_base_plus_alpha_over_rank_times_the_factors",)),
+    Mutant("every sample uses dataset 0's coefficients", "mosvla_jax/training/step.py",
+           'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
+           'alpha = jax.lax.stop_gradient(coefficients)[jnp.zeros_like(batch["dataset_id"])]',
+           ("tests/training/test_loss_terms.py::test_each_sample_uses_its_own_datasets_row",)),
+    Mutant("the coefficient table is trained", "mosvla_jax/training/step.py",
+           'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
+           'alpha = coefficients[batch["dataset_id"]]',
+           ("tests/training/test_loss_terms.py::test_the_frozen_table_gets_no_gradient",)),
+    Mutant("BOUNDS_Q99 maps to [0, 1]", "mosvla_jax/data/statistics.py",
+           "scaled = xp.clip(2 * (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)",
+           "scaled = xp.clip((x - q01) / (q99 - q01 + 1e-8), -1, 1)",
+           ("tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",
+            "tests/data/test_bridge_and_statistics.py::test_pipeline_normalises_actions_and_proprio_by_hand")),
+    Mutant("the gripper is normalised too", "mosvla_jax/data/statistics.py",
+           "EEF_POS_MASK = np.array([True] * 6 + [False])", "EEF_POS_MASK = np.array([True] * 7)",
+           ("tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",)),
+    Mutant("frames tagged with the wrong dataset", "mosvla_jax/data/mixture.py",
+           "parts.append(self.frame_sets[d].batch(indices, int(d)))",
+           "parts.append(self.frame_sets[d].batch(indices, int(d + 1) % len(self.frame_sets)))",
+           ("tests/data/test_frames_and_sampling.py::test_every_sampled_frame_carries_its_own_datasets_id",)),
+    Mutant("the demonstration ignores its task", "mosvla_jax/evaluation/adaptation.py",
+           "of_task = np.flatnonzero(np.asarray(tasks) == task)", "of_task = np.arange(len(tasks))",
+           ("tests/evaluation/test_calibration_draws.py",)),
+    Mutant("a resumed run starts again from step 0", "mosvla_jax/training/loop.py",
+           "TrainState(abstract.graphdef, restored.state), restored.step, \\",
+           "TrainState(abstract.graphdef, restored.state), 0, \\",
+           ("tests/training/test_run_safety.py::test_a_resumed_run_trains_only_the_steps_after_its_checkpoint",)),
+)
+
+
+def _mutated_copy(mutant: Mutant, folder: Path) -> Path:
+    for name in COPIED:
+        source = ROOT / name
+        if source.is_dir():
+            shutil.copytree(source, folder / name, ignore=shutil.ignore_patterns("__pycache__"))
+        else:
+            shutil.copy(source, folder / name)
+    target = folder / mutant.path
+    text = target.read_text()
+    assert text.count(mutant.old) == 1, f"{mutant.name}: the code to mutate is not in {mutant.path} exactly once"
+    target.write_text(text.replace(mutant.old, mutant.new))
+    return folder
+
+
+@pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
+def test_the_tests_named_for_a_bug_catch_it(mutant: Mutant, tmp_path: Path) -> None:
+    copy = _mutated_copy(mutant, tmp_path / "repo")
+    # the copy comes first on sys.path (pytest's pythonpath = ["."]), ahead of the editable install
+    probe = subprocess.run([sys.executable, "-c", "import mosvla_jax; print(mosvla_jax.__file__)"], cwd=copy,
+                           capture_output=True, text=True, timeout=120)
+    assert probe.stdout.strip().startswith(str(copy)), probe.stdout + probe.stderr
+    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *mutant.tests],
+                            cwd=copy, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 1, (f"{mutant.name}: expected a test failure (exit 1), got exit {result.returncode}"
+                                    f"\n{result.stdout[-3000:]}")
+    assert "failed" in result.stdout.splitlines()[-1]
