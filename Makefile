@@ -59,12 +59,14 @@ test: lint
 	$(PY) -m pytest -q
 
 # the inner-loop tier (~6 of the suite's ~20 minutes on 2 cores): everything but the multi-process, sharding,
-# kill-and-resume, end-to-end evaluation, benchmark, notebook and long training tests, which make test runs
+# kill-and-resume, run-safety, mutation, end-to-end evaluation, benchmark, notebook and long training tests,
+# which make test runs
 SLOW_TESTS := tests/training/test_multihost.py tests/training/test_sharding.py tests/training/test_guard_and_resume.py \
 	tests/training/test_stream_training.py tests/training/test_warmup_tables.py tests/training/test_device_calibration.py \
 	tests/training/test_train_on_bridge.py tests/evaluation/test_eval.py tests/models/test_lora.py tests/test_notebooks.py \
 	tests/parity/test_converter.py tests/test_benchmark_backbone.py tests/test_benchmark_scale.py \
-	tests/test_benchmark_checkpoint.py tests/test_benchmark_data.py
+	tests/test_benchmark_checkpoint.py tests/test_benchmark_data.py tests/training/test_run_safety.py \
+	tests/training/test_run_failures.py tests/test_mutations.py
 test-fast: lint
 	$(PY) -m pytest -q $(foreach t,$(SLOW_TESTS),--ignore=$(t))
 

@@ -18,7 +18,16 @@ TARGETS = np.einsum("k,nkd->nd", TRUE_ALPHA, BASIS)
 TABLE = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
 
 
-@pytest.mark.parametrize("fit", ["lad", "lstsq", "lad_prior"])
+def test_least_squares_is_the_ridge_formula():
+    """lstsq is ridge least squares, (G^T G / m + 1e-3 I)^-1 G^T y / m over samples and action dims."""
+    gram = np.einsum("nkd,njd->kj", BASIS, BASIS) / 60
+    expected = np.linalg.solve(gram + 1e-3 * np.eye(3), np.einsum("nkd,nd->k", BASIS, TARGETS) / 60)
+    alpha, _ = fit_alpha(BASIS, TARGETS, np.ones(60, bool), "lstsq", TABLE, 0.0, "highs")
+    np.testing.assert_allclose(alpha, expected, rtol=1e-4, atol=1e-5)
+    assert np.abs(alpha - TRUE_ALPHA).max() < 1e-2
+
+
+@pytest.mark.parametrize("fit", ["lad", "lad_prior"])
 def test_an_exact_target_is_recovered(fit):
     weight = 1e-3 if fit == "lad_prior" else 0.0  # a light pull leaves the exact fit optimal
     alpha, residual = fit_alpha(BASIS, TARGETS, np.ones(60, bool), fit, TABLE, weight, "highs")
@@ -40,7 +49,7 @@ def test_masked_rows_do_not_count():
     broken = TARGETS.copy()
     broken[40:] = 99.0
     mask = np.arange(60) < 40
-    alpha, _ = fit_alpha(BASIS, broken, mask, "lstsq", TABLE, 0.0, "highs")
+    alpha, _ = fit_alpha(BASIS, broken, mask, "lad", TABLE, 0.0, "highs")
     np.testing.assert_allclose(alpha, TRUE_ALPHA, atol=1e-4)
 
 

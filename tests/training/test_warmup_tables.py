@@ -91,5 +91,5 @@ def test_weights_of_the_wrong_length_are_refused(data_dir, tmp_path):
     config = _config(data_dir, tmp_path)
     config.calibration.warmup_dim_weights_steps = 2
     config.calibration.warmup_dim_weights = (1.0, 1.0)
-    with pytest.raises(InvalidInputError, match="needs 7 weights"):
+    with pytest.raises(InvalidInputError, match=r"warmup_dim_weights=\(1.0, 1.0\) is not valid: it must be 7 finite"):
         train(config)
