@@ -47,10 +47,15 @@ def test_training_with_on_device_calibration(data_dir, tmp_path):
     config.calibration.every = 4
     summary = train(config)
     assert summary["step"] == 8 and np.isfinite(summary["final_metrics"]["loss"])
-    # the saved table is the on-device fit of the saved parameters: the host path with the same solver agrees
+    # the saved table is the on-device LAD fit of the saved parameters: on the buffers, its L1 objective is
+    # within 1% of the exact optimum (HiGHS) of each dataset (LAD minimisers need not be unique, so the
+    # objective is compared, not the coefficients)
     run = load_trained_run(tmp_path)
     frames = load_split(config, run.datasets, "train")
     buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in frames]
-    host, _ = calibrate_table(run.basis, frames, buffers, solver="irls", batch_size=64)
-    np.testing.assert_allclose(run.coefficients, host, rtol=1e-2, atol=1e-3)  # warm-started vs cold irls
+    _, exact = calibrate_table(run.basis, frames, buffers, solver="highs", batch_size=64)
+    for d, (f, (indices, _)) in enumerate(zip(frames, buffers, strict=True)):
+        g = np.asarray(run.basis(f.batch(indices)))
+        objective = np.abs(np.einsum("k,nkd->nd", run.coefficients[d], g) - f.actions[indices]).sum()
+        assert objective <= 1.01 * exact["objective"][d] + 1e-6, (d, objective, exact["objective"][d])
     assert not np.allclose(run.coefficients, 1.0)
