@@ -81,3 +81,23 @@ def test_the_mean_rows_average_training_and_held_out_labs_apart():
     assert lines[0].startswith("| dataset | held out | mos_vla (one_shot) | baseline |")
     assert "| **mean (training labs)** | | 0.2000 | 0.5000 |" in lines[-2]
     assert "| **mean (held-out labs)** | | 0.5000 | 0.9000 |" in lines[-1]
+
+
+def test_the_baseline_row_scores_its_own_head_by_hand():
+    """The baseline (k = 1, alpha = [1]) is scored on its head's own output: a broken baseline score would make
+    the ranking test (test_eval.py) easier to pass, so its formula is pinned here."""
+    from types import SimpleNamespace
+
+    from mosvla_jax.evaluation.l1_table import baseline_row
+
+    frames = FrameSet(name="lab_a", images=np.zeros((0, 1, 1, 3), np.uint8), actions=np.zeros((0, 2), np.float32),
+                      prompt_ids=np.zeros(0, np.int32), episode_ids=np.zeros(0, np.int32),
+                      tokens=np.zeros((0, 1), np.int32), token_mask=np.zeros((0, 1), bool), instructions=[])
+    head = np.array([[[0.5, 1.0]], [[2.0, -1.0]]])  # (V = 2, k = 1, d_a = 2)
+    actions = np.array([[0.0, 1.0], [1.0, 1.0]])
+    lab = LabBasis(train=frames, train_basis=np.zeros((0, 1, 2)), train_tasks=[], val_basis=head,
+                   val_actions=actions, val_tasks=np.array(["pick", "pick"]))
+    run = SimpleNamespace(coefficients=np.ones((8, 1), np.float32), method="baseline")
+    row = baseline_row(run, "lab_a", False, lab)
+    assert row.l1 == pytest.approx((0.5 + 0.0 + 1.0 + 2.0) / 4)  # errors |0.5|, |0|, |1|, |-2|
+    assert (row.calibration, row.fit, row.num_calib) == ("none", "none", 0)
