@@ -245,12 +245,15 @@ def set_aside(workdir: str | Path, steps: list[int]) -> list[Path]:
     return moved
 
 
-def raise_if_save_failed(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
-    """Raise CheckpointError at once if an asynchronous save of `manager` has failed (cheap: call it every step)."""
+def raise_if_save_failed(manager: ocp.CheckpointManager, workdir: str | Path) -> bool:
+    """Raise CheckpointError at once if an asynchronous save of `manager` has failed (call it every step while a
+    save is pending). Returns True once no save is in flight any more (the pending ones succeeded)."""
     try:
         manager.check_for_errors()
-        if not manager.is_saving_in_progress():
-            manager.wait_until_finished()  # returns at once; re-raises what a finished background commit hit
+        if manager.is_saving_in_progress():
+            return False
+        manager.wait_until_finished()  # returns at once; re-raises what a finished background commit hit
+        return True
     except Exception as error:  # noqa: BLE001 - orbax re-raises whatever its background thread hit
         raise _save_failed(checkpoint_dir(workdir), error) from None
 

@@ -172,7 +172,7 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     interval_start, interval_calibration = time.time(), 0.0
     # at step 0, and after a restore only if asked: the saved table is the one in use, so resuming is exact
     needs_calibration = uses_coefficients(config) and (step == 0 or config.calibration.on_restore)
-    bad_in_a_row, skipped_total = 0, 0
+    bad_in_a_row, skipped_total, save_pending = 0, 0, False
     bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step", disable=not lead,
                dynamic_ncols=True)
     try:  # the bar ends its line before any error is printed
@@ -225,7 +225,9 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
                 recalibrate()  # the saved table then matches the saved parameters
             if step % config.train.checkpoint_every == 0 or step == config.train.steps:
                 checkpoints.save(manager, step, train_state.state, coefficients, {**meta, "step": step})
-            checkpoints.raise_if_save_failed(manager, workdir)
+                save_pending = True
+            if save_pending:  # only while a save is in flight: the step loop stays free of checkpoint work
+                save_pending = not checkpoints.raise_if_save_failed(manager, workdir)
     finally:
         bar.close()
     checkpoints.finish_saves(manager, workdir)
