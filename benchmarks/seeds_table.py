@@ -1,7 +1,8 @@
 """The issue-11 target table for several training seeds, from the eval folders `make seeds` writes.
 
-    make seeds SEEDS="0 1 2"                 # trains and evaluates each seed (about 11 min each on 2 cores)
+    make seeds SEEDS="0 1 2"                 # trains and evaluates each seed (about 10 min each on 2 cores)
     python benchmarks/seeds_table.py runs/seeds/0/eval runs/seeds/1/eval runs/seeds/2/eval
+    python benchmarks/seeds_table.py --fit lad runs/tiny/eval   # the numbers of another fit than eval.fit
 
 Prints one line per eval folder and writes benchmarks/results/seeds.json: the mean median-L1 of the training
 labs and of each in-span held-out lab (one-shot, 512 samples, baseline), the ratios the issue targets, the
@@ -16,16 +17,26 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:  # `configs` is a top-level folder of the repository, not part of the package
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+from configs import tiny  # noqa: E402
 
 IN_SPAN = ("heldout_rot45", "heldout_rot135_inverted")
 
 
-def summarise(eval_dir: Path) -> dict[str, float]:
-    """The target numbers of one evaluation folder (results.csv and closed_loop.csv, main fit only)."""
+def summarise(eval_dir: Path, fit: str) -> dict[str, float]:
+    """The target numbers of one evaluation folder (results.csv and closed_loop.csv) for the rows of `fit`
+    (closed loop acts with the runs' own eval.fit whatever `fit` is)."""
     rows = list(csv.DictReader((eval_dir / "results.csv").open()))
     fits = {r["fit"] for r in rows} - {"none"}
-    main = "lad_prior" if "lad_prior" in fits else sorted(fits)[0]
+    if fit not in fits:
+        raise SystemExit(f"error: {eval_dir}/results.csv has no rows of fit {fit!r} (it has {sorted(fits)}); "
+                         "pass one of those with --fit")
+    main = fit
     l1 = {(r["dataset"], r["calibration"]): float(r["l1"]) for r in rows if r["fit"] in (main, "none")}
     one_shot = [r for r in rows if r["fit"] == main and r["calibration"] == "one_shot"]
     residual = {r["dataset"]: float(r["relative_residual"]) for r in one_shot}
@@ -58,10 +69,14 @@ def summarise(eval_dir: Path) -> dict[str, float]:
 
 def main() -> None:
     """Summarise each folder given on the command line; print a markdown table and write the JSON."""
-    folders = [Path(p) for p in sys.argv[1:]]
+    args = sys.argv[1:]
+    fit = str(tiny.get_config("mos_vla").eval.fit)  # the fit make run reports
+    if args[:1] == ["--fit"] and len(args) > 1:
+        fit, args = args[1], args[2:]
+    folders = [Path(p) for p in args]
     if not folders or not all((f / "results.csv").exists() for f in folders):
         raise SystemExit("error: pass eval folders holding results.csv (written by `make seeds` or `make run`)")
-    table = {str(f): summarise(f) for f in folders}
+    table = {str(f): summarise(f, fit) for f in folders}
     keys = list(next(iter(table.values())))
     print("| metric | " + " | ".join(table) + " |")
     print("|---|" + "---|" * len(table))

@@ -29,7 +29,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data = ConfigDict()
     c.data.data_dir = "data/generated"  # TFDS data_dir holding one RLDS dataset per lab
     c.data.image_size = 64  # side of the stored RGB images of the generated dataset (pixels)
-    c.data.max_prompt_tokens = 32  # prompts are right-padded to this many tokens (bos included); longer is an error
+    # prompts are right-padded to this many tokens (bos included); longer is an error. The generated world's
+    # longest prompt is 18 tokens; every padding token still costs the decoder a position (32 here: 19% slower)
+    c.data.max_prompt_tokens = 20
     c.data.tokenizer = ""  # sentencepiece model file; "" = <data_dir>/tokenizer.model, written by the generator
     # BOUNDS_Q99-normalise each dataset's actions with its own statistics (gripper excluded), as OpenVLA does. Off
     # here: the generated labs are stored in [-1, 1] already, and per-lab scaling would erase their gain conventions.
@@ -100,10 +102,12 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
 
     # ---------------------------------------------------------------- training
     c.train = ConfigDict()
-    # MoS-VLA: 1200 one-hot warm-up steps, then 400 of the method (calibration.one_hot_warmup_steps). The baseline
-    # stops at 800: its val L1 is no better at 1200 (0.190 against 0.185; it cannot tell the labs apart, more
-    # steps only fit the training frames), and make run must finish in 15 minutes (benchmarks/README.md).
-    c.train.steps = 1600 if method == "mos_vla" else 800
+    # MoS-VLA: 3200 one-hot warm-up steps, then 800 of the method (calibration.one_hot_warmup_steps); the basis
+    # goes on learning to see up to 4000 (1600 missed issue 11's held-out targets on all three seeds; 4000 cuts
+    # the in-span held-out L1 by 25-40% against 1600, benchmarks/README.md). The baseline stops at 800: its
+    # val L1 is no better at 1200 (0.190 against 0.185; it cannot tell the labs apart, more steps only fit the
+    # training frames), and make run must finish in 15 minutes (benchmarks/README.md).
+    c.train.steps = 4000 if method == "mos_vla" else 800
     c.train.batch_size = 64  # global batch
     c.train.learning_rate = 1e-3
     c.train.warmup_steps = 10  # linear warm-up from 0, then constant (as the paper)
@@ -156,12 +160,12 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.calibration.on_device = False
     # For this many first steps the table is one-hot (lab d uses basis function d; needs num_basis >= labs) and
     # nothing is fitted; LAD calibration as above from then on. 0 = off (the paper's schedule from step 0).
-    # Why 800 here: LAD fits on a basis that cannot yet see are set by the z and gripper dimensions, which labs
+    # Why so many: LAD fits on a basis that cannot yet see are set by the z and gripper dimensions, which labs
     # differing only by rotation share, so their xy gradients cancel and the xy direction is never learned
     # (95 degrees median error after 800 LAD steps, 90 = chance). One head per lab learns it (38-59 degrees at
     # 800), and LAD keeps and improves it from 600 or more one-hot steps (20-22 degrees at 1200 + 400), not from
-    # 400 (benchmarks/README.md, "Third round").
-    c.calibration.one_hot_warmup_steps = 1200 if method == "mos_vla" else 0
+    # 400 (benchmarks/README.md, "Third round"); more of both goes on improving it (issue-11 seeds).
+    c.calibration.one_hot_warmup_steps = 3200 if method == "mos_vla" else 0
     # For this many first steps the LAD fit weighs action dimension d by warmup_dim_weights[d] (d_a weights; 0
     # drops it), then the paper's unweighted fit. 0 = off.
     c.calibration.warmup_dim_weights_steps = 0
@@ -178,9 +182,12 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # The fit of the reported rows (see mosvla_jax/evaluation/adaptation.py): "lad" (the paper's), "lad_prior"
     # (+ prior_weight * ||alpha - mean of the training table||_1), "lad_span" (alpha in the table's affine span),
     # "lstsq". The ablation fits are computed too and reported beside it.
-    c.eval.fit = "lad_prior"
+    # lad_span: with 16 unknowns and one ~17-step demonstration, the plain LAD fit follows the demonstration off
+    # the learned span; in the table's span one demonstration acts in closed loop almost as well as 512 samples
+    # (benchmarks/README.md, "One-shot fits in closed loop"). The ablation rows keep the paper's plain fit.
+    c.eval.fit = "lad_span"
     c.eval.prior_weight = 1.0
-    c.eval.ablation_fits = ("lad", "lad_span", "lstsq")
+    c.eval.ablation_fits = ("lad", "lad_prior", "lstsq")
     c.eval.one_shot_min_steps = 10  # a demonstration is a random training episode of at least this many steps
     c.eval.max_val_samples = 1024  # cap on val-split samples scored per dataset
     c.eval.batch_size = 512

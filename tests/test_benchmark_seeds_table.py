@@ -36,7 +36,7 @@ def test_ratios_and_span_diagnostics_of_the_main_fit(tmp_path):
     unexplained[("heldout_mirror", "samples512")] = 0.9
     unexplained[("lab_b", "one_shot")] = 0.7
     _write(tmp_path, l1, unexplained)
-    out = summarise(tmp_path)
+    out = summarise(tmp_path, "lad_prior")
     assert out["train_one_shot_over_512"] == pytest.approx(2.0)
     assert out["heldout_rot45_one_shot_over_baseline"] == pytest.approx(0.4)
     assert out["heldout_rot135_inverted_512_over_baseline"] == pytest.approx(0.25)
@@ -44,3 +44,11 @@ def test_ratios_and_span_diagnostics_of_the_main_fit(tmp_path):
     assert out["train_unexplained_one_shot_max"] == pytest.approx(0.7)
     assert not any(k.startswith("closed_loop") for k in out)  # no closed_loop.csv in the folder
     assert all(np.isfinite(v) for v in out.values())
+
+
+def test_another_fit_is_read_from_its_own_rows_and_an_absent_fit_is_refused(tmp_path):
+    l1 = {(n, c): (0.1 if c == "one_shot" else 0.05) for n in LABS for c in ("one_shot", "samples512")}
+    _write(tmp_path, l1, {(n, c): 0.5 for n in LABS for c in ("one_shot", "samples512")})
+    assert summarise(tmp_path, "lad")["heldout_rot45_one_shot_over_baseline"] == pytest.approx(2.5)  # 5 x 0.1 / 0.2
+    with pytest.raises(SystemExit, match="no rows of fit 'lad_span'"):
+        summarise(tmp_path, "lad_span")

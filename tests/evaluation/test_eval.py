@@ -3,7 +3,10 @@
 import csv
 
 import numpy as np
+import pytest
 
+from benchmarks.closed_loop_fits import closed_loop_by_fit
+from mosvla_jax.evaluation.adaptation import CalibrationSet
 from mosvla_jax.evaluation.evaluate import evaluate_runs
 from mosvla_jax.evaluation.report import COLUMNS, write_report
 
@@ -58,3 +61,12 @@ def test_closed_loop_rows_and_filmstrip(trained_runs, tmp_path):
     assert set(result.rollouts) == {"heldout_rot45"}  # only held-out labs are recorded
     assert paths["filmstrip"].stat().st_size > 10_000
     assert "Closed-loop success" in paths["markdown"].read_text()
+
+    # benchmarks/closed_loop_fits.py acts as eval.py does: the same draws, scenes and success for the run's own fit
+    fit = trained_runs["mos_vla"]["config"].eval.fit
+    by_fit = closed_loop_by_fit(workdirs[0], ["heldout_rot45"], [(fit, CalibrationSet(demos=1)),
+                                                                  (fit, CalibrationSet(samples=128))])
+    for calibration in ("one_shot", "samples128"):
+        expected = {r["task"]: float(r["success_rate"]) for r in records
+                    if r["dataset"] == "heldout_rot45" and (r["method"], r["calibration"]) == ("mos_vla", calibration)}
+        assert by_fit["heldout_rot45"][f"{fit}/{calibration}"]["success"] == pytest.approx(expected)
