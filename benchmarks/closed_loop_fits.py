@@ -136,8 +136,9 @@ def _failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]) -> d
 
 
 def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tuple[str, CalibrationSet]],
-                       failures: bool = False) -> dict[str, dict[str, dict]]:
-    """Closed-loop success per lab and variant of the MoS-VLA run in `workdir` (see the module docstring).
+                       failures: bool = False, prior_weight: float | None = None) -> dict[str, dict[str, dict]]:
+    """Closed-loop success per lab and variant of the MoS-VLA run in `workdir` (see the module docstring);
+    `prior_weight` replaces the run's eval.prior_weight (the pull of lad_prior).
 
     Returns {lab: {"<fit>/<calibration name>": {"success": {task: rate}, "mean_success": float,
     "val_l1": median val L1 of the variant's draws, and with `failures` "failures": {task: {mode: count}}}}}.
@@ -145,6 +146,8 @@ def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tupl
     run = load_trained_run(workdir)
     if run.method != "mos_vla":
         raise SystemExit(f"error: {workdir} is a {run.method} run; closed_loop_fits fits MoS-VLA coefficients")
+    if prior_weight is not None:
+        run.config.eval.prior_weight = float(prior_weight)
     tokenizer = load_tokenizer(run.config)
     results: dict[str, dict[str, dict]] = {}
     for name in labs:
@@ -176,11 +179,13 @@ def main() -> None:
     parser.add_argument("--workdir", default="runs/tiny/mos_vla", help="a trained MoS-VLA run")
     parser.add_argument("--labs", default=",".join(IN_SPAN), help="comma-separated lab names")
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help="comma-separated <fit>:<calibration>")
+    parser.add_argument("--prior_weight", type=float, default=None, help="lad_prior's pull (default: the run's)")
     parser.add_argument("--failures", action="store_true", help="also count why the failed episodes failed")
     parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "closed_loop_fits.json"))
     args = parser.parse_args()
     variants = [parse_variant(v) for v in args.variants.split(",")]
-    results = closed_loop_by_fit(args.workdir, args.labs.split(","), variants, failures=args.failures)
+    results = closed_loop_by_fit(args.workdir, args.labs.split(","), variants, failures=args.failures,
+                                 prior_weight=args.prior_weight)
     tasks = [task_name(t) for t in range(len(TASKS))]
     print("| lab | fit | calibration | " + " | ".join(tasks) + " | mean | val L1 |")
     print("|---|---|---|" + "---:|" * (len(tasks) + 2))
