@@ -7,6 +7,7 @@ import math
 from pathlib import Path
 
 from benchmarks import data as benchmark
+from configs import tiny
 
 
 def _positive(value: float) -> bool:
@@ -23,7 +24,7 @@ def test_benchmark_small_setting(data_dir: Path, tmp_path: Path) -> None:
     for key, row in result["pipeline"].items():
         assert row["augment"] == key.endswith("+augment")
         assert row["image_shape"] == [8, 32, 32, 3] and row["batches"] == 3 and row["frames"] == 24
-        assert len(row["datasets"]) == 8 and row["max_tokens"] == 32
+        assert len(row["datasets"]) == 8 and row["max_tokens"] == tiny.get_config("mos_vla").data.max_prompt_tokens
         for field in ("statistics_s", "first_batch_s", "seconds", "frames_per_s", "batches_per_s",
                       "batch_ms_median", "batch_ms_p90"):
             assert _positive(row[field]), (key, field, row[field])

@@ -71,6 +71,12 @@ for source in sources:
     config.calibration.every = 4
     config.calibration.buffer_size = 64
     config.calibration.forward_batch = 64
+    # Least squares, not LAD: the two layouts forward the buffers in different batch shapes, so the basis differs
+    # in the last bits, and LAD's optimum need not be unique where targets tie (binary gripper, zero rotations),
+    # so HiGHS can return another optimal vertex. With LAD and 20-token prompts the two runs' tables ended 8%
+    # apart after 8 steps (loss 6.5e-4 relative; at 32 tokens the rounding happened to agree). The least-squares
+    # solution is unique and moves with its inputs, so the runs compare what the processes do.
+    config.calibration.solver = "lstsq"
     config.data.source = source
     config.data.shuffle_buffer = 256
     config.data.statistics_cache = str(Path(workdir) / source / "statistics")
