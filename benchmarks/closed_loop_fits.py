@@ -41,7 +41,12 @@ from mosvla_jax.data.scene import (  # noqa: E402
     task_name,
 )
 from mosvla_jax.evaluation.adaptation import FITS, CalibrationSet  # noqa: E402
-from mosvla_jax.evaluation.closed_loop_eval import closed_loop_for_lab, model_policy, run_lab  # noqa: E402
+from mosvla_jax.evaluation.closed_loop_eval import (  # noqa: E402
+    closed_loop_for_lab,
+    episode_alphas,
+    model_policy,
+    run_lab,
+)
 from mosvla_jax.evaluation.l1_table import LabBasis, adapt  # noqa: E402
 from mosvla_jax.evaluation.trained_run import load_trained_run  # noqa: E402
 from mosvla_jax.training.lab_data import load_split, load_tokenizer  # noqa: E402
@@ -98,15 +103,13 @@ def failure_mode(task: int, states: list[tuple[np.ndarray, int, np.ndarray]], ta
     return "lift" if max(b[2] for _, h, b in states if h == target) < LIFT_SUCCESS_HEIGHT else "aim"
 
 
-def _failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]) -> dict[str, dict[str, int]]:
-    """Roll out the run with the draws in `one_shot` as eval.py does and count each task's failure modes."""
+def _rollout_with_failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]
+                           ) -> tuple[dict[str, float], dict[str, dict[str, int]]]:
+    """Roll out the run with the draws in `one_shot` as eval.py does; returns each task's success rate and the
+    counts of its failure modes."""
     config = run.config
-    episodes, seed = int(config.eval.closed_loop_episodes), int(config.seed) + 2
-    draws, tasks = one_shot
-    per_task = []
-    for task in range(len(TASKS)):
-        mine = draws[[i for i, t in enumerate(tasks) if t == task_name(task)]]
-        per_task.append(mine[np.arange(episodes) % len(mine)])
+    episodes, seed = int(config.eval.closed_loop_episodes), int(config.seed) + 2  # eval.py's scenes
+    per_task = episode_alphas(*one_shot, episodes)
     lookup: dict[int, np.ndarray] = {}
     acting = model_policy(run, tokenizer, lookup, episodes * len(TASKS))
     history: dict[int, list] = {}
@@ -123,6 +126,7 @@ def _failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]) -> d
                        int(config.eval.closed_loop_max_steps), record=False)["model"]
     order = list(lookup)  # run_lab fills the lookup with the worlds' ids in scene order
     counts: dict[str, dict[str, int]] = {}
+    success = {task_name(task): float(np.mean(part.success)) for task, part in enumerate(rollouts)}
     for task, part in enumerate(rollouts):
         modes = counts.setdefault(task_name(task), {})
         for e, ok in enumerate(part.success):
@@ -132,7 +136,7 @@ def _failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]) -> d
             states = history[id(world)] + [(world.gripper.copy(), world.held, world.blocks[world.target].copy())]
             mode = failure_mode(task, states, world.target)
             modes[mode] = modes.get(mode, 0) + 1
-    return counts
+    return success, counts
 
 
 def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tuple[str, CalibrationSet]],
@@ -162,13 +166,17 @@ def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tupl
             else:  # the first draw's alpha acts in every task's episodes
                 tasks = [task_name(t) for t in range(len(TASKS))]
                 one_shot = (np.repeat(adapted.alphas[:1], len(tasks), axis=0), tasks)
-            rows, _ = closed_loop_for_lab(name, held_out, run.config, run, None, tokenizer, one_shot, None,
-                                          record=False)
-            success = {r.task: r.success_rate for r in rows if r.method == "mos_vla"}
+            modes = None
+            if failures:  # one rollout that records the states gives both
+                success, modes = _rollout_with_failures(run, tokenizer, name, one_shot)
+            else:
+                rows, _ = closed_loop_for_lab(name, held_out, run.config, run, None, tokenizer, one_shot, None,
+                                              record=False)
+                success = {r.task: r.success_rate for r in rows if r.method == "mos_vla"}
             result = {"success": success, "mean_success": float(np.mean(list(success.values()))),
                       "val_l1": float(np.median(adapted.l1s))}
-            if failures:
-                result["failures"] = _failures(run, tokenizer, name, one_shot)
+            if modes is not None:
+                result["failures"] = modes
             results.setdefault(name, {})[f"{fit}/{calibration.name}"] = result
     return results
 

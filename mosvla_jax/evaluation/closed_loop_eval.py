@@ -86,6 +86,16 @@ def _select(rollouts: Rollouts, part: slice) -> Rollouts:
     return Rollouts(rollouts.success[part], rollouts.steps_to_success[part], frames, rollouts.instructions[part])
 
 
+def episode_alphas(draws: np.ndarray, tasks: list, episodes: int) -> list[np.ndarray]:
+    """The coefficients each closed-loop episode acts with: per task (TASKS order), (episodes, k) rows that cycle
+    through the demonstration draws of that task. Takes draws (n, k) and their tasks (n,) (task names)."""
+    per_task = []
+    for task in range(len(TASKS)):
+        mine = draws[[i for i, t in enumerate(tasks) if t == task_name(task)]]
+        per_task.append(mine[np.arange(episodes) % len(mine)])
+    return per_task
+
+
 def closed_loop_for_lab(lab_name: str, held_out: bool, config: ConfigDict, mos: TrainedRun | None,
                         baseline: TrainedRun | None, tokenizer: Tokenizer, one_shot: tuple[np.ndarray, list],
                         samples: tuple[str, np.ndarray] | None, record: bool
@@ -116,12 +126,7 @@ def closed_loop_for_lab(lab_name: str, held_out: bool, config: ConfigDict, mos: 
         ones = np.ones((episodes, baseline.coefficients.shape[1]), np.float32)
         add("baseline", baseline, [ones] * len(TASKS), baseline.method, "none")
     if mos is not None:
-        draws, tasks = one_shot
-        per_task = []
-        for task in range(len(TASKS)):
-            mine = draws[[i for i, t in enumerate(tasks) if t == task_name(task)]]
-            per_task.append(mine[np.arange(episodes) % len(mine)])
-        add("mos_vla (one_shot)", mos, per_task, mos.method, "one_shot")
+        add("mos_vla (one_shot)", mos, episode_alphas(*one_shot, episodes), mos.method, "one_shot")
         if samples is not None:
             name, alpha = samples
             add(f"mos_vla ({name})", mos, [np.tile(alpha, (episodes, 1))] * len(TASKS), mos.method, name)
