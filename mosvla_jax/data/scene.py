@@ -116,6 +116,36 @@ def expert_action(world: WorldState) -> tuple[np.ndarray, bool]:
     return action, False
 
 
+# The scripted expert stops approaching only at an exact waypoint, which noisy execution never hits: the
+# corrective expert treats a waypoint this close as reached and corrects the residual offset in the same step.
+EXPERT_WAYPOINT_TOLERANCE = 0.025
+
+
+def corrective_expert_action(world: WorldState) -> tuple[np.ndarray, bool]:
+    """The scripted expert made robust to noisy execution: the expert of the data and of the closed loop.
+
+    Equals `expert_action` in every state that noise-free execution reaches. Otherwise: within
+    EXPERT_WAYPOINT_TOLERANCE of the target's xy (and of touch height) it plans from the waypoint and adds the
+    correction towards it, so a gripper pushed off the target during the descent is steered back while it
+    descends; a gripper closed on nothing (a missed grasp) is opened first, so the grasp is retried.
+
+    Returns the canonical action (7,) and whether the task is complete (as `expert_action`).
+    """
+    if world.gripper[3] < 0.5 and world.held != world.target:
+        action = np.zeros(ACTION_DIM)
+        action[6] = 1.0
+        return action, False
+    planned = dataclasses.replace(world, gripper=world.gripper.copy())
+    target_xy = world.blocks[world.target, :2]
+    if world.held != world.target and np.linalg.norm(target_xy - world.gripper[:2]) <= EXPERT_WAYPOINT_TOLERANCE:
+        planned.gripper[:2] = target_xy
+        if abs(world.gripper[2] - TOUCH_Z) <= EXPERT_WAYPOINT_TOLERANCE:
+            planned.gripper[2] = TOUCH_Z
+    action, done = expert_action(planned)
+    action[:3] += (planned.gripper[:3] - world.gripper[:3]) / MAX_STEP
+    return action, done
+
+
 def apply_action(world: WorldState, action: np.ndarray) -> None:
     """Execute a canonical action (7,) in place: move the gripper, grasp or release, carry a held block."""
     world.gripper[:3] = np.clip(world.gripper[:3] + MAX_STEP * action[:3], [-1, -1, 0], [1, 1, 1])
@@ -164,8 +194,11 @@ class View:
     "top_down": a fixed camera over the table, the table's [-1, 1]^2 filling the image.
     "gripper": a camera carried above the gripper, looking down, axis-aligned with the table (it does not turn
       with a lab's convention), through a wide-angle lens: a point at offset v from the gripper in xy appears at
-      v / |v| * tanh(|v| / GRIPPER_CAMERA_SCALE) in the same image coordinates, so the scale near the gripper is
-      the top-down camera's and the whole table stays in view.
+      u / |u| * tanh(|u| / GRIPPER_CAMERA_SCALE) in the same image coordinates, u = m v, so at travel height the
+      scale near the gripper is the top-down camera's and the whole table stays in view. With camera_height
+      c > 0 the camera is c above the gripper and sees in perspective: an object at height h is magnified by
+      m = (TRAVEL_Z + c) / (z + c - h) (its offset and its size), so the table grows as the gripper descends,
+      as through a wrist camera; c = 0 is an orthographic camera (m = 1 at every height).
     """
 
     tint: np.ndarray
@@ -173,6 +206,7 @@ class View:
     camera: str = "top_down"
     distractors: int = 2  # how many blocks besides the target are drawn (the others are on the table, unseen)
     block_size: float = 3.0  # half the side of a block on the table, in pixels of a 64 px image
+    camera_height: float = 0.0  # the gripper camera's height above the gripper (world units); 0 = orthographic
 
 
 def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict) -> View:
@@ -187,8 +221,13 @@ def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict
     if not 0 <= distractors <= 2:
         raise InvalidInputError(f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks "
                                 "besides the target that the camera shows)")
+    camera_height = float(generator.get("camera_height", 0.0))
+    if not (np.isfinite(camera_height) and camera_height >= 0):
+        raise InvalidInputError(f"config.data.generator.camera_height={camera_height} must be a finite number >= 0 "
+                                "(the gripper camera's height above the gripper; 0 = orthographic)")
     return View(tint=tint * np.asarray(lab.tint, np.float32), camera_shift=shift + np.asarray(lab.camera_shift),
-                camera=camera, distractors=distractors, block_size=float(generator.get("block_size", 3.0)))
+                camera=camera, distractors=distractors, block_size=float(generator.get("block_size", 3.0)),
+                camera_height=camera_height)
 
 
 def render(world: WorldState, size: int, view: View) -> np.ndarray:
@@ -196,9 +235,14 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
     image = np.broadcast_to(_TABLE, (size, size, 3)).copy()
     scale = size / 64.0
 
-    def to_pixel(xy: np.ndarray) -> tuple[float, float]:
+    def magnification(height: float) -> float:
+        if view.camera != "gripper" or view.camera_height <= 0:
+            return 1.0
+        return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)
+
+    def to_pixel(xy: np.ndarray, height: float = 0.0) -> tuple[float, float]:
         if view.camera == "gripper":
-            xy = _gripper_lens(np.asarray(xy, np.float64) - world.gripper[:2])
+            xy = _gripper_lens(magnification(height) * (np.asarray(xy, np.float64) - world.gripper[:2]))
         col = (xy[0] + 1) / 2 * (size - 1) + view.camera_shift[0] * scale
         row = (1 - (xy[1] + 1) / 2) * (size - 1) + view.camera_shift[1] * scale
         return row, col
@@ -219,8 +263,10 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
     # lifted blocks drawn last; at equal height the instructed block is drawn last, so it is never hidden
     order = sorted(shown, key=lambda i: world.blocks[i, 2])
     for i in order:
-        square(to_pixel(world.blocks[i, :2]), view.block_size * scale * (1 + 0.5 * world.blocks[i, 2]),
-               COLORS[list(COLORS)[i]])
+        height = world.blocks[i, 2]
+        # the orthographic cameras draw a lifted block larger; the perspective camera's magnification does that
+        grow = magnification(height) if view.camera == "gripper" and view.camera_height > 0 else 1 + 0.5 * height
+        square(to_pixel(world.blocks[i, :2], height), view.block_size * scale * grow, COLORS[list(COLORS)[i]])
     x, y, z, open_ = world.gripper
     square(to_pixel(np.array([x, y])), 1.0 * scale, (60, 50, 45))  # shadow
     square(to_pixel(np.array([x, y])), (2.0 + 5.0 * z) * scale, (245, 245, 245), hollow=open_ >= 0.5)
@@ -282,16 +328,26 @@ class Episode:
 
 def rollout(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, image_size: int) -> Episode:
     """Run the expert in a fresh random scene and view until the task is done (or
-    `generator.max_episode_steps`); record every step."""
+    `generator.max_episode_steps`); record every step.
+
+    With `generator.execution_noise` > 0 the robot executes each expert action with Gaussian noise of that std
+    added to its xyz part (in action units, before the [-1, 1] clip), and the next label is the corrective
+    expert's action in the state actually reached (noise injection, as DART collects demonstrations): the data
+    then shows how to return to the path, which a policy that never leaves it exactly has to know.
+    """
     world = sample_world(rng)
     view = sample_view(rng, lab, generator)
+    execution_noise = float(generator.get("execution_noise", 0.0))
     images, states, actions = [], [], []
     for _ in range(generator.max_episode_steps):
-        canonical, done = expert_action(world)
+        canonical, done = corrective_expert_action(world)
         images.append(render(world, image_size, view))
         states.append(np.array([*world.gripper[:3], 0.0, 0.0, 0.0, world.gripper[3]], np.float32))
         actions.append(report_action(canonical, lab, rng))
         if done:
             break
-        apply_action(world, canonical)
+        executed = canonical.copy()
+        if execution_noise > 0:
+            executed[:3] = np.clip(executed[:3] + rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)
+        apply_action(world, executed)
     return Episode(np.stack(images), np.stack(states), np.stack(actions), world.instruction)

@@ -8,7 +8,6 @@ policy runs batched. Results are written as a CSV, a markdown table and filmstri
 
 from __future__ import annotations
 
-import copy
 import csv
 import dataclasses
 import zlib
@@ -25,13 +24,11 @@ from tqdm import tqdm  # noqa: E402
 
 from mosvla_jax.data.scene import (  # noqa: E402
     ACTION_DIM,
-    MAX_STEP,
     TASKS,
-    TOUCH_Z,
     View,
     WorldState,
+    corrective_expert_action,
     execute_reported_action,
-    expert_action,
     render,
     report_action,
     sample_view,
@@ -43,42 +40,15 @@ from mosvla_jax.data.scene import (  # noqa: E402
 # policy(images (B, S, S, 3) uint8, instructions (B,), worlds (B,)) -> actions (B, 7) in the lab's convention
 Policy = Callable[[np.ndarray, list[str], list[WorldState]], np.ndarray]
 
-# The scripted expert stops approaching only at an exact waypoint, which noisy execution never hits: in closed
-# loop it treats a waypoint this close as reached and corrects the residual offset in the same step.
-EXPERT_WAYPOINT_TOLERANCE = 0.025
-
-
-def closed_loop_expert_action(world: WorldState) -> np.ndarray:
-    """The scripted expert made robust to noisy execution; returns a canonical action (7,).
-
-    Equals `expert_action` in every state that noise-free execution reaches. Otherwise: within
-    EXPERT_WAYPOINT_TOLERANCE of the target's xy (and of touch height) it plans from the waypoint and adds the
-    correction towards it; a gripper closed on nothing (a missed grasp) is opened first, so the grasp is retried.
-    """
-    if world.gripper[3] < 0.5 and world.held != world.target:
-        action = np.zeros(ACTION_DIM)
-        action[6] = 1.0
-        return action
-    planned = copy.deepcopy(world)
-    target_xy = world.blocks[world.target, :2]
-    if world.held != world.target and np.linalg.norm(target_xy - world.gripper[:2]) <= EXPERT_WAYPOINT_TOLERANCE:
-        planned.gripper[:2] = target_xy
-        if abs(world.gripper[2] - TOUCH_Z) <= EXPERT_WAYPOINT_TOLERANCE:
-            planned.gripper[2] = TOUCH_Z
-    action, _ = expert_action(planned)
-    action[:3] += (planned.gripper[:3] - world.gripper[:3]) / MAX_STEP
-    return action
-
-
 def expert_policy(lab: ConfigDict, rng: np.random.Generator) -> Policy:
-    """The scripted expert as a policy: `closed_loop_expert_action` per world, reported in the lab's convention
+    """The scripted expert as a policy: `corrective_expert_action` per world, reported in the lab's convention
     with the lab's action noise drawn from `rng` (the expert's imperfection stays in the loop, as in the data).
 
     The expert is the only policy that reads the `worlds` argument; learned policies use images and instructions.
     """
 
     def policy(images: np.ndarray, instructions: list[str], worlds: list[WorldState]) -> np.ndarray:
-        return np.stack([report_action(closed_loop_expert_action(w), lab, rng) for w in worlds])
+        return np.stack([report_action(corrective_expert_action(w)[0], lab, rng) for w in worlds])
 
     return policy
 

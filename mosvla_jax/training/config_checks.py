@@ -289,6 +289,8 @@ def validate_generator_config(config: ConfigDict) -> None:
     if distractors > 2:
         _fail("data.generator.distractors", distractors, "0, 1 or 2")
     _number(config, "data.generator.block_size", 0.0, strictly_above=True)
+    _number(config, "data.generator.execution_noise", 0.0)
+    _number(config, "data.generator.camera_height", 0.0)
     tints = _lookup(config, "data.generator.tints")
     if not isinstance(tints, list | tuple) or not tints or not all(
             isinstance(t, list | tuple) and len(t) == 3 and all(isinstance(v, int | float) and math.isfinite(v)

@@ -9,7 +9,12 @@ from configs.tiny import get_config
 from mosvla_jax.data.labs import default_labs, lab
 from mosvla_jax.data.scene import (
     COLORS,
+    MAX_STEP,
+    TOUCH_Z,
+    TRAVEL_Z,
     View,
+    WorldState,
+    corrective_expert_action,
     expert_action,
     render,
     report_action,
@@ -129,6 +134,35 @@ def test_gripper_camera_shift_moves_the_picture_and_the_lens_saturates():
     assert np.all(plain == np.asarray(COLORS["red"], np.uint8), axis=-1).sum() == 49  # ... and not cut off
 
 
+def test_perspective_gripper_camera_magnifies_the_table_as_it_descends():
+    """With camera_height c the block under the gripper is drawn (TRAVEL_Z + c) / (z + c) times its size at
+    travel height, and a block's offset from the gripper is magnified by the same factor; c = 0 draws every
+    height alike."""
+    blocks = np.array([[0.0, 0.0, 0.0], [0.08, 0.0, 0.0], [0.0, 0.0, 0.0]])
+
+    def picture(z, camera_height, block):
+        gripper = np.array([0.0 if block == 0 else -0.5, 0.0, z, 1.0])
+        world = WorldState(gripper=gripper, blocks=blocks.copy(), held=-1, target=block, task=1)
+        view = View(tint=np.ones(3, np.float32), camera_shift=np.zeros(2), camera="gripper", distractors=0,
+                    block_size=4.0, camera_height=camera_height)
+        return render(world, 64, view)
+
+    def red_side(image):
+        return np.all(image == np.asarray(COLORS["red"], np.uint8), axis=-1).any(axis=0).sum()
+
+    assert red_side(picture(TRAVEL_Z, 0.3, 0)) == 9  # 2 x 4 px + 1 at travel height, as orthographic
+    low = red_side(picture(TOUCH_Z, 0.3, 0))
+    assert abs(low - (2 * 4 * (TRAVEL_Z + 0.3) / (TOUCH_Z + 0.3) + 1)) <= 1  # 2.75 x
+    assert red_side(picture(TOUCH_Z, 0.0, 0)) == 9
+    # the green block 0.58 to the right of the gripper: its centre moves outwards as the gripper descends
+    far = [_block_centre(picture(z, 0.3, 1), "green")[1] - 31.5 for z in (TRAVEL_Z, 0.4, TOUCH_Z)]
+    assert far[0] < far[1] < far[2]
+    with pytest.raises(ValueError, match="camera_height"):
+        generator = get_config().data.generator
+        generator.camera_height = -1.0
+        sample_view(np.random.default_rng(0), default_labs().lab_rot000_g10, generator)
+
+
 def test_unknown_camera_is_refused():
     """A camera name that does not exist is one clear error naming the choices."""
     generator = get_config().data.generator
@@ -138,3 +172,41 @@ def test_unknown_camera_is_refused():
     generator.camera, generator.distractors = "gripper", 3
     with pytest.raises(ValueError, match="distractors"):
         sample_view(np.random.default_rng(0), default_labs().lab_rot000_g10, generator)
+
+
+def test_corrective_expert_steers_back_while_it_descends():
+    blocks = np.array([[0.3, -0.2, 0.0], [-0.5, 0.5, 0.0], [0.6, 0.6, 0.0]])
+    world = WorldState(gripper=np.array([0.31, -0.21, 0.5, 1.0]), blocks=blocks, held=-1, target=0, task=1)
+    action, done = corrective_expert_action(world)
+    # the descent (one MAX_STEP) plus the whole xy offset back onto the block, in the same step
+    np.testing.assert_allclose(action[:3], [-0.1, 0.1, -1.0], atol=1e-9)
+    assert not done and action[6] == 1.0
+    world.gripper[:2] = [0.36, -0.2]  # beyond the waypoint tolerance: approach again at constant height
+    action, done = corrective_expert_action(world)
+    np.testing.assert_allclose(action[:3], [-0.6, 0.0, 0.0], atol=1e-9)
+    world.gripper[:] = [0.3, -0.2, TOUCH_Z, 0.0]  # closed on nothing (a missed grasp): open first
+    action, done = corrective_expert_action(world)
+    np.testing.assert_allclose(action, [0, 0, 0, 0, 0, 0, 1.0])
+
+
+def test_execution_noise_labels_the_corrective_action_in_the_states_reached():
+    """With execution noise the episode leaves the expert's path, and every label is the corrective expert's
+    action in the state actually recorded (noise-free labels: the lab reports the canonical action as it is)."""
+    generator = get_config().data.generator
+    generator.execution_noise = 0.15
+    neutral = lab(action_noise=0.0)
+    checked, off_path = 0, 0
+    for seed in range(40):
+        episode = rollout(np.random.default_rng(seed), neutral, generator, 16)
+        scene = sample_world(np.random.default_rng(seed))  # the first draws of the rollout's rng
+        if scene.task == 0:  # pick up: which block is held is not in the states
+            continue
+        for state, label in zip(episode.states, episode.actions, strict=True):
+            world = WorldState(gripper=state[[0, 1, 2, 6]].astype(np.float64), blocks=scene.blocks, held=-1,
+                               target=scene.target, task=scene.task)
+            np.testing.assert_allclose(label, corrective_expert_action(world)[0], atol=1e-5)
+            checked += 1
+            descending = state[2] < TRAVEL_Z - MAX_STEP / 2
+            off_path += bool(descending and np.linalg.norm(state[:2] - scene.blocks[scene.target, :2]) > 1e-3)
+        assert len(episode.actions) < generator.max_episode_steps  # the corrective expert still finishes
+    assert checked > 200 and off_path > 20  # the descent is off the block's xy, where noise-free data never is

@@ -16,6 +16,7 @@ from mosvla_jax.data.scene import (
     TRAVEL_Z,
     WorldState,
     apply_action,
+    corrective_expert_action,
     execute_reported_action,
     expert_action,
     render,
@@ -26,7 +27,6 @@ from mosvla_jax.data.scene import (
 )
 from mosvla_jax.evaluation.closed_loop import (
     ClosedLoopRow,
-    closed_loop_expert_action,
     closed_loop_markdown,
     expert_policy,
     filmstrip,
@@ -40,6 +40,7 @@ from mosvla_jax.evaluation.closed_loop import (
 GENERATOR = get_config("mos_vla").data.generator
 # the hash guards the top-down pictures of the data before the camera options existed
 GENERATOR.camera, GENERATOR.block_size, GENERATOR.distractors = "top_down", 3.0, 2
+GENERATOR.execution_noise = 0.0  # ... and of the noise-free execution
 LABS = default_labs()
 TRAIN_LAB = "lab_rot270_g06_inv"  # a training lab with every non-trivial part: rotation, gain and gripper flip
 HELD_OUT_LAB = "heldout_rot135_inverted"
@@ -169,7 +170,9 @@ def test_closed_loop_expert_is_the_scripted_expert_without_noise():
         world = sample_world(rng, task=task)
         for _ in range(40):
             canonical, done = expert_action(world)
-            np.testing.assert_allclose(closed_loop_expert_action(world), canonical, atol=1e-9)
+            corrective, corrective_done = corrective_expert_action(world)
+            np.testing.assert_allclose(corrective, canonical, atol=1e-9)
+            assert corrective_done == done
             if done:
                 break
             apply_action(world, canonical)
