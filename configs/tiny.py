@@ -63,12 +63,14 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.generator.distractors = 2  # blocks besides the instructed one that the camera shows (0-2)
     c.data.generator.block_size = 7.0  # half the side of a block, in pixels of a 64 px image (top-down data: 3)
     # the gripper camera's height above the gripper (world units): it sees in perspective, so the table grows as the
-    # gripper descends (2.75x at touch height with 0.3), as through a wrist camera; 0 = orthographic
-    c.data.generator.camera_height = 0.0
+    # gripper descends (2.75x at touch height with 0.3), as through a wrist camera; 0 = orthographic. Without it
+    # the tiny model cannot tell touch height from the table at 32 px, and pick-ups are never closed on
+    # (benchmarks/README.md, "Fifth round")
+    c.data.generator.camera_height = 0.3
     # std of Gaussian noise on the xyz of each action the expert's robot executes (action units; 0.15 = 0.015 world
     # units per axis and step); the labels are the corrective expert's actions in the states reached (DART). With
     # 0, no training state is ever off the expert's path, and a learned policy that drifts during its descent
-    # onto a block was never shown how to steer back (benchmarks/README.md, "Noise in the demonstrations").
+    # onto a block was never shown how to steer back (benchmarks/README.md, "Fifth round").
     c.data.generator.execution_noise = 0.15
 
     # ---------------------------------------------------------------- model

@@ -124,10 +124,10 @@ EXPERT_WAYPOINT_TOLERANCE = 0.025
 def corrective_expert_action(world: WorldState) -> tuple[np.ndarray, bool]:
     """The scripted expert made robust to noisy execution: the expert of the data and of the closed loop.
 
-    Equals `expert_action` in every state that noise-free execution reaches. Otherwise: within
-    EXPERT_WAYPOINT_TOLERANCE of the target's xy (and of touch height) it plans from the waypoint and adds the
-    correction towards it, so a gripper pushed off the target during the descent is steered back while it
-    descends; a gripper closed on nothing (a missed grasp) is opened first, so the grasp is retried.
+    Within EXPERT_WAYPOINT_TOLERANCE of the target's xy (and of touch height) it plans from the waypoint and adds
+    the correction towards it, so a gripper pushed off the target during the descent is steered back while it
+    descends, and a last approach step that short also starts the descent; a gripper closed on nothing (a
+    missed grasp) is opened first, so the grasp is retried. Everywhere else it equals `expert_action`.
 
     Returns the canonical action (7,) and whether the task is complete (as `expert_action`).
     """
@@ -333,14 +333,16 @@ def rollout(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, im
     With `generator.execution_noise` > 0 the robot executes each expert action with Gaussian noise of that std
     added to its xyz part (in action units, before the [-1, 1] clip), and the next label is the corrective
     expert's action in the state actually reached (noise injection, as DART collects demonstrations): the data
-    then shows how to return to the path, which a policy that never leaves it exactly has to know.
+    then shows how to return to the path, which a policy that never leaves it exactly has to know. Without
+    noise the plain `expert_action` acts (its path is exact, and the data as generated before the option).
     """
     world = sample_world(rng)
     view = sample_view(rng, lab, generator)
     execution_noise = float(generator.get("execution_noise", 0.0))
+    expert = corrective_expert_action if execution_noise > 0 else expert_action
     images, states, actions = [], [], []
     for _ in range(generator.max_episode_steps):
-        canonical, done = corrective_expert_action(world)
+        canonical, done = expert(world)
         images.append(render(world, image_size, view))
         states.append(np.array([*world.gripper[:3], 0.0, 0.0, 0.0, world.gripper[3]], np.float32))
         actions.append(report_action(canonical, lab, rng))

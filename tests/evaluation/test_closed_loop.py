@@ -11,6 +11,8 @@ import pytest
 from configs.tiny import get_config
 from mosvla_jax.data.labs import default_labs, lab
 from mosvla_jax.data.scene import (
+    EXPERT_WAYPOINT_TOLERANCE,
+    MAX_STEP,
     TASKS,
     TOUCH_Z,
     TRAVEL_Z,
@@ -164,19 +166,35 @@ def test_expert_succeeds_in_closed_loop(name, task):
     assert _expert_rate(name, task, noise=False) == 1.0
 
 
-def test_closed_loop_expert_is_the_scripted_expert_without_noise():
+def test_corrective_expert_is_the_scripted_expert_away_from_the_waypoints():
+    """On noise-free paths the corrective expert acts as the scripted expert, except for a last approach step
+    shorter than the waypoint tolerance, which it completes and descends (or closes) in the same step."""
     rng = np.random.default_rng(3)
-    for task in range(len(TASKS)):
-        world = sample_world(rng, task=task)
+    short_steps = 0
+    for episode in range(30):
+        world = sample_world(rng, task=episode % len(TASKS))
         for _ in range(40):
             canonical, done = expert_action(world)
             corrective, corrective_done = corrective_expert_action(world)
-            np.testing.assert_allclose(corrective, canonical, atol=1e-9)
-            assert corrective_done == done
+            offset = world.blocks[world.target, :2] - world.gripper[:2]
+            if world.held != world.target and 1e-6 < np.linalg.norm(offset) <= EXPERT_WAYPOINT_TOLERANCE:
+                short_steps += 1
+                np.testing.assert_allclose(corrective[:2], offset / MAX_STEP, atol=1e-9)
+                np.testing.assert_allclose(corrective[2:], expert_action(_moved(world, offset))[0][2:], atol=1e-9)
+            else:
+                np.testing.assert_allclose(corrective, canonical, atol=1e-9)
+                assert corrective_done == done
             if done:
                 break
             apply_action(world, canonical)
         assert done
+    assert short_steps > 3  # the exception was exercised
+
+
+def _moved(world, offset):
+    moved = copy.deepcopy(world)
+    moved.gripper[:2] += offset
+    return moved
 
 
 @pytest.mark.parametrize("task", range(len(TASKS)))

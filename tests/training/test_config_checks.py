@@ -117,7 +117,9 @@ def test_garbage_for_the_generator_is_refused_or_accepted_never_a_crash(field, v
 
 
 @pytest.mark.parametrize("field,value", [("data.generator.train_episodes", 0), ("data.generator.distractors", 3),
-                                         ("data.labs.lab_rot000_g10.gain", 0.0), ("data.generator.camera", "side")])
+                                         ("data.labs.lab_rot000_g10.gain", 0.0), ("data.generator.camera", "side"),
+                                         ("data.generator.execution_noise", -0.1),
+                                         ("data.generator.camera_height", float("nan"))])
 def test_a_bad_generator_value_is_named(field, value):
     config = get_config()
     _set(config, field, value)
