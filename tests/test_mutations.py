@@ -67,6 +67,14 @@ MUTANTS = (
            "TrainState(abstract.graphdef, restored.state), restored.step, \\",
            "TrainState(abstract.graphdef, restored.state), 0, \\",
            ("tests/training/test_run_safety.py::test_a_resumed_run_trains_only_the_steps_after_its_checkpoint",)),
+    Mutant("noisy demonstrations executed as labelled", "mosvla_jax/data/scene.py",
+           "executed[:3] = np.clip(executed[:3] + rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
+           "executed[:3] = np.clip(executed[:3] + 0.0 * rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
+           ("tests/data/test_scene.py::test_execution_noise_labels_the_corrective_action_in_the_states_reached",)),
+    Mutant("the wrist camera ignores the gripper's height", "mosvla_jax/data/scene.py",
+           "return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)",
+           "return 1.0",
+           ("tests/data/test_scene.py::test_perspective_gripper_camera_magnifies_the_table_as_it_descends",)),
 )
 
 
