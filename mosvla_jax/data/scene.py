@@ -235,8 +235,10 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
     image = np.broadcast_to(_TABLE, (size, size, 3)).copy()
     scale = size / 64.0
 
+    perspective = view.camera == "gripper" and view.camera_height > 0
+
     def magnification(height: float) -> float:
-        if view.camera != "gripper" or view.camera_height <= 0:
+        if not perspective:
             return 1.0
         return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)
 
@@ -265,7 +267,7 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
     for i in order:
         height = world.blocks[i, 2]
         # the orthographic cameras draw a lifted block larger; the perspective camera's magnification does that
-        grow = magnification(height) if view.camera == "gripper" and view.camera_height > 0 else 1 + 0.5 * height
+        grow = magnification(height) if perspective else 1 + 0.5 * height
         square(to_pixel(world.blocks[i, :2], height), view.block_size * scale * grow, COLORS[list(COLORS)[i]])
     x, y, z, open_ = world.gripper
     square(to_pixel(np.array([x, y])), 1.0 * scale, (60, 50, 45))  # shadow
