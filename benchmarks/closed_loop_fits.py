@@ -4,10 +4,11 @@
     python benchmarks/closed_loop_fits.py --workdir runs/tiny/mos_vla --labs heldout_rot45 \\
         --variants lad_span:one_shot,lad:one_shot,lad_prior:samples512
 
-For every lab and variant, coefficients are fitted as eval.py fits them (the same seeded draws: 10 demonstration
-draws or 3 sample draws; `eval.prior_weight` for lad_prior) and the policy acts in the generated world
-(`eval.closed_loop_episodes` fresh scenes per task, the same scenes for every variant). Demonstration draws
-act in the episodes of their own task, as in eval.py's closed loop; a sample set's first draw acts in all.
+For every lab and variant, coefficients are fitted as eval.py fits them (the same seeded draws: one demonstration
+draw per closed-loop episode, or 3 sample draws; `eval.prior_weight` for lad_prior and lad_span_prior) and the
+policy acts in the generated world (`eval.closed_loop_episodes` fresh scenes per task, the same scenes for every
+variant). Every episode acts with a demonstration of its own task, as in eval.py's closed loop; a sample set's
+first draw acts in all.
 Prints one row per variant (success per task and mean, and the median val L1 of the draws) and, with
 `--failures`, why the failed episodes failed (`failure_mode`: the first stage of the task the episode never
 reached). Writes benchmarks/results/closed_loop_fits.json: {"<lab>": {"<fit>/<calibration>": {"success": {task:
@@ -142,7 +143,7 @@ def _rollout_with_failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray
 def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tuple[str, CalibrationSet]],
                        failures: bool = False, prior_weight: float | None = None) -> dict[str, dict[str, dict]]:
     """Closed-loop success per lab and variant of the MoS-VLA run in `workdir` (see the module docstring);
-    `prior_weight` replaces the run's eval.prior_weight (the pull of lad_prior).
+    `prior_weight` replaces the run's eval.prior_weight (the pull of lad_prior and lad_span_prior).
 
     Returns {lab: {"<fit>/<calibration name>": {"success": {task: rate}, "mean_success": float,
     "val_l1": median val L1 of the variant's draws, and with `failures` "failures": {task: {mode: count}}}}}.
@@ -159,7 +160,8 @@ def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tupl
         lab = LabBasis.compute(run, train, val)
         held_out = bool(run.config.data.labs[name].held_out)
         for fit, calibration in variants:
-            draws = run.config.eval.draws if calibration.demos else run.config.eval.sample_draws
+            episodes = int(run.config.eval.closed_loop_episodes)
+            draws = episodes * len(TASKS) if calibration.demos else run.config.eval.sample_draws
             adapted = adapt(run, lab, calibration, fit, draws)
             if calibration.demos:
                 one_shot = (adapted.alphas, adapted.tasks)
@@ -187,7 +189,7 @@ def main() -> None:
     parser.add_argument("--workdir", default="runs/tiny/mos_vla", help="a trained MoS-VLA run")
     parser.add_argument("--labs", default=",".join(IN_SPAN), help="comma-separated lab names")
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help="comma-separated <fit>:<calibration>")
-    parser.add_argument("--prior_weight", type=float, default=None, help="lad_prior's pull (default: the run's)")
+    parser.add_argument("--prior_weight", type=float, default=None, help="the pull of lad_prior and lad_span_prior (default: the run's)")
     parser.add_argument("--failures", action="store_true", help="also count why the failed episodes failed")
     parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "closed_loop_fits.json"))
     args = parser.parse_args()

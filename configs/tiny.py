@@ -41,7 +41,10 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # (mosvla_jax.data.stream) for datasets that do not fit, started at the restored step on resume.
     c.data.source = "memory"
     c.data.shuffle_buffer = 10_000  # frames in the stream's shuffle buffer (OpenVLA: 256,000 for OXE)
-    c.data.augment = False  # OpenVLA's train-time image augmentation (random crop, brightness, contrast, ...)
+    # OpenVLA's train-time image augmentation (90% random crop, brightness, contrast, saturation, hue), on every
+    # source. On: a held-out lab with a new camera tint is then no new look to the basis, and every val L1 falls
+    # (512 samples on the in-span held-out labs by 8-9%; benchmarks/README.md, "Sixth round")
+    c.data.augment = True
     c.data.on_bad_data = "error"  # NaN/inf actions, empty instructions, mis-sized images: "error" or "skip"
     c.data.num_parallel_reads = 4  # RLDS files read (interleaved) at once per dataset
     c.data.tokenizer_vocab_size = 384  # vocabulary of the generated tokenizer (<= model.llm.vocab_size)
@@ -191,7 +194,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.eval.sample_draws = 3  # draws of each sample set per lab
     # The fit of the reported rows (see mosvla_jax/evaluation/adaptation.py): "lad" (the paper's), "lad_prior"
     # (+ prior_weight * ||alpha - mean of the training table||_1), "lad_span" (alpha in the table's affine span),
-    # "lstsq". The ablation fits are computed too and reported beside it.
+    # "lad_span_prior" (both), "lstsq". The ablation fits are computed too and reported beside it.
     # lad_span: with 16 unknowns and one ~17-step demonstration, the plain LAD fit follows the demonstration off
     # the learned span; in the table's span one demonstration acts in closed loop almost as well as 512 samples
     # (benchmarks/README.md, "One-shot fits in closed loop"). The ablation rows keep the paper's plain fit.
@@ -201,7 +204,10 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.eval.one_shot_min_steps = 10  # a demonstration is a random training episode of at least this many steps
     c.eval.max_val_samples = 1024  # cap on val-split samples scored per dataset
     c.eval.batch_size = 512
-    c.eval.closed_loop_episodes = 20  # closed-loop episodes per (lab, task), each in a fresh scene
+    # closed-loop episodes per (lab, task), each in a fresh scene; MoS-VLA one-shot adapts to a demonstration of its
+    # own in every episode (50 demonstrations per task: with 20 and 3-4 demonstrations per task, one bad draw
+    # decided a quarter of a task's episodes)
+    c.eval.closed_loop_episodes = 50
     c.eval.closed_loop_max_steps = 50  # actions per closed-loop episode before it counts as a failure
     return c
 

@@ -75,6 +75,9 @@ MUTANTS = (
            "return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)",
            "return 1.0",
            ("tests/data/test_scene.py::test_perspective_gripper_camera_magnifies_the_table_as_it_descends",)),
+    Mutant("the memory source ignores config.data.augment", "mosvla_jax/training/data_source.py",
+           "        if self.augment:\n", "        if False:\n",
+           ("tests/training/test_memory_augment.py::test_memory_source_augments_reproducibly_and_only_the_pixels",)),
 )
 
 

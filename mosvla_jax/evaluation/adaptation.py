@@ -6,6 +6,8 @@ one of FITS:
   lad:        alpha = argmin sum |y - G a| (the paper's fit);
   lad_prior:  + prior_weight * ||alpha - mean of the training table||_1 (still an LP, k extra rows);
   lad_span:   alpha restricted to the affine span of the training table's rows;
+  lad_span_prior: both: alpha in the span, pulled towards the table's mean (the span's centre) with
+              prior_weight, so that span directions one demonstration does not determine stay at the centre;
   lstsq:      ridge least squares (the ablation against LAD).
 """
 
@@ -20,7 +22,7 @@ from mosvla_jax.data.buffers import calibration_picks
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.skills import affine_span, combine, solve_coefficients
 
-FITS = ("lad", "lad_prior", "lad_span", "lstsq")
+FITS = ("lad", "lad_prior", "lad_span", "lad_span_prior", "lstsq")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -97,9 +99,9 @@ def fit_alpha(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, fit: str
     if fit not in FITS:
         raise InvalidInputError(f"unknown fit {fit!r}; choose one of {FITS}")
     args = dict(solver="lstsq" if fit == "lstsq" else solver)
-    if fit == "lad_prior":
+    if fit in ("lad_prior", "lad_span_prior"):
         args.update(prior=table.mean(axis=0), prior_weight=float(prior_weight))
-    elif fit == "lad_span":
+    if fit in ("lad_span", "lad_span_prior"):
         args.update(span=affine_span(table))
     if args["solver"] in JITTED_SOLVERS:  # masked padding rows to a power of two: a few shapes, a few compiles
         basis, targets, mask = _pad_rows(basis, targets, mask)

@@ -1,8 +1,8 @@
 """Closed loop with trained runs: a run's basis and a lab's coefficients drive the lab's robot in the world.
 
 Methods per (lab, task): the scripted expert, the baseline (no coefficients), MoS-VLA with one-shot
-coefficients (one demonstration of that task; episode e uses demonstration draw e mod #draws of the task) and
-MoS-VLA with coefficients from the largest sample set. All episodes of a lab (every task) run in lockstep, one
+coefficients (one demonstration of that task; episode e uses demonstration draw e mod #draws of the task, and
+eval.py gives every episode a draw of its own) and MoS-VLA with coefficients from the largest sample set. All episodes of a lab (every task) run in lockstep, one
 batched forward per step.
 """
 

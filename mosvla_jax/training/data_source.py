@@ -23,10 +23,12 @@ from tqdm import tqdm
 from mosvla_jax.data.buffers import calibration_indices
 from mosvla_jax.data.frames import FrameSet
 from mosvla_jax.data.mixture import MixtureSampler
+from mosvla_jax.data.stream.frames import augment_images
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.training.lab_data import dataset_statistics_for, lab_names, load_split, load_tokenizer
 
 SOURCES = ("memory", "stream")
+_AUGMENT_STREAM = 1  # keeps the augmentation seeds apart from the batch sampler's (seed, step) stream
 
 
 class TrainingData(Protocol):
@@ -56,10 +58,18 @@ class InMemoryData:
                                       config.train.batch_size, config.seed)
         self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed)
                         for f in self.frame_sets]
+        self.augment = bool(config.data.get("augment", False))
+        self.seed = int(config.seed)
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
-        """The global batch of training step `step`."""
-        return self.sampler.batch(step)
+        """The global batch of training step `step`; with config.data.augment its images get OpenVLA's
+        augmentation (the stream's op), seeded by (seed, step), so a resumed run sees the same pixels."""
+        batch = self.sampler.batch(step)
+        if self.augment:
+            seeds = np.random.default_rng([self.seed, step, _AUGMENT_STREAM]).integers(
+                0, 2**62, size=(len(batch["images"]), 2))
+            batch["images"] = augment_images(batch["images"], seeds)
+        return batch
 
 
 class StreamData:

@@ -45,3 +45,21 @@ def test_sample_sets_are_seeded_picks_of_every_task():
     assert task is None and mask.all() and len(np.unique(a)) == 32 and not np.array_equal(a, c)
     big, big_mask, _ = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(samples=100), 0, seed=0)
     assert big_mask.sum() == len(EPISODE_IDS) and len(big) == 100
+
+
+def test_closed_loop_with_a_draw_per_episode_gives_every_episode_its_own_demonstration():
+    """eval.py fits closed_loop_episodes * #tasks one-shot draws: every episode of a task acts with its own."""
+    from mosvla_jax.data.scene import TASKS as WORLD_TASKS
+    from mosvla_jax.data.scene import task_name
+    from mosvla_jax.evaluation.closed_loop_eval import episode_alphas
+
+    episodes = 5
+    names = sorted(task_name(t) for t in range(len(WORLD_TASKS)))
+    draws = episodes * len(WORLD_TASKS)
+    tasks = [names[d % len(names)] for d in range(draws)]  # as draw_calibration cycles them
+    alphas = np.arange(draws, dtype=np.float32)[:, None]  # alpha of draw d = d
+    per_task = episode_alphas(alphas, tasks, episodes)
+    used = np.concatenate([rows[:, 0] for rows in per_task])
+    assert sorted(used.tolist()) == list(range(draws))  # each draw acts in exactly one episode
+    for task, rows in enumerate(per_task):
+        assert all(tasks[int(d)] == task_name(task) for d in rows[:, 0])  # a demonstration of the episode's task

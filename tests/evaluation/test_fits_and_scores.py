@@ -101,3 +101,15 @@ def test_the_baseline_row_scores_its_own_head_by_hand():
     row = baseline_row(run, "lab_a", False, lab)
     assert row.l1 == pytest.approx((0.5 + 0.0 + 1.0 + 2.0) / 4)  # errors |0.5|, |0|, |1|, |-2|
     assert (row.calibration, row.fit, row.num_calib) == ("none", "none", 0)
+
+
+def test_span_prior_fit_stays_in_the_span_and_is_pulled_to_its_centre():
+    """lad_span_prior: alpha in the table's affine span {(1 - t, t, 0)}, at lad_span's optimum under a light pull
+    and at the table's mean (0.5, 0.5, 0) under a heavy one."""
+    mask = np.ones(60, bool)
+    span, _ = fit_alpha(BASIS, TARGETS, mask, "lad_span", TABLE, 0.0, "highs")
+    for weight in (1e-4, 1e4):
+        alpha, _ = fit_alpha(BASIS, TARGETS, mask, "lad_span_prior", TABLE, weight, "highs")
+        assert alpha[2] == pytest.approx(0.0, abs=1e-6) and alpha[0] + alpha[1] == pytest.approx(1.0, abs=1e-5)
+        np.testing.assert_allclose(alpha, span if weight < 1 else [0.5, 0.5, 0.0], atol=1e-3)
+    assert np.abs(span - [0.5, 0.5, 0.0]).max() > 0.1  # the pull moved it

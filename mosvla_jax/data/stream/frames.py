@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from mosvla_jax.data.tf_setup import tf
 
 CROP_AREA = 0.9  # random_resized_crop scale [0.9, 0.9], ratio [1, 1]
@@ -84,3 +86,21 @@ def augment_image(image: tf.Tensor, seed: tf.Tensor) -> tf.Tensor:
     x = tf.clip_by_value(tf.image.stateless_random_saturation(x, *SATURATION_RANGE, seeds[3]), 0.0, 1.0)
     x = tf.clip_by_value(tf.image.stateless_random_hue(x, HUE_DELTA, seeds[4]), 0.0, 1.0)
     return tf.cast(tf.round(x * 255.0), tf.uint8)
+
+
+@tf.function(reduce_retracing=True)
+def _augment_batch(images: tf.Tensor, seeds: tf.Tensor) -> tf.Tensor:
+    return tf.map_fn(lambda pair: augment_image(pair[0], pair[1]), (images, seeds),
+                     fn_output_signature=tf.TensorSpec(images.shape[1:], tf.uint8))
+
+
+def augment_images(images: np.ndarray, seeds: np.ndarray) -> np.ndarray:
+    """`augment_image` applied to a batch held in memory: images (B, S, S, 3) uint8, seeds (B, 2) int64, image
+    i augmented with seeds[i] (so a batch is reproducible from its seeds). Returns (B, S, S, 3) uint8."""
+    images, seeds = np.asarray(images), np.asarray(seeds, np.int64)
+    if images.ndim != 4 or images.dtype != np.uint8 or seeds.shape != (len(images), 2):
+        raise ValueError(f"augment_images takes (B, S, S, 3) uint8 images and (B, 2) seeds; got {images.shape} "
+                         f"{images.dtype} and {seeds.shape}")
+    if not len(images):
+        return images.copy()
+    return _augment_batch(tf.constant(images), tf.constant(seeds)).numpy()
