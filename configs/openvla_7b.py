@@ -36,6 +36,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.image_size = 224
     c.data.max_prompt_tokens = 64
     c.data.normalize_actions = True  # real data: BOUNDS_Q99 per dataset, as OpenVLA
+    c.data.augment = True  # OpenVLA's fine-tuning recipe trains with its image augmentation, as MoS-VLA fine-tunes it
     # The paper's recipe: Adam 1e-4 with 10 warm-up steps, global batch 320, 5000 steps.
     c.train.steps = 5000
     c.train.batch_size = 320

@@ -26,6 +26,7 @@ def test_batch_augmentation_is_the_per_image_op() -> None:
 def test_memory_source_augments_reproducibly_and_only_the_pixels(data_dir, tmp_path) -> None:
     config = small_config("mos_vla", data_dir, tmp_path)
     names = lab_names(config.data, held_out=False)
+    config.data.augment = False
     plain = InMemoryData(config, names)
     config.data.augment = True
     augmented = InMemoryData(config, names)
