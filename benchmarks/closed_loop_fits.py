@@ -189,7 +189,8 @@ def main() -> None:
     parser.add_argument("--workdir", default="runs/tiny/mos_vla", help="a trained MoS-VLA run")
     parser.add_argument("--labs", default=",".join(IN_SPAN), help="comma-separated lab names")
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help="comma-separated <fit>:<calibration>")
-    parser.add_argument("--prior_weight", type=float, default=None, help="the pull of lad_prior and lad_span_prior (default: the run's)")
+    parser.add_argument("--prior_weight", type=float, default=None,
+                        help="the pull of lad_prior and lad_span_prior (default: the run's)")
     parser.add_argument("--failures", action="store_true", help="also count why the failed episodes failed")
     parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "closed_loop_fits.json"))
     args = parser.parse_args()

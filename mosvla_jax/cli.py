@@ -42,14 +42,58 @@ def parse_flags(argv: list[str]) -> list[str]:
         remaining = flags.FLAGS(argv)
         _fail_on_unloaded_config(flags.FLAGS)
         return remaining
-    except (AttributeError, KeyError) as error:
-        key = next((a.split("=")[0].lstrip("-") for a in argv[1:] if a.startswith("--config.")), "?")
-        hint = re.findall(r'Did you mean "([^"]+)"', str(error))
-        _fail(f"unknown config key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
-              + "; the fields and their meaning are listed in the config file")
-    except (ValueError, TypeError, flags.Error) as error:
+    except (AttributeError, KeyError, ValueError, TypeError, flags.Error) as error:
+        # absl names the first --config.* override it saw, not the unknown one: find it in the config itself
+        unknown = _first_unknown_override(argv)
+        if unknown is not None:
+            key, hint = unknown
+            _fail(f"unknown config key {key!r}" + (f" (did you mean {hint!r}?)" if hint else "")
+                  + "; the fields and their meaning are listed in the config file")
+        if isinstance(error, AttributeError | KeyError):
+            key = next((a.split("=")[0].lstrip("-") for a in argv[1:] if a.startswith("--config.")), "?")
+            hint = re.findall(r'Did you mean "([^"]+)"', str(error))
+            _fail(f"unknown config key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
+                  + "; the fields and their meaning are listed in the config file")
         _fail(f"bad flag or config: {str(error).splitlines()[-1].strip()}")
     return []
+
+
+def _first_unknown_override(argv: list[str]) -> tuple[str, str | None] | None:
+    """The first `--config.a.b=...` override of argv that the config file has no field for, as ("config.a.b",
+    the closest existing key or None); None when every override exists or the config cannot be loaded."""
+    import difflib
+    import importlib.util
+
+    from ml_collections import ConfigDict
+
+    spec_text = None
+    for i, arg in enumerate(argv[1:], start=1):
+        if arg.startswith("--config="):
+            spec_text = arg.split("=", 1)[1]
+        elif arg == "--config" and i + 1 < len(argv):
+            spec_text = argv[i + 1]
+    if not spec_text:
+        return None
+    path, _, config_arg = spec_text.partition(":")
+    try:
+        spec = importlib.util.spec_from_file_location("_mosvla_cli_config", path)
+        module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
+        spec.loader.exec_module(module)  # type: ignore[union-attr]
+        config = module.get_config(config_arg) if config_arg else module.get_config()
+    except Exception:  # noqa: BLE001 - absl reports an unloadable config itself
+        return None
+    for arg in argv[1:]:
+        if not arg.startswith("--config."):
+            continue
+        parts = arg[2:].split("=")[0].split(".")[1:]
+        node = config
+        for depth, part in enumerate(parts):
+            if isinstance(node, ConfigDict) and part in node:
+                node = node[part]
+                continue
+            close = difflib.get_close_matches(part, list(node.keys()) if isinstance(node, ConfigDict) else [], n=1)
+            return "config." + ".".join(parts), ".".join(parts[:depth] + close) if close else None
+    return None
 
 
 def _fail_on_unloaded_config(parsed: object) -> None:

@@ -34,6 +34,13 @@ def test_unknown_config_key_names_it():
     assert_clear_error(result, "unknown config key", "train.stepz", "steps")
 
 
+def test_unknown_config_key_after_a_valid_one_names_the_unknown_one():
+    """absl itself blames the first --config.* override; the error must name the one the config lacks."""
+    result = run_cli("train.py", "--config", "configs/tiny.py", "--config.train.steps=3", "--config.data.augmnet=False")
+    assert_clear_error(result, "unknown config key", "data.augmnet", "data.augment")
+    assert "train.steps" not in result.stderr
+
+
 def test_checkpoint_dir_without_checkpoint(tmp_path):
     result = run_cli("eval.py", f"--workdirs={tmp_path}")
     assert_clear_error(result, "no checkpoint in")

@@ -2,8 +2,8 @@
 
 Methods per (lab, task): the scripted expert, the baseline (no coefficients), MoS-VLA with one-shot
 coefficients (one demonstration of that task; episode e uses demonstration draw e mod #draws of the task, and
-eval.py gives every episode a draw of its own) and MoS-VLA with coefficients from the largest sample set. All episodes of a lab (every task) run in lockstep, one
-batched forward per step.
+eval.py gives every episode a draw of its own) and MoS-VLA with coefficients from the largest sample set. All
+episodes of a lab (every task) run in lockstep, one batched forward per step.
 """
 
 from __future__ import annotations
