@@ -43,6 +43,7 @@ from mosvla_jax.data.scene import (  # noqa: E402
 )
 from mosvla_jax.evaluation.adaptation import FITS, CalibrationSet  # noqa: E402
 from mosvla_jax.evaluation.closed_loop_eval import (  # noqa: E402
+    closed_loop_demo_draws,
     closed_loop_for_lab,
     episode_alphas,
     model_policy,
@@ -160,8 +161,7 @@ def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tupl
         lab = LabBasis.compute(run, train, val)
         held_out = bool(run.config.data.labs[name].held_out)
         for fit, calibration in variants:
-            episodes = int(run.config.eval.closed_loop_episodes)
-            draws = episodes * len(TASKS) if calibration.demos else run.config.eval.sample_draws
+            draws = closed_loop_demo_draws(run.config) if calibration.demos else run.config.eval.sample_draws
             adapted = adapt(run, lab, calibration, fit, draws)
             if calibration.demos:
                 one_shot = (adapted.alphas, adapted.tasks)

@@ -45,14 +45,12 @@ def parse_flags(argv: list[str]) -> list[str]:
     except (AttributeError, KeyError, ValueError, TypeError, flags.Error) as error:
         # absl names the first --config.* override it saw, not the unknown one: find it in the config itself
         unknown = _first_unknown_override(argv)
+        if unknown is None and isinstance(error, AttributeError | KeyError):
+            key = next((a.split("=")[0].lstrip("-") for a in argv[1:] if a.startswith("--config.")), "?")
+            unknown = key, next(iter(re.findall(r'Did you mean "([^"]+)"', str(error))), None)
         if unknown is not None:
             key, hint = unknown
             _fail(f"unknown config key {key!r}" + (f" (did you mean {hint!r}?)" if hint else "")
-                  + "; the fields and their meaning are listed in the config file")
-        if isinstance(error, AttributeError | KeyError):
-            key = next((a.split("=")[0].lstrip("-") for a in argv[1:] if a.startswith("--config.")), "?")
-            hint = re.findall(r'Did you mean "([^"]+)"', str(error))
-            _fail(f"unknown config key {key!r}" + (f" (did you mean {hint[0]!r}?)" if hint else "")
                   + "; the fields and their meaning are listed in the config file")
         _fail(f"bad flag or config: {str(error).splitlines()[-1].strip()}")
     return []

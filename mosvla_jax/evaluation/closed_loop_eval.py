@@ -86,6 +86,12 @@ def _select(rollouts: Rollouts, part: slice) -> Rollouts:
     return Rollouts(rollouts.success[part], rollouts.steps_to_success[part], frames, rollouts.instructions[part])
 
 
+def closed_loop_demo_draws(config: ConfigDict) -> int:
+    """One-shot draws the closed loop fits: one per episode (eval.closed_loop_episodes per task). Draw d shows
+    task d mod #tasks, so every task's episodes get draws of their own; the first eval.draws are the L1 table's."""
+    return int(config.eval.closed_loop_episodes) * len(TASKS)
+
+
 def episode_alphas(draws: np.ndarray, tasks: list, episodes: int) -> list[np.ndarray]:
     """The coefficients each closed-loop episode acts with: per task (TASKS order), (episodes, k) rows that cycle
     through the demonstration draws of that task. Takes draws (n, k) and their tasks (n,) (task names)."""

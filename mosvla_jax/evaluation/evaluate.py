@@ -8,11 +8,10 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mosvla_jax.data.frames import FrameSet
-from mosvla_jax.data.scene import TASKS
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
-from mosvla_jax.evaluation.closed_loop_eval import closed_loop_for_lab
+from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
 from mosvla_jax.evaluation.trained_run import TrainedRun, load_trained_run
 from mosvla_jax.training.config_checks import validate_eval_config
@@ -87,14 +86,13 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
     loop_config = (mos or baseline).config
     tokenizer = load_tokenizer(loop_config) if closed_loop else None
     rows, loop_rows, recorded = [], [], {}
-    mos_labs: dict[str, LabBasis] = {}
     for name in tqdm(names, desc="evaluate", unit="dataset"):
         held_out = bool(data_config.labs[name].held_out)
-        adapted = {}
+        adapted, mos_lab = {}, None
         for run, label in zip(runs, labels, strict=True):
             lab = LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
             if run is mos:
-                mos_labs[name] = lab
+                mos_lab = lab
             if run.method != "mos_vla":
                 rows.append(dataclasses.replace(baseline_row(run, name, held_out, lab), run=label))
                 continue
@@ -112,10 +110,8 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
             largest = max((a for a in adapted.values() if a.calibration.samples), default=None,
                           key=lambda a: a.calibration.samples)
             samples = None if largest is None else (largest.calibration.name, largest.alphas[0])
-            # one demonstration per episode: draw d shows task d mod #tasks, so each task's episodes get
-            # closed_loop_episodes draws of their own (the first eval.draws are the L1 table's draws)
-            demos = adapt(mos, mos_labs[name], CalibrationSet(demos=1), mos.config.eval.fit,
-                          int(loop_config.eval.closed_loop_episodes) * len(TASKS))
+            demos = adapt(mos, mos_lab, CalibrationSet(demos=1), mos.config.eval.fit,
+                          closed_loop_demo_draws(loop_config))  # one demonstration per episode
             lab_rows, rollouts = closed_loop_for_lab(name, held_out, loop_config, mos, baseline, tokenizer,
                                                      (demos.alphas, demos.tasks), samples, record=held_out)
             loop_rows += lab_rows

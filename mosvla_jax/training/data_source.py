@@ -59,14 +59,13 @@ class InMemoryData:
         self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed)
                         for f in self.frame_sets]
         self.augment = bool(config.data.get("augment", False))
-        self.seed = int(config.seed)
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
         """The global batch of training step `step`; with config.data.augment its images get OpenVLA's
         augmentation (the stream's op), seeded by (seed, step), so a resumed run sees the same pixels."""
         batch = self.sampler.batch(step)
         if self.augment:
-            seeds = np.random.default_rng([self.seed, step, _AUGMENT_STREAM]).integers(
+            seeds = np.random.default_rng([self.sampler.seed, step, _AUGMENT_STREAM]).integers(
                 0, 2**62, size=(len(batch["images"]), 2))
             batch["images"] = augment_images(batch["images"], seeds)
         return batch
