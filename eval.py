@@ -1,8 +1,8 @@
 """Evaluate trained runs: fit coefficients per lab, score the val split, write results.csv / .md / .png.
 
-    python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline               # sample sets (64, 512)
-    python eval.py --workdirs runs/tiny/mos_vla --one-shot                       # 1, 2, 4, 8 demonstrations
-    python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline --calibration both --closed_loop
+python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline               # sample sets (64, 512)
+python eval.py --workdirs runs/tiny/mos_vla --one-shot                       # 1, 2, 4, 8 demonstrations
+python eval.py --workdirs runs/tiny/mos_vla,runs/tiny/baseline --calibration both --closed_loop
 """
 
 from pathlib import Path
@@ -12,13 +12,21 @@ from absl import app, flags
 from mosvla_jax.cli import parse_flags, run_main
 
 flags.DEFINE_list("workdirs", ["runs/tiny/mos_vla", "runs/tiny/baseline"], "Run directories to evaluate.")
-flags.DEFINE_enum("calibration", "samples", ["samples", "one_shot", "both"],
-                  "How MoS-VLA fits coefficients per lab: eval.sample_counts random training samples, "
-                  "eval.demo_counts whole demonstrations of one task, or both.")
+flags.DEFINE_enum(
+    "calibration",
+    "samples",
+    ["samples", "one_shot", "both"],
+    "How MoS-VLA fits coefficients per lab: eval.sample_counts random training samples, "
+    "eval.demo_counts whole demonstrations of one task, or both.",
+)
 flags.DEFINE_bool("one_shot", False, "Shorthand for --calibration one_shot.")
-flags.DEFINE_bool("closed_loop", False, "Also act in the generated world (needs --calibration both or one_shot): "
-                  "expert, baseline, MoS-VLA one-shot and with the largest sample set, eval.closed_loop_episodes "
-                  "per lab and task; writes closed_loop.csv and closed_loop.png.")
+flags.DEFINE_bool(
+    "closed_loop",
+    False,
+    "Also act in the generated world (needs --calibration both or one_shot): "
+    "expert, baseline, MoS-VLA one-shot and with the largest sample set, eval.closed_loop_episodes "
+    "per lab and task; writes closed_loop.csv and closed_loop.png.",
+)
 flags.DEFINE_list("datasets", None, "Labs to evaluate (default: all labs of the config).")
 flags.DEFINE_string("data_dir", None, "Override the data_dir the runs were trained with.")
 flags.DEFINE_string("output_dir", None, "Where results go (default: <parent of first workdir>/eval).")

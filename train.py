@@ -1,8 +1,8 @@
 """Train MoS-VLA (or the single-head baseline) from a config.
 
-    python train.py --config configs/tiny.py                 # MoS-VLA
-    python train.py --config configs/tiny.py:baseline        # one regression head, no coefficients
-    python train.py --config configs/tiny.py --config.train.steps=100 --config.workdir=runs/try
+python train.py --config configs/tiny.py                 # MoS-VLA
+python train.py --config configs/tiny.py:baseline        # one regression head, no coefficients
+python train.py --config configs/tiny.py --config.train.steps=100 --config.workdir=runs/try
 """
 
 from absl import app, flags
@@ -10,8 +10,9 @@ from ml_collections import config_flags
 
 from mosvla_jax.cli import parse_flags, run_main
 
-config_flags.DEFINE_config_file("config", "configs/tiny.py", "Config file (`path.py` or `path.py:arg`).",
-                                lock_config=True)
+config_flags.DEFINE_config_file(
+    "config", "configs/tiny.py", "Config file (`path.py` or `path.py:arg`).", lock_config=True
+)
 
 
 def main(argv: list[str]) -> None:
@@ -25,9 +26,11 @@ def main(argv: list[str]) -> None:
         print(f"checkpoints: {summary['checkpoint_dir']}")
         return
     metrics = summary["final_metrics"]
-    print(f"trained {config.method} for {summary['step']} steps in {summary['total_seconds']:.0f} s "
-          f"(calibration {summary['calibration_seconds']:.0f} s); final loss {metrics.get('loss', float('nan')):.4f}, "
-          f"L1 {metrics.get('l1', float('nan')):.4f}")
+    print(
+        f"trained {config.method} for {summary['step']} steps in {summary['total_seconds']:.0f} s "
+        f"(calibration {summary['calibration_seconds']:.0f} s); final loss {metrics.get('loss', float('nan')):.4f}, "
+        f"L1 {metrics.get('l1', float('nan')):.4f}"
+    )
     print(f"checkpoints: {summary['checkpoint_dir']}")
 
 

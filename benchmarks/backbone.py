@@ -92,11 +92,20 @@ def matmul_peak(sizes: Sequence[int] = (2048, 4096), repeats: int = 5, seed: int
             matmul(a, b).block_until_ready()
             times.append(time.perf_counter() - start)
         flops = 2.0 * n**3
-        rows[str(n)] = {"best_s": min(times), "median_s": float(np.median(times)), "flops": flops,
-                        "flops_per_s": flops / min(times)}
+        rows[str(n)] = {
+            "best_s": min(times),
+            "median_s": float(np.median(times)),
+            "flops": flops,
+            "flops_per_s": flops / min(times),
+        }
     peak = max(rows, key=lambda n: rows[n]["flops_per_s"])
-    return {"dtype": "float32", "repeats": repeats, "sizes": rows, "peak_flops_per_s": rows[peak]["flops_per_s"],
-            "peak_size": int(peak)}
+    return {
+        "dtype": "float32",
+        "repeats": repeats,
+        "sizes": rows,
+        "peak_flops_per_s": rows[peak]["flops_per_s"],
+        "peak_size": int(peak),
+    }
 
 
 # ====================================================================== B. model throughput
@@ -116,10 +125,28 @@ def small_config() -> ConfigDict:
     c.data.image_size = 64
     c.model.image_size = 64
     dino, siglip = c.model.vision.dino, c.model.vision.siglip
-    c.model.vision.dino = tiny._vit(width=128, depth=4, heads=4, patch=8, registers=4, class_token=True,
-                                    layerscale=True, mean=dino.mean, std=dino.std)
-    c.model.vision.siglip = tiny._vit(width=128, depth=4, heads=4, patch=8, registers=0, class_token=False,
-                                      layerscale=False, mean=siglip.mean, std=siglip.std)
+    c.model.vision.dino = tiny._vit(
+        width=128,
+        depth=4,
+        heads=4,
+        patch=8,
+        registers=4,
+        class_token=True,
+        layerscale=True,
+        mean=dino.mean,
+        std=dino.std,
+    )
+    c.model.vision.siglip = tiny._vit(
+        width=128,
+        depth=4,
+        heads=4,
+        patch=8,
+        registers=0,
+        class_token=False,
+        layerscale=False,
+        mean=siglip.mean,
+        std=siglip.std,
+    )
     c.model.projector_hidden = 512
     c.model.llm.width = 256
     c.model.llm.depth = 4
@@ -147,10 +174,13 @@ def random_batch(config: ConfigDict, batch_size: int, num_datasets: int, seed: i
     tokens = rng.integers(4, config.data.tokenizer_vocab_size, size=(B, L)).astype(np.int32)
     tokens[:, 0] = 1
     tokens[~token_mask] = 0
-    return {"images": rng.integers(0, 256, size=(B, S, S, 3), dtype=np.uint8), "tokens": tokens,
-            "token_mask": token_mask,
-            "actions": rng.normal(size=(B, config.model.action_dim)).astype(np.float32),
-            "dataset_id": rng.integers(0, num_datasets, size=B).astype(np.int32)}
+    return {
+        "images": rng.integers(0, 256, size=(B, S, S, 3), dtype=np.uint8),
+        "tokens": tokens,
+        "token_mask": token_mask,
+        "actions": rng.normal(size=(B, config.model.action_dim)).astype(np.float32),
+        "dataset_id": rng.integers(0, num_datasets, size=B).astype(np.int32),
+    }
 
 
 def jaxpr_matmul_flops(fn: Callable, *args: Any) -> float:
@@ -224,8 +254,9 @@ def unrolled_layer_scans() -> Iterator[None]:
         nnx.scan = original
 
 
-def model_throughput(config: ConfigDict, batch_size: int = 32, steps: int = 10, seed: int = 0,
-                     unroll_scan: bool = False) -> dict[str, Any]:
+def model_throughput(
+    config: ConfigDict, batch_size: int = 32, steps: int = 10, seed: int = 0, unroll_scan: bool = False
+) -> dict[str, Any]:
     """Forward and train-step speed of one config on random inputs; `unroll_scan` traces the model inside
     `unrolled_layer_scans()`.
 
@@ -261,8 +292,13 @@ def _model_throughput(config: ConfigDict, batch_size: int, steps: int, seed: int
     for _ in range(2):
         forward_compiled(*forward_args).block_until_ready()
     forward_times = _time_calls(lambda: forward_compiled(*forward_args), steps)
-    forward_row = _row(forward_compile, forward_times, batch_size, xla_flops(forward_compiled),
-                       jaxpr_matmul_flops(forward, *forward_args))
+    forward_row = _row(
+        forward_compile,
+        forward_times,
+        batch_size,
+        xla_flops(forward_compiled),
+        jaxpr_matmul_flops(forward, *forward_args),
+    )
 
     state = train_state.state
     step_flops = jaxpr_matmul_flops(step_fn, state, batch, coefficients)
@@ -281,20 +317,39 @@ def _model_throughput(config: ConfigDict, batch_size: int, steps: int, seed: int
     step_row = _row(step_compile, step_times, batch_size, xla_flops(step_compiled), step_flops)
     step_row["loss"] = float(metrics["loss"])
     tokens = 1 + model.num_image_tokens + config.data.max_prompt_tokens - 1 + model.action_dim
-    return {"params": params, "batch_size": batch_size, "steps": steps, "decoder_tokens": tokens,
-            "image_size": int(config.model.image_size), "forward": forward_row, "train_step": step_row}
+    return {
+        "params": params,
+        "batch_size": batch_size,
+        "steps": steps,
+        "decoder_tokens": tokens,
+        "image_size": int(config.model.image_size),
+        "forward": forward_row,
+        "train_step": step_row,
+    }
 
 
 def _row(compile_s: float, times: list[float], batch_size: int, flops_xla: float, flops_matmul: float) -> dict:
     median = float(np.median(times))
-    return {"compile_s": compile_s, "median_s": median, "min_s": min(times), "samples_per_s": batch_size / median,
-            "flops_xla": flops_xla, "flops_matmul": flops_matmul, "flops_per_s": flops_matmul / median}
+    return {
+        "compile_s": compile_s,
+        "median_s": median,
+        "min_s": min(times),
+        "samples_per_s": batch_size / median,
+        "flops_xla": flops_xla,
+        "flops_matmul": flops_matmul,
+        "flops_per_s": flops_matmul / median,
+    }
 
 
 # ====================================================================== C. synthetic checkpoint and converter
 
-LLAMA_7B = {"hidden_size": 4096, "intermediate_size": 11008, "num_attention_heads": 32, "num_key_value_heads": 32,
-            "vocab_size": 32064}
+LLAMA_7B = {
+    "hidden_size": 4096,
+    "intermediate_size": 11008,
+    "num_attention_heads": 32,
+    "num_key_value_heads": 32,
+    "vocab_size": 32064,
+}
 
 
 def _vit_shapes(prefix: str, width: int, depth: int, mlp: int, *, dino: bool) -> dict[str, tuple[int, ...]]:
@@ -307,30 +362,50 @@ def _vit_shapes(prefix: str, width: int, depth: int, mlp: int, *, dino: bool) ->
     shapes[prefix + "patch_embed.proj.bias"] = (width,)
     for i in range(depth):
         b = f"{prefix}blocks.{i}."
-        shapes |= {b + "norm1.weight": (width,), b + "norm1.bias": (width,),
-                   b + "attn.qkv.weight": (3 * width, width), b + "attn.qkv.bias": (3 * width,),
-                   b + "attn.proj.weight": (width, width), b + "attn.proj.bias": (width,)}
+        shapes |= {
+            b + "norm1.weight": (width,),
+            b + "norm1.bias": (width,),
+            b + "attn.qkv.weight": (3 * width, width),
+            b + "attn.qkv.bias": (3 * width,),
+            b + "attn.proj.weight": (width, width),
+            b + "attn.proj.bias": (width,),
+        }
         if dino:
             shapes[b + "ls1.scale_factor"] = (width,)
-        shapes |= {b + "norm2.weight": (width,), b + "norm2.bias": (width,),
-                   b + "mlp.fc1.weight": (mlp, width), b + "mlp.fc1.bias": (mlp,),
-                   b + "mlp.fc2.weight": (width, mlp), b + "mlp.fc2.bias": (width,)}
+        shapes |= {
+            b + "norm2.weight": (width,),
+            b + "norm2.bias": (width,),
+            b + "mlp.fc1.weight": (mlp, width),
+            b + "mlp.fc1.bias": (mlp,),
+            b + "mlp.fc2.weight": (width, mlp),
+            b + "mlp.fc2.bias": (width,),
+        }
         if dino:
             shapes[b + "ls2.scale_factor"] = (width,)
     shapes |= {prefix + "norm.weight": (width,), prefix + "norm.bias": (width,)}
     if not dino:
         p = prefix + "attn_pool."
-        shapes |= {p + "latent": (1, 1, width), p + "q.weight": (width, width), p + "q.bias": (width,),
-                   p + "kv.weight": (2 * width, width), p + "kv.bias": (2 * width,),
-                   p + "proj.weight": (width, width), p + "proj.bias": (width,),
-                   p + "norm.weight": (width,), p + "norm.bias": (width,),
-                   p + "mlp.fc1.weight": (mlp, width), p + "mlp.fc1.bias": (mlp,),
-                   p + "mlp.fc2.weight": (width, mlp), p + "mlp.fc2.bias": (width,)}
+        shapes |= {
+            p + "latent": (1, 1, width),
+            p + "q.weight": (width, width),
+            p + "q.bias": (width,),
+            p + "kv.weight": (2 * width, width),
+            p + "kv.bias": (2 * width,),
+            p + "proj.weight": (width, width),
+            p + "proj.bias": (width,),
+            p + "norm.weight": (width,),
+            p + "norm.bias": (width,),
+            p + "mlp.fc1.weight": (mlp, width),
+            p + "mlp.fc1.bias": (mlp,),
+            p + "mlp.fc2.weight": (width, mlp),
+            p + "mlp.fc2.bias": (width,),
+        }
     return shapes
 
 
-def openvla_tensor_shapes(num_llm_layers: int = FULL_LLM_LAYERS, *, width_divisor: int = 1,
-                          vocab_size: int = LLAMA_7B["vocab_size"]) -> dict[str, tuple[int, ...]]:
+def openvla_tensor_shapes(
+    num_llm_layers: int = FULL_LLM_LAYERS, *, width_divisor: int = 1, vocab_size: int = LLAMA_7B["vocab_size"]
+) -> dict[str, tuple[int, ...]]:
     """OpenVLA-7B's Hugging Face tensor names and torch shapes (Linear weights (out, in)), in checkpoint order.
 
     DINOv2 ViT-L/14 reg4 (`vision_backbone.featurizer.`, 24 blocks, width 1024, MLP 4096), SigLIP SO400M/14
@@ -348,16 +423,25 @@ def openvla_tensor_shapes(num_llm_layers: int = FULL_LLM_LAYERS, *, width_diviso
     shapes = _vit_shapes("vision_backbone.featurizer.", dino, 24, 4096 // d, dino=True)
     shapes |= _vit_shapes("vision_backbone.fused_featurizer.", siglip, 27, 4304 // d, dino=False)
     fused = dino + siglip
-    shapes |= {"projector.fc1.weight": (4 * fused, fused), "projector.fc1.bias": (4 * fused,),
-               "projector.fc2.weight": (llm, 4 * fused), "projector.fc2.bias": (llm,),
-               "projector.fc3.weight": (llm, llm), "projector.fc3.bias": (llm,)}
+    shapes |= {
+        "projector.fc1.weight": (4 * fused, fused),
+        "projector.fc1.bias": (4 * fused,),
+        "projector.fc2.weight": (llm, 4 * fused),
+        "projector.fc2.bias": (llm,),
+        "projector.fc3.weight": (llm, llm),
+        "projector.fc3.bias": (llm,),
+    }
     shapes["language_model.model.embed_tokens.weight"] = (vocab_size, llm)
     for i in range(num_llm_layers):
         b = f"language_model.model.layers.{i}."
         shapes |= {b + f"self_attn.{p}_proj.weight": (llm, llm) for p in "qkvo"}
-        shapes |= {b + "mlp.gate_proj.weight": (mlp, llm), b + "mlp.up_proj.weight": (mlp, llm),
-                   b + "mlp.down_proj.weight": (llm, mlp),
-                   b + "input_layernorm.weight": (llm,), b + "post_attention_layernorm.weight": (llm,)}
+        shapes |= {
+            b + "mlp.gate_proj.weight": (mlp, llm),
+            b + "mlp.up_proj.weight": (mlp, llm),
+            b + "mlp.down_proj.weight": (llm, mlp),
+            b + "input_layernorm.weight": (llm,),
+            b + "post_attention_layernorm.weight": (llm,),
+        }
     shapes["language_model.model.norm.weight"] = (llm,)
     shapes["language_model.lm_head.weight"] = (vocab_size, llm)
     return shapes
@@ -379,7 +463,7 @@ def _synthetic_tensors(shapes: dict[str, tuple[int, ...]], seed: int) -> Iterato
         size = math.prod(shape)
         if size <= block.size:
             start = (i * 104729) % (block.size - size + 1)  # a different cut for each tensor
-            array = block[start:start + size].reshape(shape)
+            array = block[start : start + size].reshape(shape)
         else:
             array = np.resize(block, shape)
         if name.endswith(("norm.weight", "norm1.weight", "norm2.weight", "layernorm.weight", "scale_factor")):
@@ -393,35 +477,72 @@ def _dataset_statistics() -> dict[str, Any]:
     def stats(mask: bool) -> dict[str, list]:
         mean = rng.normal(scale=0.1, size=7)
         std = rng.uniform(0.05, 0.5, size=7)
-        out = {"mean": mean, "std": std, "max": mean + 4 * std, "min": mean - 4 * std, "q01": mean - 2.5 * std,
-               "q99": mean + 2.5 * std}
+        out = {
+            "mean": mean,
+            "std": std,
+            "max": mean + 4 * std,
+            "min": mean - 4 * std,
+            "q01": mean - 2.5 * std,
+            "q99": mean + 2.5 * std,
+        }
         out = {k: [float(x) for x in v] for k, v in out.items()}
         if mask:
             out["mask"] = [True] * 6 + [False]
         return out
 
-    return {"bridge_orig": {"action": stats(True), "proprio": stats(False), "num_transitions": 2135463,
-                            "num_trajectories": 60064}}
+    return {
+        "bridge_orig": {
+            "action": stats(True),
+            "proprio": stats(False),
+            "num_transitions": 2135463,
+            "num_trajectories": 60064,
+        }
+    }
 
 
 def _hf_config(num_llm_layers: int, width_divisor: int, vocab_size: int) -> dict[str, Any]:
-    text = {"model_type": "llama", "pad_token_id": 32000, "torch_dtype": "bfloat16", "vocab_size": vocab_size,
-            "num_hidden_layers": num_llm_layers}
+    text = {
+        "model_type": "llama",
+        "pad_token_id": 32000,
+        "torch_dtype": "bfloat16",
+        "vocab_size": vocab_size,
+        "num_hidden_layers": num_llm_layers,
+    }
     if width_divisor != 1:  # OpenVLA's config leaves these at LlamaConfig's (Llama-2 7B) defaults; state them
-        text |= {"hidden_size": 4096 // width_divisor, "intermediate_size": 11008 // width_divisor,
-                 "num_attention_heads": 32, "num_key_value_heads": 32}
-    return {"architectures": ["OpenVLAForActionPrediction"], "model_type": "openvla",
-            "vision_backbone_id": "dinosiglip-vit-so-224px", "llm_backbone_id": "llama2-7b-pure",
-            "arch_specifier": "no-align+fused-gelu-mlp", "use_fused_vision_backbone": True,
-            "image_resize_strategy": "resize-naive", "image_sizes": [224, 224],
-            "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
-            "timm_override_act_layers": [None, None], "pad_token_id": 32000, "pad_to_multiple_of": 64,
-            "n_action_bins": 256, "text_config": text, "torch_dtype": "bfloat16"}
+        text |= {
+            "hidden_size": 4096 // width_divisor,
+            "intermediate_size": 11008 // width_divisor,
+            "num_attention_heads": 32,
+            "num_key_value_heads": 32,
+        }
+    return {
+        "architectures": ["OpenVLAForActionPrediction"],
+        "model_type": "openvla",
+        "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "use_fused_vision_backbone": True,
+        "image_resize_strategy": "resize-naive",
+        "image_sizes": [224, 224],
+        "timm_model_ids": ["vit_large_patch14_reg4_dinov2.lvd142m", "vit_so400m_patch14_siglip_224"],
+        "timm_override_act_layers": [None, None],
+        "pad_token_id": 32000,
+        "pad_to_multiple_of": 64,
+        "n_action_bins": 256,
+        "text_config": text,
+        "torch_dtype": "bfloat16",
+    }
 
 
-def write_synthetic_openvla(dst: str | Path, num_llm_layers: int, *, width_divisor: int = 1,
-                            vocab_size: int = LLAMA_7B["vocab_size"], max_shard_bytes: int = 2 * 1024**3,
-                            seed: int = 0) -> dict[str, Any]:
+def write_synthetic_openvla(
+    dst: str | Path,
+    num_llm_layers: int,
+    *,
+    width_divisor: int = 1,
+    vocab_size: int = LLAMA_7B["vocab_size"],
+    max_shard_bytes: int = 2 * 1024**3,
+    seed: int = 0,
+) -> dict[str, Any]:
     """Write a synthetic OpenVLA Hugging Face checkpoint directory `dst` (random bf16 weights).
 
     Tensors: `openvla_tensor_shapes(num_llm_layers, width_divisor=..., vocab_size=...)`, written one at a time
@@ -448,16 +569,24 @@ def write_synthetic_openvla(dst: str | Path, num_llm_layers: int, *, width_divis
     (root / "tokenizer.model").write_bytes(train_prompt_tokenizer(instructions, vocab_size=384))
     (root / "dataset_statistics.json").write_text(json.dumps(_dataset_statistics(), indent=2))
     size = checkpoint_bytes(num_llm_layers, width_divisor=width_divisor, vocab_size=vocab_size)
-    return {"bytes": size, "tensors": len(shapes), "shards": len(shards), "write_s": write_s, "fsync_s": fsync_s,
-            "write_mb_per_s": size / MB / write_s, "write_fsync_mb_per_s": size / MB / (write_s + fsync_s)}
+    return {
+        "bytes": size,
+        "tensors": len(shapes),
+        "shards": len(shards),
+        "write_s": write_s,
+        "fsync_s": fsync_s,
+        "write_mb_per_s": size / MB / write_s,
+        "write_fsync_mb_per_s": size / MB / (write_s + fsync_s),
+    }
 
 
 def converter_status() -> str | None:
     """None if `python -m mosvla_jax.convert.openvla --help` works, else why the converter part is skipped."""
     if importlib.util.find_spec(CONVERTER_MODULE) is None:
         return f"{CONVERTER_MODULE} does not exist yet"
-    proc = subprocess.run([sys.executable, "-m", CONVERTER_MODULE, "--help"], cwd=ROOT, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "-m", CONVERTER_MODULE, "--help"], cwd=ROOT, capture_output=True, text=True, timeout=300
+    )
     if proc.returncode != 0:
         return f"`python -m {CONVERTER_MODULE} --help` failed (exit {proc.returncode}): {proc.stderr[-500:]}"
     return None
@@ -526,8 +655,22 @@ def run_converter(src: str | Path, dst: str | Path, timeout: float = 3600.0) -> 
     """
     with tempfile.TemporaryDirectory() as tmp:
         result_file = Path(tmp) / "result.json"
-        subprocess.run([sys.executable, "-c", _LAUNCHER, str(result_file), sys.executable, "-m", CONVERTER_MODULE,
-                        str(src), str(dst)], cwd=ROOT, check=True, timeout=timeout)
+        subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                _LAUNCHER,
+                str(result_file),
+                sys.executable,
+                "-m",
+                CONVERTER_MODULE,
+                str(src),
+                str(dst),
+            ],
+            cwd=ROOT,
+            check=True,
+            timeout=timeout,
+        )
         result = json.loads(result_file.read_text())
     if result["returncode"] != 0:
         raise RuntimeError(f"the converter exited with {result['returncode']} on {src}")
@@ -535,9 +678,15 @@ def run_converter(src: str | Path, dst: str | Path, timeout: float = 3600.0) -> 
     return result
 
 
-def converter_benchmark(llm_layers: Sequence[int] = (1, 3), *, width_divisor: int = 1,
-                        vocab_size: int = LLAMA_7B["vocab_size"], max_shard_bytes: int = 2 * 1024**3,
-                        shard_sweep_gb: Sequence[float] = (), workdir: str | Path | None = None) -> dict[str, Any]:
+def converter_benchmark(
+    llm_layers: Sequence[int] = (1, 3),
+    *,
+    width_divisor: int = 1,
+    vocab_size: int = LLAMA_7B["vocab_size"],
+    max_shard_bytes: int = 2 * 1024**3,
+    shard_sweep_gb: Sequence[float] = (),
+    workdir: str | Path | None = None,
+) -> dict[str, Any]:
     """Write a synthetic checkpoint per entry of `llm_layers`, convert it, delete both; extrapolate to 32 layers.
     Then the same for the largest layer count with each shard size limit of `shard_sweep_gb` (GiB).
 
@@ -555,26 +704,44 @@ def converter_benchmark(llm_layers: Sequence[int] = (1, 3), *, width_divisor: in
     if reason is not None:
         print(f"\nC. converter: skipped ({reason})")
         return {"skipped": reason}
+
     def convert_one(layers: int, shard_bytes: int) -> dict[str, Any]:
         with tempfile.TemporaryDirectory(prefix="openvla_synthetic_", dir=workdir) as tmp:
             src, dst = Path(tmp) / "src", Path(tmp) / "dst"
-            checkpoint = write_synthetic_openvla(src, layers, width_divisor=width_divisor, vocab_size=vocab_size,
-                                                 max_shard_bytes=shard_bytes)
-            print(f"wrote a synthetic checkpoint with {layers} Llama layers: {checkpoint['bytes'] / 1e9:.2f} GB "
-                  f"in {checkpoint['shards']} shards of <= {shard_bytes / 2**30:.2f} GiB, "
-                  f"{checkpoint['write_s']:.1f} s (+ {checkpoint['fsync_s']:.1f} s fsync); converting", flush=True)
+            checkpoint = write_synthetic_openvla(
+                src, layers, width_divisor=width_divisor, vocab_size=vocab_size, max_shard_bytes=shard_bytes
+            )
+            print(
+                f"wrote a synthetic checkpoint with {layers} Llama layers: {checkpoint['bytes'] / 1e9:.2f} GB "
+                f"in {checkpoint['shards']} shards of <= {shard_bytes / 2**30:.2f} GiB, "
+                f"{checkpoint['write_s']:.1f} s (+ {checkpoint['fsync_s']:.1f} s fsync); converting",
+                flush=True,
+            )
             convert = run_converter(src, dst)
-        return {"llm_layers": layers, "max_shard_bytes": shard_bytes, "checkpoint": checkpoint, "convert": convert,
-                "convert_mb_per_s": checkpoint["bytes"] / MB / convert["seconds"]}
+        return {
+            "llm_layers": layers,
+            "max_shard_bytes": shard_bytes,
+            "checkpoint": checkpoint,
+            "convert": convert,
+            "convert_mb_per_s": checkpoint["bytes"] / MB / convert["seconds"],
+        }
 
     runs = [convert_one(layers, max_shard_bytes) for layers in llm_layers]
     sweep = [convert_one(max(llm_layers), int(gib * 1024**3)) for gib in shard_sweep_gb]
     full_bytes = checkpoint_bytes(FULL_LLM_LAYERS, width_divisor=width_divisor, vocab_size=vocab_size)
-    layer_bytes = (checkpoint_bytes(2, width_divisor=width_divisor, vocab_size=vocab_size)
-                   - checkpoint_bytes(1, width_divisor=width_divisor, vocab_size=vocab_size))
+    layer_bytes = checkpoint_bytes(2, width_divisor=width_divisor, vocab_size=vocab_size) - checkpoint_bytes(
+        1, width_divisor=width_divisor, vocab_size=vocab_size
+    )
     full, target = extrapolate(runs, full_bytes, layer_bytes)
-    return {"width_divisor": width_divisor, "vocab_size": vocab_size, "max_shard_bytes": max_shard_bytes,
-            "runs": runs, "shard_sweep": sweep, "full": full, "target": target}
+    return {
+        "width_divisor": width_divisor,
+        "vocab_size": vocab_size,
+        "max_shard_bytes": max_shard_bytes,
+        "runs": runs,
+        "shard_sweep": sweep,
+        "full": full,
+        "target": target,
+    }
 
 
 def extrapolate(runs: list[dict[str, Any]], full_bytes: int, layer_bytes: int) -> tuple[dict, dict]:
@@ -588,26 +755,38 @@ def extrapolate(runs: list[dict[str, Any]], full_bytes: int, layer_bytes: int) -
     "X_per_layer_fit" for X in seconds, rss_bytes, anon_bytes, output_bytes}, target dict).
     """
     largest = max(runs, key=lambda r: r["llm_layers"])
-    full: dict[str, Any] = {"llm_layers": FULL_LLM_LAYERS, "bytes": full_bytes,
-                            "seconds_linear_in_bytes": largest["convert"]["seconds"] * full_bytes
-                            / largest["checkpoint"]["bytes"],
-                            "rss_bytes_largest_run": max(r["convert"]["ru_maxrss_bytes"] for r in runs)}
+    full: dict[str, Any] = {
+        "llm_layers": FULL_LLM_LAYERS,
+        "bytes": full_bytes,
+        "seconds_linear_in_bytes": largest["convert"]["seconds"] * full_bytes / largest["checkpoint"]["bytes"],
+        "rss_bytes_largest_run": max(r["convert"]["ru_maxrss_bytes"] for r in runs),
+    }
     seconds, rss = full["seconds_linear_in_bytes"], full["rss_bytes_largest_run"]
     if len({r["llm_layers"] for r in runs}) >= 2:
         a = min(runs, key=lambda r: r["llm_layers"])
         span = largest["llm_layers"] - a["llm_layers"]
-        for key, field in (("seconds", "seconds"), ("rss_bytes", "ru_maxrss_bytes"), ("anon_bytes", "rssanon"),
-                           ("output_bytes", "output_bytes")):
+        for key, field in (
+            ("seconds", "seconds"),
+            ("rss_bytes", "ru_maxrss_bytes"),
+            ("anon_bytes", "rssanon"),
+            ("output_bytes", "output_bytes"),
+        ):
             slope = (_field(largest["convert"], field) - _field(a["convert"], field)) / span
             full[f"{key}_per_layer"] = slope
-            full[f"{key}_per_layer_fit"] = (_field(largest["convert"], field)
-                                            + slope * (FULL_LLM_LAYERS - largest["llm_layers"]))
+            full[f"{key}_per_layer_fit"] = _field(largest["convert"], field) + slope * (
+                FULL_LLM_LAYERS - largest["llm_layers"]
+            )
         seconds = max(seconds, full["seconds_per_layer_fit"])
         if full["rss_bytes_per_layer"] > 0.1 * layer_bytes:
             rss = full["rss_bytes_per_layer_fit"]
-    target = {"seconds": TARGET_SECONDS, "rss_bytes": TARGET_RSS_BYTES, "full_seconds_estimate": seconds,
-              "full_rss_bytes_estimate": rss, "meets_time": seconds <= TARGET_SECONDS,
-              "meets_memory": rss <= TARGET_RSS_BYTES}
+    target = {
+        "seconds": TARGET_SECONDS,
+        "rss_bytes": TARGET_RSS_BYTES,
+        "full_seconds_estimate": seconds,
+        "full_rss_bytes_estimate": rss,
+        "meets_time": seconds <= TARGET_SECONDS,
+        "meets_memory": rss <= TARGET_RSS_BYTES,
+    }
     return full, target
 
 
@@ -669,40 +848,52 @@ def print_matmul(result: dict[str, Any]) -> None:
 
 def print_models(rows: dict[str, Any], peak: float | None) -> None:
     print("\nB. model throughput (median; FLOP/s from jaxpr matmul FLOPs)")
-    print(f"{'model':<15}{'fn':<7}{'params':>10}{'batch':>6}{'compile':>9}{'ms/step':>9}{'samples/s':>10}"
-          f"{'GFLOP':>8}{'XLA GFLOP':>10}{'GFLOP/s':>9}{'of peak':>8}")
+    print(
+        f"{'model':<15}{'fn':<7}{'params':>10}{'batch':>6}{'compile':>9}{'ms/step':>9}{'samples/s':>10}"
+        f"{'GFLOP':>8}{'XLA GFLOP':>10}{'GFLOP/s':>9}{'of peak':>8}"
+    )
     for name, row in rows.items():
         for fn in ("forward", "train_step"):
             r = row[fn]
             share = f"{r['flops_per_s'] / peak:.0%}" if peak else "-"
-            print(f"{name:<15}{'fwd' if fn == 'forward' else 'train':<7}{row['params']:>10,}{row['batch_size']:>6}"
-                  f"{r['compile_s']:>8.1f}s{r['median_s'] * 1e3:>9.1f}{r['samples_per_s']:>10.1f}"
-                  f"{r['flops_matmul'] / 1e9:>8.2f}{r['flops_xla'] / 1e9:>10.2f}{_gflops(r['flops_per_s']):>9}"
-                  f"{share:>8}")
+            print(
+                f"{name:<15}{'fwd' if fn == 'forward' else 'train':<7}{row['params']:>10,}{row['batch_size']:>6}"
+                f"{r['compile_s']:>8.1f}s{r['median_s'] * 1e3:>9.1f}{r['samples_per_s']:>10.1f}"
+                f"{r['flops_matmul'] / 1e9:>8.2f}{r['flops_xla'] / 1e9:>10.2f}{_gflops(r['flops_per_s']):>9}"
+                f"{share:>8}"
+            )
 
 
 def print_converter(result: dict[str, Any]) -> None:
     if "skipped" in result:
         return
     print("\nC. OpenVLA converter on synthetic checkpoints (real shapes, bf16, fewer Llama layers)")
-    print(f"{'layers':>6}{'shard':>10}{'size':>9}{'write':>10}{'convert':>10}{'MB/s':>7}{'maxrss':>10}{'sampled':>10}"
-          f"{'anon':>10}{'file':>10}{'output':>9}")
+    print(
+        f"{'layers':>6}{'shard':>10}{'size':>9}{'write':>10}{'convert':>10}{'MB/s':>7}{'maxrss':>10}{'sampled':>10}"
+        f"{'anon':>10}{'file':>10}{'output':>9}"
+    )
     for r in result["runs"] + result["shard_sweep"]:
         c, k = r["convert"], r["checkpoint"]
         peaks = c["sampled_peak_bytes"]
-        print(f"{r['llm_layers']:>6}{r['max_shard_bytes'] / 2**30:>7.2f}GiB{k['bytes'] / 1e9:>7.2f}GB"
-              f"{k['write_mb_per_s']:>6.0f}MB/s{c['seconds']:>9.1f}s"
-              f"{r['convert_mb_per_s']:>7.0f}{c['ru_maxrss_bytes'] / 2**20:>7.0f}MiB"
-              f"{c['sampled_peak_rss_bytes'] / 2**20:>7.0f}MiB{peaks['rssanon'] / 2**20:>7.0f}MiB"
-              f"{peaks['rssfile'] / 2**20:>7.0f}MiB{c['output_bytes'] / 1e9:>7.2f}GB")
-    print("(shard: size limit of the source shards; maxrss: ru_maxrss of the converter; sampled: psutil every "
-          "0.1 s;\n anon / file: peak RssAnon / RssFile of /proc/PID/status, heap and mapped files)")
+        print(
+            f"{r['llm_layers']:>6}{r['max_shard_bytes'] / 2**30:>7.2f}GiB{k['bytes'] / 1e9:>7.2f}GB"
+            f"{k['write_mb_per_s']:>6.0f}MB/s{c['seconds']:>9.1f}s"
+            f"{r['convert_mb_per_s']:>7.0f}{c['ru_maxrss_bytes'] / 2**20:>7.0f}MiB"
+            f"{c['sampled_peak_rss_bytes'] / 2**20:>7.0f}MiB{peaks['rssanon'] / 2**20:>7.0f}MiB"
+            f"{peaks['rssfile'] / 2**20:>7.0f}MiB{c['output_bytes'] / 1e9:>7.2f}GB"
+        )
+    print(
+        "(shard: size limit of the source shards; maxrss: ru_maxrss of the converter; sampled: psutil every "
+        "0.1 s;\n anon / file: peak RssAnon / RssFile of /proc/PID/status, heap and mapped files)"
+    )
     t, full = result["target"], result["full"]
-    print(f"full checkpoint ({full['llm_layers']} layers, {full['bytes'] / 1e9:.1f} GB): "
-          f"~{t['full_seconds_estimate']:.0f} s "
-          f"(target {t['seconds']:.0f} s: {'met' if t['meets_time'] else 'NOT met'}), peak RSS "
-          f"~{t['full_rss_bytes_estimate'] / 2**20:.0f} MiB (target {t['rss_bytes'] / 2**20:.0f} MiB: "
-          f"{'met' if t['meets_memory'] else 'NOT met'})")
+    print(
+        f"full checkpoint ({full['llm_layers']} layers, {full['bytes'] / 1e9:.1f} GB): "
+        f"~{t['full_seconds_estimate']:.0f} s "
+        f"(target {t['seconds']:.0f} s: {'met' if t['meets_time'] else 'NOT met'}), peak RSS "
+        f"~{t['full_rss_bytes_estimate'] / 2**20:.0f} MiB (target {t['rss_bytes'] / 2**20:.0f} MiB: "
+        f"{'met' if t['meets_memory'] else 'NOT met'})"
+    )
 
 
 def cpu_name() -> str:
@@ -727,28 +918,52 @@ def _floats(text: str) -> list[float]:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the parts named by --parts, print their tables, write the JSON (--output) and return it."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--parts", default="A,B,C", help="comma-separated subset of A (matmul), B (models), "
-                        "C (converter)")
+    parser.add_argument(
+        "--parts", default="A,B,C", help="comma-separated subset of A (matmul), B (models), C (converter)"
+    )
     parser.add_argument("--steps", type=int, default=10, help="timed calls per model function, after a warm-up")
     parser.add_argument("--batch_size", type=int, default=32)
     parser.add_argument("--models", default="tiny,small", help=f"comma-separated subset of {sorted(MODELS)}")
-    parser.add_argument("--unrolled_scan", action="store_true", help="also run every model with its layer "
-                        "scans unrolled (rows '<model>+unrolled'), a what-if for CPU training speed")
+    parser.add_argument(
+        "--unrolled_scan",
+        action="store_true",
+        help="also run every model with its layer "
+        "scans unrolled (rows '<model>+unrolled'), a what-if for CPU training speed",
+    )
     parser.add_argument("--matmul_sizes", default="2048,4096", help="comma-separated matrix sides for part A")
     parser.add_argument("--matmul_repeats", type=int, default=5)
-    parser.add_argument("--llm_layers", default="1,3", help="Llama layers of each synthetic checkpoint (C); two "
-                        "counts give a per-layer extrapolation to 32")
-    parser.add_argument("--width_divisor", type=int, default=1, help="divide every width of the synthetic "
-                        "checkpoint (C) by this (1 = OpenVLA-7B's real shapes; 8 for a quick check)")
-    parser.add_argument("--shard_gb", type=float, default=2.0, help="shard size limit of the synthetic "
-                        "checkpoint (C) in GiB")
-    parser.add_argument("--shard_sweep", default="", help="comma-separated shard size limits (GiB) to convert "
-                        "the largest --llm_layers checkpoint with again (C), e.g. 0.5,5")
+    parser.add_argument(
+        "--llm_layers",
+        default="1,3",
+        help="Llama layers of each synthetic checkpoint (C); two counts give a per-layer extrapolation to 32",
+    )
+    parser.add_argument(
+        "--width_divisor",
+        type=int,
+        default=1,
+        help="divide every width of the synthetic "
+        "checkpoint (C) by this (1 = OpenVLA-7B's real shapes; 8 for a quick check)",
+    )
+    parser.add_argument(
+        "--shard_gb", type=float, default=2.0, help="shard size limit of the synthetic checkpoint (C) in GiB"
+    )
+    parser.add_argument(
+        "--shard_sweep",
+        default="",
+        help="comma-separated shard size limits (GiB) to convert "
+        "the largest --llm_layers checkpoint with again (C), e.g. 0.5,5",
+    )
     parser.add_argument("--vocab_size", type=int, default=LLAMA_7B["vocab_size"], help="embedding rows (C)")
-    parser.add_argument("--workdir", default=None, help="where the temporary checkpoints go (default: the "
-                        "system temporary directory)")
-    parser.add_argument("--wait_quiet", type=float, default=0.0, help="before each part (and each model), wait "
-                        "up to this many seconds for other processes to use < 10%% of the CPUs")
+    parser.add_argument(
+        "--workdir", default=None, help="where the temporary checkpoints go (default: the system temporary directory)"
+    )
+    parser.add_argument(
+        "--wait_quiet",
+        type=float,
+        default=0.0,
+        help="before each part (and each model), wait "
+        "up to this many seconds for other processes to use < 10%% of the CPUs",
+    )
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(argv)
     parts = {p.strip().upper() for p in args.parts.split(",") if p.strip()}
@@ -790,25 +1005,43 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         load["after_B"] = os.getloadavg()
     if "C" in parts:
         with contention(quiet("C")):
-            result["converter"] = converter_benchmark(_ints(args.llm_layers), width_divisor=args.width_divisor,
-                                                      vocab_size=args.vocab_size,
-                                                      max_shard_bytes=int(args.shard_gb * 1024**3),
-                                                      shard_sweep_gb=_floats(args.shard_sweep),
-                                                      workdir=args.workdir)
+            result["converter"] = converter_benchmark(
+                _ints(args.llm_layers),
+                width_divisor=args.width_divisor,
+                vocab_size=args.vocab_size,
+                max_shard_bytes=int(args.shard_gb * 1024**3),
+                shard_sweep_gb=_floats(args.shard_sweep),
+                workdir=args.workdir,
+            )
         print_converter(result["converter"])
         load["after_C"] = os.getloadavg()
-    result["machine"] = {"platform": platform.platform(), "processor": cpu_name(), "cpu_count": os.cpu_count(),
-                         "jax_device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
-                         "memory_bytes": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"),
-                         "load_average_1_5_15": load, "contention": busy}
-    print("\nCPU share used by other processes while each part ran: "
-          + ", ".join(f"{k} {v['other_cpu_fraction']:.0%}" for k, v in busy.items()))
-    result["settings"] = {"parts": sorted(parts), "steps": args.steps, "batch_size": args.batch_size,
-                          "models": models, "unrolled_scan": args.unrolled_scan,
-                          "matmul_sizes": _ints(args.matmul_sizes),
-                          "llm_layers": _ints(args.llm_layers), "width_divisor": args.width_divisor,
-                          "vocab_size": args.vocab_size, "shard_gb": args.shard_gb,
-                          "shard_sweep_gb": _floats(args.shard_sweep)}
+    result["machine"] = {
+        "platform": platform.platform(),
+        "processor": cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "jax_device": str(jax.devices()[0].device_kind),
+        "jax": jax.__version__,
+        "memory_bytes": os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES"),
+        "load_average_1_5_15": load,
+        "contention": busy,
+    }
+    print(
+        "\nCPU share used by other processes while each part ran: "
+        + ", ".join(f"{k} {v['other_cpu_fraction']:.0%}" for k, v in busy.items())
+    )
+    result["settings"] = {
+        "parts": sorted(parts),
+        "steps": args.steps,
+        "batch_size": args.batch_size,
+        "models": models,
+        "unrolled_scan": args.unrolled_scan,
+        "matmul_sizes": _ints(args.matmul_sizes),
+        "llm_layers": _ints(args.llm_layers),
+        "width_divisor": args.width_divisor,
+        "vocab_size": args.vocab_size,
+        "shard_gb": args.shard_gb,
+        "shard_sweep_gb": _floats(args.shard_sweep),
+    }
     output = Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2) + "\n")

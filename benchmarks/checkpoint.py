@@ -61,8 +61,11 @@ def medium_config() -> ConfigDict:
     return c
 
 
-MODELS: dict[str, Callable[[], ConfigDict]] = {"tiny": lambda: tiny.get_config("mos_vla"), "small": small_config,
-                                                "medium": medium_config}
+MODELS: dict[str, Callable[[], ConfigDict]] = {
+    "tiny": lambda: tiny.get_config("mos_vla"),
+    "small": small_config,
+    "medium": medium_config,
+}
 
 
 def _tree_bytes(tree: Any) -> int:
@@ -78,8 +81,10 @@ def _like_trained(state: Any, seed: int = 0) -> Any:
     compress to almost nothing on disk, while a trained run's do not."""
     leaves, treedef = jax.tree.flatten(state)
     keys = jax.random.split(jax.random.key(seed), len(leaves))
-    redrawn = [jax.random.normal(k, x.shape, x.dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x
-               for k, x in zip(keys, leaves, strict=True)]
+    redrawn = [
+        jax.random.normal(k, x.shape, x.dtype) if jax.numpy.issubdtype(x.dtype, jax.numpy.floating) else x
+        for k, x in zip(keys, leaves, strict=True)
+    ]
     return jax.block_until_ready(jax.tree.unflatten(treedef, redrawn))
 
 
@@ -93,8 +98,7 @@ def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
     state = _like_trained(create_train_state(config).state)
     table = np.ones((8, config.model.head.num_basis), np.float32)
     meta = {"config": config.to_json(), "step": 0}
-    samples: dict[str, list[float]] = {"blocking_s": [], "async_blocked_s": [], "async_total_s": [],
-                                       "restore_s": []}
+    samples: dict[str, list[float]] = {"blocking_s": [], "async_blocked_s": [], "async_total_s": [], "restore_s": []}
     for asynchronous, name in ((False, "blocking"), (True, "async")):
         workdir = folder / name
         manager = checkpoints.make_manager(workdir, config.train, asynchronous=asynchronous)
@@ -121,19 +125,29 @@ def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
             disk = _disk_bytes(checkpoints.checkpoint_dir(workdir) / str(manager.latest_step()))
         manager.close()
     params = int(sum(x.size for x in jax.tree.leaves(state[0])))  # entry 0: the model; 1: the optimizer
-    return {"params": params, "param_bytes": _tree_bytes(state[0]), "state_bytes": _tree_bytes(state),
-            "disk_bytes": disk, **{k: statistics.median(v) for k, v in samples.items()}, "samples": samples}
+    return {
+        "params": params,
+        "param_bytes": _tree_bytes(state[0]),
+        "state_bytes": _tree_bytes(state),
+        "disk_bytes": disk,
+        **{k: statistics.median(v) for k, v in samples.items()},
+        "samples": samples,
+    }
 
 
 def print_table(rows: dict[str, Any]) -> None:
     """One line per model: sizes, blocking save, asynchronous blocked / total, restore."""
-    print(f"\n{'model':<8}{'params':>10}{'state MB':>10}{'disk MB':>9}{'blocking':>10}{'async: blocked':>16}"
-          f"{'total':>9}{'hidden':>8}{'restore':>9}")
+    print(
+        f"\n{'model':<8}{'params':>10}{'state MB':>10}{'disk MB':>9}{'blocking':>10}{'async: blocked':>16}"
+        f"{'total':>9}{'hidden':>8}{'restore':>9}"
+    )
     for name, r in rows.items():
         hidden = 1 - r["async_blocked_s"] / r["blocking_s"]
-        print(f"{name:<8}{r['params'] / 1e6:>9.2f}M{r['state_bytes'] / MB:>10.1f}{r['disk_bytes'] / MB:>9.1f}"
-              f"{r['blocking_s']:>9.3f}s{r['async_blocked_s']:>15.3f}s{r['async_total_s']:>8.3f}s{hidden:>8.0%}"
-              f"{r['restore_s']:>8.3f}s")
+        print(
+            f"{name:<8}{r['params'] / 1e6:>9.2f}M{r['state_bytes'] / MB:>10.1f}{r['disk_bytes'] / MB:>9.1f}"
+            f"{r['blocking_s']:>9.3f}s{r['async_blocked_s']:>15.3f}s{r['async_total_s']:>8.3f}s{hidden:>8.0%}"
+            f"{r['restore_s']:>8.3f}s"
+        )
     print("(hidden: the share of the blocking save's time the loop no longer waits for)")
 
 

@@ -54,20 +54,26 @@ from mosvla_jax.evaluation.trained_run import load_trained_run  # noqa: E402
 from mosvla_jax.training.lab_data import load_split, load_tokenizer  # noqa: E402
 
 IN_SPAN = ("heldout_rot45", "heldout_rot135_inverted")
-DEFAULT_VARIANTS = ("lad:one_shot", "lad_prior:one_shot", "lad_span:one_shot", "lstsq:one_shot",
-                    "lad_span:demos4", "lad_span:samples512")
+DEFAULT_VARIANTS = (
+    "lad:one_shot",
+    "lad_prior:one_shot",
+    "lad_span:one_shot",
+    "lstsq:one_shot",
+    "lad_span:demos4",
+    "lad_span:samples512",
+)
 
 
 def parse_variant(text: str) -> tuple[str, CalibrationSet]:
-    """"<fit>:<calibration>" (calibration one_shot, demos<N> or samples<N>) -> (fit, CalibrationSet)."""
+    """ "<fit>:<calibration>" (calibration one_shot, demos<N> or samples<N>) -> (fit, CalibrationSet)."""
     fit, _, calibration = text.partition(":")
     if fit not in FITS:
         raise SystemExit(f"error: unknown fit {fit!r} in {text!r}; choose from {FITS}")
     if calibration == "one_shot":
         return fit, CalibrationSet(demos=1)
     for prefix in ("demos", "samples"):
-        if calibration.startswith(prefix) and calibration[len(prefix):].isdigit():
-            return fit, CalibrationSet(**{prefix: int(calibration[len(prefix):])})
+        if calibration.startswith(prefix) and calibration[len(prefix) :].isdigit():
+            return fit, CalibrationSet(**{prefix: int(calibration[len(prefix) :])})
     raise SystemExit(f"error: unknown calibration {calibration!r} in {text!r}; use one_shot, demos<N> or samples<N>")
 
 
@@ -91,10 +97,17 @@ def failure_mode(task: int, states: list[tuple[np.ndarray, int, np.ndarray]], ta
         return "aim"
     name = task_name(task)
     if name == "move above":
-        return "height" if not any(n and g[2] >= TRAVEL_Z - SUCCESS_TRAVEL_Z_TOLERANCE
-                                   for n, (g, _, _) in zip(near, states, strict=True)) else "aim"
-    low = [float(np.linalg.norm(g[:2] - b[:2])) < GRASP_RADIUS and g[2] <= TOUCH_Z + GRASP_HEIGHT_TOLERANCE
-           for g, _, b in states]
+        return (
+            "height"
+            if not any(
+                n and g[2] >= TRAVEL_Z - SUCCESS_TRAVEL_Z_TOLERANCE for n, (g, _, _) in zip(near, states, strict=True)
+            )
+            else "aim"
+        )
+    low = [
+        float(np.linalg.norm(g[:2] - b[:2])) < GRASP_RADIUS and g[2] <= TOUCH_Z + GRASP_HEIGHT_TOLERANCE
+        for g, _, b in states
+    ]
     if not any(low):
         return "descend"
     if name == "touch":
@@ -105,8 +118,9 @@ def failure_mode(task: int, states: list[tuple[np.ndarray, int, np.ndarray]], ta
     return "lift" if max(b[2] for _, h, b in states if h == target) < LIFT_SUCCESS_HEIGHT else "aim"
 
 
-def _rollout_with_failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]
-                           ) -> tuple[dict[str, float], dict[str, dict[str, int]]]:
+def _rollout_with_failures(
+    run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]
+) -> tuple[dict[str, float], dict[str, dict[str, int]]]:
     """Roll out the run with the draws in `one_shot` as eval.py does; returns each task's success rate and the
     counts of its failure modes."""
     config = run.config
@@ -123,9 +137,18 @@ def _rollout_with_failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray
             worlds_seen[id(w)] = w
         return acting(images, instructions, worlds)
 
-    rollouts = run_lab(name, config.data.labs[name], config.data.generator, config.data.image_size,
-                       {"model": recording}, {"model": (lookup, per_task)}, episodes, seed,
-                       int(config.eval.closed_loop_max_steps), record=False)["model"]
+    rollouts = run_lab(
+        name,
+        config.data.labs[name],
+        config.data.generator,
+        config.data.image_size,
+        {"model": recording},
+        {"model": (lookup, per_task)},
+        episodes,
+        seed,
+        int(config.eval.closed_loop_max_steps),
+        record=False,
+    )["model"]
     order = list(lookup)  # run_lab fills the lookup with the worlds' ids in scene order
     counts: dict[str, dict[str, int]] = {}
     success = {task_name(task): float(np.mean(part.success)) for task, part in enumerate(rollouts)}
@@ -141,8 +164,13 @@ def _rollout_with_failures(run, tokenizer, name: str, one_shot: tuple[np.ndarray
     return success, counts
 
 
-def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tuple[str, CalibrationSet]],
-                       failures: bool = False, prior_weight: float | None = None) -> dict[str, dict[str, dict]]:
+def closed_loop_by_fit(
+    workdir: str | Path,
+    labs: list[str],
+    variants: list[tuple[str, CalibrationSet]],
+    failures: bool = False,
+    prior_weight: float | None = None,
+) -> dict[str, dict[str, dict]]:
     """Closed-loop success per lab and variant of the MoS-VLA run in `workdir` (see the module docstring);
     `prior_weight` replaces the run's eval.prior_weight (the pull of lad_prior and lad_span_prior).
 
@@ -172,11 +200,15 @@ def closed_loop_by_fit(workdir: str | Path, labs: list[str], variants: list[tupl
             if failures:  # one rollout that records the states gives both
                 success, modes = _rollout_with_failures(run, tokenizer, name, one_shot)
             else:
-                rows, _ = closed_loop_for_lab(name, held_out, run.config, run, None, tokenizer, one_shot, None,
-                                              record=False)
+                rows, _ = closed_loop_for_lab(
+                    name, held_out, run.config, run, None, tokenizer, one_shot, None, record=False
+                )
                 success = {r.task: r.success_rate for r in rows if r.method == "mos_vla"}
-            result = {"success": success, "mean_success": float(np.mean(list(success.values()))),
-                      "val_l1": float(np.median(adapted.l1s))}
+            result = {
+                "success": success,
+                "mean_success": float(np.mean(list(success.values()))),
+                "val_l1": float(np.median(adapted.l1s)),
+            }
             if modes is not None:
                 result["failures"] = modes
             results.setdefault(name, {})[f"{fit}/{calibration.name}"] = result
@@ -189,14 +221,16 @@ def main() -> None:
     parser.add_argument("--workdir", default="runs/tiny/mos_vla", help="a trained MoS-VLA run")
     parser.add_argument("--labs", default=",".join(IN_SPAN), help="comma-separated lab names")
     parser.add_argument("--variants", default=",".join(DEFAULT_VARIANTS), help="comma-separated <fit>:<calibration>")
-    parser.add_argument("--prior_weight", type=float, default=None,
-                        help="the pull of lad_prior and lad_span_prior (default: the run's)")
+    parser.add_argument(
+        "--prior_weight", type=float, default=None, help="the pull of lad_prior and lad_span_prior (default: the run's)"
+    )
     parser.add_argument("--failures", action="store_true", help="also count why the failed episodes failed")
     parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "closed_loop_fits.json"))
     args = parser.parse_args()
     variants = [parse_variant(v) for v in args.variants.split(",")]
-    results = closed_loop_by_fit(args.workdir, args.labs.split(","), variants, failures=args.failures,
-                                 prior_weight=args.prior_weight)
+    results = closed_loop_by_fit(
+        args.workdir, args.labs.split(","), variants, failures=args.failures, prior_weight=args.prior_weight
+    )
     tasks = [task_name(t) for t in range(len(TASKS))]
     print("| lab | fit | calibration | " + " | ".join(tasks) + " | mean | val L1 |")
     print("|---|---|---|" + "---:|" * (len(tasks) + 2))
@@ -209,8 +243,11 @@ def main() -> None:
         print("\nfailed episodes by the first stage they never reached (" + ", ".join(FAILURE_MODES) + "):")
         for name, by_variant in results.items():
             for key, r in by_variant.items():
-                parts = "; ".join(f"{t}: " + ", ".join(f"{m} {n}" for m, n in sorted(r["failures"][t].items()))
-                                  for t in tasks if r["failures"].get(t))
+                parts = "; ".join(
+                    f"{t}: " + ", ".join(f"{m} {n}" for m, n in sorted(r["failures"][t].items()))
+                    for t in tasks
+                    if r["failures"].get(t)
+                )
                 print(f"  {name} {key}: {parts or 'none'}")
     out = Path(args.output)
     out.parent.mkdir(parents=True, exist_ok=True)

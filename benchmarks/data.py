@@ -100,15 +100,31 @@ def ensure_generated(data_dir: Path) -> None:
         return
     if data_dir.resolve() != GENERATED_DIR.resolve():
         raise FileNotFoundError(f"no generated dataset at {str(data_dir)!r} (no {TOKENIZER_FILE})")
-    print(f"{_relative(data_dir)} is missing: generating it (python -m mosvla_jax.data.generate "
-          "--config configs/tiny.py)", flush=True)
-    subprocess.run([sys.executable, "-m", "mosvla_jax.data.generate", "--config", "configs/tiny.py"], cwd=ROOT,
-                   check=True)
+    print(
+        f"{_relative(data_dir)} is missing: generating it (python -m mosvla_jax.data.generate "
+        "--config configs/tiny.py)",
+        flush=True,
+    )
+    subprocess.run(
+        [sys.executable, "-m", "mosvla_jax.data.generate", "--config", "configs/tiny.py"], cwd=ROOT, check=True
+    )
 
 
-def pipeline_throughput(data_dir: Path, datasets: Sequence[tuple[str, float]], tokenizer: Tokenizer,
-                        max_tokens: int, *, image_size: int, batch_size: int, batches: int, warmup: int,
-                        augment: bool, shuffle_buffer: int, statistics_cache: Path, seed: int = 0) -> dict[str, Any]:
+def pipeline_throughput(
+    data_dir: Path,
+    datasets: Sequence[tuple[str, float]],
+    tokenizer: Tokenizer,
+    max_tokens: int,
+    *,
+    image_size: int,
+    batch_size: int,
+    batches: int,
+    warmup: int,
+    augment: bool,
+    shuffle_buffer: int,
+    statistics_cache: Path,
+    seed: int = 0,
+) -> dict[str, Any]:
     """Throughput of the training stream `BatchIterator(build_mixture(cfg, split="train"), tokenizer, max_tokens)`.
 
     Each batch is {"images": (B, S, S, 3) uint8 with S = image_size, "tokens" / "token_mask": (B, max_tokens),
@@ -119,9 +135,16 @@ def pipeline_throughput(data_dir: Path, datasets: Sequence[tuple[str, float]], t
     "seconds", "batches_per_s", "frames_per_s", "batch_ms_median", "batch_ms_p90", "batch_ms_max",
     "image_shape", "datasets", "augment", ...}.
     """
-    cfg = StreamConfig(data_dir=str(data_dir), datasets=tuple(datasets), image_size=image_size,
-                       batch_size=batch_size, shuffle_buffer=shuffle_buffer, augment=augment, seed=seed,
-                       statistics_cache=str(statistics_cache))
+    cfg = StreamConfig(
+        data_dir=str(data_dir),
+        datasets=tuple(datasets),
+        image_size=image_size,
+        batch_size=batch_size,
+        shuffle_buffer=shuffle_buffer,
+        augment=augment,
+        seed=seed,
+        statistics_cache=str(statistics_cache),
+    )
     start = time.perf_counter()
     for name, _ in datasets:
         dataset_statistics(cfg, name, progress=False)
@@ -143,24 +166,54 @@ def pipeline_throughput(data_dir: Path, datasets: Sequence[tuple[str, float]], t
     if batch["images"].shape != (batch_size, image_size, image_size, 3) or first["tokens"].shape[1] != max_tokens:
         raise AssertionError(f"unexpected batch shapes {batch['images'].shape}, {first['tokens'].shape}")
     ms = np.asarray(times) * 1e3
-    return {"datasets": [name for name, _ in datasets], "augment": augment, "image_size": image_size,
-            "batch_size": batch_size, "max_tokens": max_tokens, "shuffle_buffer": shuffle_buffer,
-            "image_shape": list(batch["images"].shape), "statistics_s": statistics_s, "first_batch_s": first_batch_s,
-            "warmup_batches": warmup, "batches": batches, "frames": batches * batch_size, "seconds": seconds,
-            "batches_per_s": batches / seconds, "frames_per_s": batches * batch_size / seconds,
-            "batch_ms_median": float(np.median(ms)), "batch_ms_p90": float(np.percentile(ms, 90)),
-            "batch_ms_max": float(ms.max())}
+    return {
+        "datasets": [name for name, _ in datasets],
+        "augment": augment,
+        "image_size": image_size,
+        "batch_size": batch_size,
+        "max_tokens": max_tokens,
+        "shuffle_buffer": shuffle_buffer,
+        "image_shape": list(batch["images"].shape),
+        "statistics_s": statistics_s,
+        "first_batch_s": first_batch_s,
+        "warmup_batches": warmup,
+        "batches": batches,
+        "frames": batches * batch_size,
+        "seconds": seconds,
+        "batches_per_s": batches / seconds,
+        "frames_per_s": batches * batch_size / seconds,
+        "batch_ms_median": float(np.median(ms)),
+        "batch_ms_p90": float(np.percentile(ms, 90)),
+        "batch_ms_max": float(ms.max()),
+    }
 
 
-def resume_cost(data_dir: Path, datasets: Sequence[tuple[str, float]], tokenizer: Tokenizer, max_tokens: int, *,
-                image_size: int, batch_size: int, shuffle_buffer: int, resume_batches: int, statistics_cache: Path,
-                seed: int = 0) -> dict[str, Any]:
+def resume_cost(
+    data_dir: Path,
+    datasets: Sequence[tuple[str, float]],
+    tokenizer: Tokenizer,
+    max_tokens: int,
+    *,
+    image_size: int,
+    batch_size: int,
+    shuffle_buffer: int,
+    resume_batches: int,
+    statistics_cache: Path,
+    seed: int = 0,
+) -> dict[str, Any]:
     """Seconds to the batch `resume_batches` of the augmented training stream: read up to it ("read_s") or
     start there (`build_mixture(start_batch=...)`, "start_batch_s"). Returns those, "speedup", "identical"
     (the two batches are equal: raises AssertionError otherwise) and the settings."""
-    cfg = StreamConfig(data_dir=str(data_dir), datasets=tuple(datasets), image_size=image_size,
-                       batch_size=batch_size, shuffle_buffer=shuffle_buffer, augment=True, seed=seed,
-                       statistics_cache=str(statistics_cache))
+    cfg = StreamConfig(
+        data_dir=str(data_dir),
+        datasets=tuple(datasets),
+        image_size=image_size,
+        batch_size=batch_size,
+        shuffle_buffer=shuffle_buffer,
+        augment=True,
+        seed=seed,
+        statistics_cache=str(statistics_cache),
+    )
     build_mixture(cfg, progress=False)  # statistics computed and cached outside the timings
     start = time.perf_counter()
     iterator = BatchIterator(build_mixture(cfg, progress=False), tokenizer, max_tokens)
@@ -169,14 +222,21 @@ def resume_cost(data_dir: Path, datasets: Sequence[tuple[str, float]], tokenizer
     read = next(iterator)
     read_s = time.perf_counter() - start
     start = time.perf_counter()
-    started = next(BatchIterator(build_mixture(cfg, progress=False, start_batch=resume_batches), tokenizer,
-                                 max_tokens))
+    started = next(BatchIterator(build_mixture(cfg, progress=False, start_batch=resume_batches), tokenizer, max_tokens))
     start_batch_s = time.perf_counter() - start
     if not all(np.array_equal(read[k], started[k]) for k in read):
         raise AssertionError(f"the stream started at batch {resume_batches} differs from the one read up to it")
-    return {"resume_batches": resume_batches, "frames_skipped": resume_batches * batch_size, "read_s": read_s,
-            "start_batch_s": start_batch_s, "speedup": read_s / start_batch_s, "identical": True,
-            "image_size": image_size, "batch_size": batch_size, "augment": True}
+    return {
+        "resume_batches": resume_batches,
+        "frames_skipped": resume_batches * batch_size,
+        "read_s": read_s,
+        "start_batch_s": start_batch_s,
+        "speedup": read_s / start_batch_s,
+        "identical": True,
+        "image_size": image_size,
+        "batch_size": batch_size,
+        "augment": True,
+    }
 
 
 def pipeline_sources(bridge_dir: Path, generated_dir: Path, names: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -186,23 +246,39 @@ def pipeline_sources(bridge_dir: Path, generated_dir: Path, names: Sequence[str]
     for name in names:
         if name == "bridge":
             if not (bridge_dir / BRIDGE_NAME).is_dir():
-                sources[name] = {"skipped": f"no {BRIDGE_NAME} in {_relative(bridge_dir)} (the real BridgeData V2 "
-                                            "sample is absent)"}
+                sources[name] = {
+                    "skipped": f"no {BRIDGE_NAME} in {_relative(bridge_dir)} (the real BridgeData V2 sample is absent)"
+                }
             else:
-                sources[name] = {"data_dir": bridge_dir, "datasets": [(BRIDGE_NAME, 1.0)],
-                                 "max_tokens": BRIDGE_MAX_TOKENS}
+                sources[name] = {
+                    "data_dir": bridge_dir,
+                    "datasets": [(BRIDGE_NAME, 1.0)],
+                    "max_tokens": BRIDGE_MAX_TOKENS,
+                }
         elif name == "generated":
             ensure_generated(generated_dir)
-            sources[name] = {"data_dir": generated_dir, "datasets": [(lab, 1.0) for lab in training_labs()],
-                             "max_tokens": int(tiny.get_config("mos_vla").data.max_prompt_tokens)}
+            sources[name] = {
+                "data_dir": generated_dir,
+                "datasets": [(lab, 1.0) for lab in training_labs()],
+                "max_tokens": int(tiny.get_config("mos_vla").data.max_prompt_tokens),
+            }
         else:
             raise ValueError(f"unknown pipeline source {name!r}; choose bridge or generated")
     return sources
 
 
-def pipelines(sources: dict[str, dict[str, Any]], tokenizer: Tokenizer, *, augment: Sequence[bool],
-              image_size: int, batch_size: int, batches: int, warmup: int, shuffle_buffer: int,
-              busy: dict[str, dict]) -> dict[str, Any]:
+def pipelines(
+    sources: dict[str, dict[str, Any]],
+    tokenizer: Tokenizer,
+    *,
+    augment: Sequence[bool],
+    image_size: int,
+    batch_size: int,
+    batches: int,
+    warmup: int,
+    shuffle_buffer: int,
+    busy: dict[str, dict],
+) -> dict[str, Any]:
     """Run `pipeline_throughput` for every source and augmentation setting, one statistics cache per source in a
     temporary folder (so the second setting reads cached statistics). Returns {"<source>" or
     "<source>+augment": row or {"skipped": reason}}; `busy` gets each row's `contention` record."""
@@ -215,16 +291,32 @@ def pipelines(sources: dict[str, dict[str, Any]], tokenizer: Tokenizer, *, augme
                     rows[key] = {"skipped": spec["skipped"]}
                     print(f"A. {key}: skipped ({spec['skipped']})", flush=True)
                     continue
-                print(f"A. {key}: {len(spec['datasets'])} dataset(s), {warmup} + {batches} batches of "
-                      f"{batch_size} at {image_size} x {image_size}", flush=True)
+                print(
+                    f"A. {key}: {len(spec['datasets'])} dataset(s), {warmup} + {batches} batches of "
+                    f"{batch_size} at {image_size} x {image_size}",
+                    flush=True,
+                )
                 load_before = os.getloadavg()
                 with contention(busy.setdefault(f"A {key}", {})):
-                    row = pipeline_throughput(spec["data_dir"], spec["datasets"], tokenizer, spec["max_tokens"],
-                                              image_size=image_size, batch_size=batch_size, batches=batches,
-                                              warmup=warmup, augment=aug, shuffle_buffer=shuffle_buffer,
-                                              statistics_cache=Path(cache) / source)
-                row.update(data_dir=_relative(spec["data_dir"]), load_before=load_before,
-                           load_after=os.getloadavg(), other_cpu_fraction=busy[f"A {key}"]["other_cpu_fraction"])
+                    row = pipeline_throughput(
+                        spec["data_dir"],
+                        spec["datasets"],
+                        tokenizer,
+                        spec["max_tokens"],
+                        image_size=image_size,
+                        batch_size=batch_size,
+                        batches=batches,
+                        warmup=warmup,
+                        augment=aug,
+                        shuffle_buffer=shuffle_buffer,
+                        statistics_cache=Path(cache) / source,
+                    )
+                row.update(
+                    data_dir=_relative(spec["data_dir"]),
+                    load_before=load_before,
+                    load_after=os.getloadavg(),
+                    other_cpu_fraction=busy[f"A {key}"]["other_cpu_fraction"],
+                )
                 rows[key] = row
     return rows
 
@@ -246,8 +338,9 @@ def small_224_config(patch: int = PATCH_224) -> ConfigDict:
 TRAIN_MODELS = {**MODELS, "small_224": small_224_config}
 
 
-def train_steps(models: Sequence[str], batch_size: int, steps: int, steps_224: int,
-                busy: dict[str, dict]) -> dict[str, Any]:
+def train_steps(
+    models: Sequence[str], batch_size: int, steps: int, steps_224: int, busy: dict[str, dict]
+) -> dict[str, Any]:
     """`benchmarks.backbone.model_throughput` of each model (random batches of `batch_size`): {model: {"params",
     "image_size", "decoder_tokens", "batch_size", "steps", "compile_s", "step_s" (median), "samples_per_s",
     "steps_per_s", "load_before", "load_after", "other_cpu_fraction"}}."""
@@ -255,18 +348,30 @@ def train_steps(models: Sequence[str], batch_size: int, steps: int, steps_224: i
     for name in models:
         n = steps_224 if name == "small_224" else steps
         config = TRAIN_MODELS[name]()
-        print(f"B. {name}: train step at {config.model.image_size} x {config.model.image_size}, batch {batch_size}, "
-              f"{n} timed steps", flush=True)
+        print(
+            f"B. {name}: train step at {config.model.image_size} x {config.model.image_size}, batch {batch_size}, "
+            f"{n} timed steps",
+            flush=True,
+        )
         load_before = os.getloadavg()
         with contention(busy.setdefault(f"B {name}", {})):
             result = model_throughput(config, batch_size, n)
         step = result["train_step"]
-        rows[name] = {"params": result["params"], "image_size": result["image_size"],
-                      "decoder_tokens": result["decoder_tokens"], "batch_size": batch_size, "steps": n,
-                      "compile_s": step["compile_s"], "step_s": step["median_s"], "step_min_s": step["min_s"],
-                      "samples_per_s": step["samples_per_s"], "steps_per_s": 1.0 / step["median_s"],
-                      "load_before": load_before, "load_after": os.getloadavg(),
-                      "other_cpu_fraction": busy[f"B {name}"]["other_cpu_fraction"]}
+        rows[name] = {
+            "params": result["params"],
+            "image_size": result["image_size"],
+            "decoder_tokens": result["decoder_tokens"],
+            "batch_size": batch_size,
+            "steps": n,
+            "compile_s": step["compile_s"],
+            "step_s": step["median_s"],
+            "step_min_s": step["min_s"],
+            "samples_per_s": step["samples_per_s"],
+            "steps_per_s": 1.0 / step["median_s"],
+            "load_before": load_before,
+            "load_after": os.getloadavg(),
+            "other_cpu_fraction": busy[f"B {name}"]["other_cpu_fraction"],
+        }
     return rows
 
 
@@ -275,8 +380,11 @@ def train_steps(models: Sequence[str], batch_size: int, steps: int, steps_224: i
 
 def verdict(pipeline_rows: dict[str, Any], model_rows: dict[str, Any]) -> dict[str, dict[str, float]]:
     """{pipeline row: {model: pipeline frames/s / train-step samples/s}} (> 1: the pipeline keeps up)."""
-    return {key: {name: row["frames_per_s"] / model["samples_per_s"] for name, model in model_rows.items()}
-            for key, row in pipeline_rows.items() if "skipped" not in row}
+    return {
+        key: {name: row["frames_per_s"] / model["samples_per_s"] for name, model in model_rows.items()}
+        for key, row in pipeline_rows.items()
+        if "skipped" not in row
+    }
 
 
 # ====================================================================== tables and main
@@ -288,28 +396,38 @@ def _load(x: Sequence[float]) -> str:
 
 def print_pipelines(rows: dict[str, Any]) -> None:
     print("\nA. streaming pipeline through BatchIterator (decode + resize + augment + batch + tokenise)")
-    print(f"{'pipeline':<20}{'image':>8}{'batch':>6}{'stats':>8}{'1st batch':>10}{'frames/s':>10}{'batches/s':>10}"
-          f"{'ms/batch':>9}{'p90':>8}{'load':>12}{'others':>7}")
+    print(
+        f"{'pipeline':<20}{'image':>8}{'batch':>6}{'stats':>8}{'1st batch':>10}{'frames/s':>10}{'batches/s':>10}"
+        f"{'ms/batch':>9}{'p90':>8}{'load':>12}{'others':>7}"
+    )
     for key, r in rows.items():
         if "skipped" in r:
             print(f"{key:<20}skipped: {r['skipped']}")
             continue
-        print(f"{key:<20}{r['image_size']:>5}px{r['batch_size']:>6}{r['statistics_s']:>7.1f}s{r['first_batch_s']:>9.1f}s"
-              f"{r['frames_per_s']:>10.0f}{r['batches_per_s']:>10.2f}{r['batch_ms_median']:>9.0f}{r['batch_ms_p90']:>8.0f}"
-              f"{_load(r['load_before']) + '->' + _load(r['load_after']):>12}{r['other_cpu_fraction']:>7.0%}")
-    print("(stats: statistics, cold cache; 1st batch: build_mixture + first batch; frames/s = steps/s of one frame;"
-          "\n ms/batch: median and 90th percentile of one next(); load: 1-min load average before -> after; others:"
-          "\n CPU share other processes used meanwhile)")
+        print(
+            f"{key:<20}{r['image_size']:>5}px{r['batch_size']:>6}{r['statistics_s']:>7.1f}s{r['first_batch_s']:>9.1f}s"
+            f"{r['frames_per_s']:>10.0f}{r['batches_per_s']:>10.2f}{r['batch_ms_median']:>9.0f}{r['batch_ms_p90']:>8.0f}"
+            f"{_load(r['load_before']) + '->' + _load(r['load_after']):>12}{r['other_cpu_fraction']:>7.0%}"
+        )
+    print(
+        "(stats: statistics, cold cache; 1st batch: build_mixture + first batch; frames/s = steps/s of one frame;"
+        "\n ms/batch: median and 90th percentile of one next(); load: 1-min load average before -> after; others:"
+        "\n CPU share other processes used meanwhile)"
+    )
 
 
 def print_models(rows: dict[str, Any]) -> None:
     print("\nB. train steps (benchmarks.backbone.model_throughput; median, compile excluded)")
-    print(f"{'model':<12}{'params':>11}{'image':>8}{'tokens':>7}{'batch':>6}{'compile':>9}{'s/step':>8}{'steps/s':>9}"
-          f"{'samples/s':>10}{'load':>12}{'others':>7}")
+    print(
+        f"{'model':<12}{'params':>11}{'image':>8}{'tokens':>7}{'batch':>6}{'compile':>9}{'s/step':>8}{'steps/s':>9}"
+        f"{'samples/s':>10}{'load':>12}{'others':>7}"
+    )
     for name, r in rows.items():
-        print(f"{name:<12}{r['params']:>11,}{r['image_size']:>5}px{r['decoder_tokens']:>7}{r['batch_size']:>6}"
-              f"{r['compile_s']:>8.1f}s{r['step_s']:>8.3f}{r['steps_per_s']:>9.2f}{r['samples_per_s']:>10.1f}"
-              f"{_load(r['load_before']) + '->' + _load(r['load_after']):>12}{r['other_cpu_fraction']:>7.0%}")
+        print(
+            f"{name:<12}{r['params']:>11,}{r['image_size']:>5}px{r['decoder_tokens']:>7}{r['batch_size']:>6}"
+            f"{r['compile_s']:>8.1f}s{r['step_s']:>8.3f}{r['steps_per_s']:>9.2f}{r['samples_per_s']:>10.1f}"
+            f"{_load(r['load_before']) + '->' + _load(r['load_after']):>12}{r['other_cpu_fraction']:>7.0%}"
+        )
 
 
 def print_verdict(ratios: dict[str, dict[str, float]], models: Sequence[str]) -> None:
@@ -326,16 +444,18 @@ def _names(text: str) -> list[str]:
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     """Run the parts named by --parts, print their tables, write the JSON (--output) and return it."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--parts", default="A,B,C", help="comma-separated subset of A (pipeline), B (train steps), "
-                        "C (verdict; needs A and B), D (resume)")
+    parser.add_argument(
+        "--parts",
+        default="A,B,C",
+        help="comma-separated subset of A (pipeline), B (train steps), C (verdict; needs A and B), D (resume)",
+    )
     parser.add_argument("--resume_batches", type=int, default=1000, help="D: the batch a resumed stream starts at")
     parser.add_argument("--batches", type=int, default=40, help="timed batches per pipeline row, after the warm-up")
     parser.add_argument("--warmup", type=int, default=5, help="untimed batches after the first one")
     parser.add_argument("--batch_size", type=int, default=32, help="batch of the pipeline and the train steps")
     parser.add_argument("--image_size", type=int, default=224, help="side the pipeline resizes images to")
     parser.add_argument("--shuffle_buffer", type=int, default=1000, help="frames in the shuffle buffer")
-    parser.add_argument("--pipelines", default="bridge,generated", help="comma-separated subset of bridge, "
-                        "generated")
+    parser.add_argument("--pipelines", default="bridge,generated", help="comma-separated subset of bridge, generated")
     parser.add_argument("--augment", default="off,on", help="comma-separated augmentation settings: off, on")
     parser.add_argument("--bridge_dir", default=str(BRIDGE_DIR), help="TFDS data_dir holding bridge_dataset")
     parser.add_argument("--generated_dir", default=str(GENERATED_DIR), help="the generated default dataset")
@@ -360,16 +480,26 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     result: dict[str, Any] = {}
     load = {"start": os.getloadavg()}
     busy: dict[str, dict] = {}
-    print(f"{os.cpu_count()} CPUs, load average {load['start'][0]:.2f} {load['start'][1]:.2f} {load['start'][2]:.2f}",
-          flush=True)
+    print(
+        f"{os.cpu_count()} CPUs, load average {load['start'][0]:.2f} {load['start'][1]:.2f} {load['start'][2]:.2f}",
+        flush=True,
+    )
     if "A" in parts:
         generated_dir = Path(args.generated_dir)
         sources = pipeline_sources(Path(args.bridge_dir), generated_dir, _names(args.pipelines))
         ensure_generated(generated_dir)  # its tokenizer serves both sources
         tokenizer = Tokenizer(generated_dir / TOKENIZER_FILE)
-        result["pipeline"] = pipelines(sources, tokenizer, augment=augment, image_size=args.image_size,
-                                       batch_size=args.batch_size, batches=args.batches, warmup=args.warmup,
-                                       shuffle_buffer=args.shuffle_buffer, busy=busy)
+        result["pipeline"] = pipelines(
+            sources,
+            tokenizer,
+            augment=augment,
+            image_size=args.image_size,
+            batch_size=args.batch_size,
+            batches=args.batches,
+            warmup=args.warmup,
+            shuffle_buffer=args.shuffle_buffer,
+            busy=busy,
+        )
         print_pipelines(result["pipeline"])
         load["after_A"] = os.getloadavg()
     if "B" in parts:
@@ -384,24 +514,50 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         ensure_generated(generated_dir)
         with tempfile.TemporaryDirectory() as cache, contention(busy.setdefault("D resume", {})):
             r = result["resume"] = resume_cost(
-                generated_dir, [(n, 1.0) for n in training_labs()], Tokenizer(generated_dir / TOKENIZER_FILE),
-                int(tiny.get_config("mos_vla").data.max_prompt_tokens), image_size=args.image_size,
+                generated_dir,
+                [(n, 1.0) for n in training_labs()],
+                Tokenizer(generated_dir / TOKENIZER_FILE),
+                int(tiny.get_config("mos_vla").data.max_prompt_tokens),
+                image_size=args.image_size,
                 batch_size=args.batch_size,
-                shuffle_buffer=args.shuffle_buffer, resume_batches=args.resume_batches, statistics_cache=Path(cache))
-        print(f"\nD. resume at batch {r['resume_batches']} ({r['frames_skipped']} frames, {r['image_size']} px, "
-              f"augmented): read up to it {r['read_s']:.2f} s, start there {r['start_batch_s']:.2f} s "
-              f"({r['speedup']:.1f}x); identical batch")
-    result["machine"] = {"platform": platform.platform(), "processor": cpu_name(), "cpu_count": os.cpu_count(),
-                         "jax_device": str(jax.devices()[0].device_kind), "jax": jax.__version__,
-                         "load_average_1_5_15": load, "contention": busy}
-    print(f"\n{os.cpu_count()} CPUs; 1-min load average " + ", ".join(f"{k} {v[0]:.2f}" for k, v in load.items())
-          + "; CPU share used by other processes: " + ", ".join(f"{k} {v['other_cpu_fraction']:.0%}"
-                                                                for k, v in busy.items()))
-    result["settings"] = {"parts": sorted(parts), "batches": args.batches, "warmup": args.warmup,
-                          "batch_size": args.batch_size, "image_size": args.image_size,
-                          "shuffle_buffer": args.shuffle_buffer, "pipelines": _names(args.pipelines),
-                          "augment": _names(args.augment), "models": models, "steps": args.steps,
-                          "steps_224": args.steps_224, "resume_batches": args.resume_batches}
+                shuffle_buffer=args.shuffle_buffer,
+                resume_batches=args.resume_batches,
+                statistics_cache=Path(cache),
+            )
+        print(
+            f"\nD. resume at batch {r['resume_batches']} ({r['frames_skipped']} frames, {r['image_size']} px, "
+            f"augmented): read up to it {r['read_s']:.2f} s, start there {r['start_batch_s']:.2f} s "
+            f"({r['speedup']:.1f}x); identical batch"
+        )
+    result["machine"] = {
+        "platform": platform.platform(),
+        "processor": cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "jax_device": str(jax.devices()[0].device_kind),
+        "jax": jax.__version__,
+        "load_average_1_5_15": load,
+        "contention": busy,
+    }
+    print(
+        f"\n{os.cpu_count()} CPUs; 1-min load average "
+        + ", ".join(f"{k} {v[0]:.2f}" for k, v in load.items())
+        + "; CPU share used by other processes: "
+        + ", ".join(f"{k} {v['other_cpu_fraction']:.0%}" for k, v in busy.items())
+    )
+    result["settings"] = {
+        "parts": sorted(parts),
+        "batches": args.batches,
+        "warmup": args.warmup,
+        "batch_size": args.batch_size,
+        "image_size": args.image_size,
+        "shuffle_buffer": args.shuffle_buffer,
+        "pipelines": _names(args.pipelines),
+        "augment": _names(args.augment),
+        "models": models,
+        "steps": args.steps,
+        "steps_224": args.steps_224,
+        "resume_batches": args.resume_batches,
+    }
     output = Path(args.output)
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2) + "\n")

@@ -49,9 +49,14 @@ def lab_perception(run, name: str, samples: int, seed: int) -> dict:
     error = np.abs(predicted - lab.val_actions)
     travel = np.linalg.norm(lab.val_actions[:, :2], axis=1) > FULL_SPEED
     angles = direction_errors(predicted[travel, :2], lab.val_actions[travel, :2])
-    return {"l1": float(error.mean()), "l1_per_dim": error.mean(0).round(4).tolist(),
-            "travel_frames": int(travel.sum()), "travel_xy_l1": float(error[travel, :2].mean()),
-            "direction_median_deg": float(np.median(angles)), "direction_p90_deg": float(np.percentile(angles, 90))}
+    return {
+        "l1": float(error.mean()),
+        "l1_per_dim": error.mean(0).round(4).tolist(),
+        "travel_frames": int(travel.sum()),
+        "travel_xy_l1": float(error[travel, :2].mean()),
+        "direction_median_deg": float(np.median(angles)),
+        "direction_p90_deg": float(np.percentile(angles, 90)),
+    }
 
 
 def main() -> None:
@@ -73,8 +78,10 @@ def main() -> None:
     print("|---|---:|---|---:|---:|")
     for name, r in results.items():
         dims = r["l1_per_dim"]
-        print(f"| {name} | {r['l1']:.3f} | {dims[0]:.2f}, {dims[1]:.2f}, {dims[2]:.2f}, {dims[6]:.2f} | "
-              f"{r['travel_xy_l1']:.2f} | {r['direction_median_deg']:.0f} / {r['direction_p90_deg']:.0f} |")
+        print(
+            f"| {name} | {r['l1']:.3f} | {dims[0]:.2f}, {dims[1]:.2f}, {dims[2]:.2f}, {dims[6]:.2f} | "
+            f"{r['travel_xy_l1']:.2f} | {r['direction_median_deg']:.0f} / {r['direction_p90_deg']:.0f} |"
+        )
     Path(args.output).parent.mkdir(parents=True, exist_ok=True)
     Path(args.output).write_text(json.dumps({"workdir": args.workdir, "labs": results}, indent=1))
     print(f"wrote {args.output}")

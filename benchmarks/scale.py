@@ -55,8 +55,9 @@ def _requested_devices(argv: Sequence[str], default: int = 32) -> int:
 
 if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.environ.get("XLA_FLAGS", ""):
     # before jax is imported: run as a script, this process gets the fake CPU devices itself (no re-run)
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count="
-                               f"{_requested_devices(sys.argv[1:])}").strip()
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={_requested_devices(sys.argv[1:])}"
+    ).strip()
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -95,8 +96,9 @@ def layout_mesh(layout: str, devices: int) -> tuple[int, int]:
     raise ValueError(f"unknown layout {layout!r}; use replicated, fsdp or fsdpK (K divides --devices)")
 
 
-def scale_config(name: str, batch_size: int, llm_depth: int | None = None,
-                 frozen_dtype: str | None = None) -> ConfigDict:
+def scale_config(
+    name: str, batch_size: int, llm_depth: int | None = None, frozen_dtype: str | None = None
+) -> ConfigDict:
     """configs/<name>.py's MoS-VLA config with train.batch_size = `batch_size` and (if given) llm.depth and the
     storage dtype of LoRA's frozen base weights (model.lora.frozen_dtype)."""
     config = CONFIGS[name]("mos_vla")
@@ -119,18 +121,20 @@ def abstract_inputs(config: ConfigDict, mesh: jax.sharding.Mesh) -> tuple[Any, A
     """
     train_state = abstract_train_state(config)
     shardings = state_shardings(train_state.state, mesh, config.mesh.min_shard_size)
-    state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), train_state.state,
-                         shardings)
+    state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), train_state.state, shardings)
     B, S, L = config.train.batch_size, config.model.image_size, config.data.max_prompt_tokens
     split = batch_sharding(mesh)
-    batch = {"images": jax.ShapeDtypeStruct((B, S, S, 3), jnp.uint8, sharding=split),
-             "tokens": jax.ShapeDtypeStruct((B, L), jnp.int32, sharding=split),
-             "token_mask": jax.ShapeDtypeStruct((B, L), jnp.bool_, sharding=split),
-             "actions": jax.ShapeDtypeStruct((B, config.model.action_dim), jnp.float32, sharding=split),
-             "dataset_id": jax.ShapeDtypeStruct((B,), jnp.int32, sharding=split)}
+    batch = {
+        "images": jax.ShapeDtypeStruct((B, S, S, 3), jnp.uint8, sharding=split),
+        "tokens": jax.ShapeDtypeStruct((B, L), jnp.int32, sharding=split),
+        "token_mask": jax.ShapeDtypeStruct((B, L), jnp.bool_, sharding=split),
+        "actions": jax.ShapeDtypeStruct((B, config.model.action_dim), jnp.float32, sharding=split),
+        "dataset_id": jax.ShapeDtypeStruct((B,), jnp.int32, sharding=split),
+    }
     num_datasets = sum(not lab.held_out for lab in config.data.labs.values())
-    coefficients = jax.ShapeDtypeStruct((num_datasets, config.model.head.num_basis), jnp.float32,
-                                        sharding=replicated(mesh))
+    coefficients = jax.ShapeDtypeStruct(
+        (num_datasets, config.model.head.num_basis), jnp.float32, sharding=replicated(mesh)
+    )
     return train_state.graphdef, state, batch, coefficients, shardings
 
 
@@ -146,9 +150,14 @@ def compile_layout(config: ConfigDict, data: int, fsdp: int) -> dict[str, Any]:
     start = time.perf_counter()
     mesh = make_mesh(config)
     graphdef, state, batch, coefficients, shardings = abstract_inputs(config, mesh)
-    step = make_train_step(graphdef, config.train.gram_weight, learning_rate_schedule(config.train),
-                           state_shardings=shardings, batch_sharding=batch_sharding(mesh),
-                           replicated=replicated(mesh))
+    step = make_train_step(
+        graphdef,
+        config.train.gram_weight,
+        learning_rate_schedule(config.train),
+        state_shardings=shardings,
+        batch_sharding=batch_sharding(mesh),
+        replicated=replicated(mesh),
+    )
     traced = step.trace(state, batch, coefficients)
     trace_s = time.perf_counter() - start
     lowered = traced.lower()
@@ -157,16 +166,26 @@ def compile_layout(config: ConfigDict, data: int, fsdp: int) -> dict[str, Any]:
     compile_s = time.perf_counter() - start
     flops = jaxpr_matmul_flops(step, state, batch, coefficients)
     m = compiled.memory_analysis()
-    memory = {"argument": m.argument_size_in_bytes, "output": m.output_size_in_bytes,
-              "alias": m.alias_size_in_bytes, "temp": m.temp_size_in_bytes,
-              "generated_code": m.generated_code_size_in_bytes}
-    memory["peak"] = (memory["argument"] + memory["output"] - memory["alias"] + memory["temp"]
-                      + memory["generated_code"])
+    memory = {
+        "argument": m.argument_size_in_bytes,
+        "output": m.output_size_in_bytes,
+        "alias": m.alias_size_in_bytes,
+        "temp": m.temp_size_in_bytes,
+        "generated_code": m.generated_code_size_in_bytes,
+    }
+    memory["peak"] = memory["argument"] + memory["output"] - memory["alias"] + memory["temp"] + memory["generated_code"]
     state_bytes = sum(_shard_bytes(x) for x in jax.tree.leaves(state))
-    return {"mesh": {"data": data, "fsdp": fsdp}, "trace_s": trace_s, "lower_s": lower_s,
-            "compile_s": compile_s, "memory": {k: int(v) for k, v in memory.items()}, "flops_matmul": flops,
-            "flops_matmul_per_device": flops / mesh.size, "flops_xla_per_device": xla_flops(compiled),
-            "state_bytes_per_device": state_bytes}
+    return {
+        "mesh": {"data": data, "fsdp": fsdp},
+        "trace_s": trace_s,
+        "lower_s": lower_s,
+        "compile_s": compile_s,
+        "memory": {k: int(v) for k, v in memory.items()},
+        "flops_matmul": flops,
+        "flops_matmul_per_device": flops / mesh.size,
+        "flops_xla_per_device": xla_flops(compiled),
+        "state_bytes_per_device": state_bytes,
+    }
 
 
 def _shard_bytes(x: jax.ShapeDtypeStruct) -> int:
@@ -188,9 +207,15 @@ def extrapolate(rows: dict[int, dict[str, Any]], depth: int) -> dict[str, Any]:
         slope = (b - a) / span
         return b + slope * (depth - depths[-1]), slope
 
-    out: dict[str, Any] = {"mesh": hi["mesh"], "extrapolated_from": depths, "per_llm_layer": {"memory": {}},
-                           "compile_s": hi["compile_s"], "trace_s": hi["trace_s"], "lower_s": hi["lower_s"],
-                           "memory": {}}
+    out: dict[str, Any] = {
+        "mesh": hi["mesh"],
+        "extrapolated_from": depths,
+        "per_llm_layer": {"memory": {}},
+        "compile_s": hi["compile_s"],
+        "trace_s": hi["trace_s"],
+        "lower_s": hi["lower_s"],
+        "memory": {},
+    }
     for kind in MEMORY_KINDS:
         value, slope = fit(lo["memory"][kind], hi["memory"][kind])
         out["memory"][kind] = int(value)
@@ -205,8 +230,14 @@ def fits(peak_bytes: float) -> dict[str, bool]:
     return {f"{c}GB": peak_bytes <= c * GB for c in CAPACITIES_GB}
 
 
-def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
-        llm_depths: Sequence[int] | None, frozen_dtype: str | None = None) -> dict[str, Any]:
+def run(
+    config_name: str,
+    devices: int,
+    layouts: Sequence[str],
+    batch_size: int,
+    llm_depths: Sequence[int] | None,
+    frozen_dtype: str | None = None,
+) -> dict[str, Any]:
     """Compile every layout (at each of `llm_depths`, extrapolating when they are not the config's depth).
 
     Returns {"config", "devices", "batch_size", "llm_depth", "params": {"total", "trainable", ...},
@@ -219,14 +250,25 @@ def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
         print(f"note: one --llm_depth ({depths[0]}) != the config's {full_depth}: figures are for that depth")
     counts = parameter_counts(base.model)
     result: dict[str, Any] = {
-        "config": config_name, "devices": devices, "batch_size": batch_size, "llm_depth": full_depth,
-        "measured_llm_depths": depths, "params": counts,
-        "model": {"image_size": int(base.model.image_size), "max_prompt_tokens": int(base.data.max_prompt_tokens),
-                  "lora_rank": int(base.model.lora.rank), "lora_alpha": float(base.model.lora.alpha),
-                  "frozen_dtype": str(base.model.lora.get("frozen_dtype", "float32")),
-                  "num_basis": int(base.model.head.num_basis), "dtype": str(base.model.dtype),
-                  "remat": bool(base.model.remat), "min_shard_size": int(base.mesh.min_shard_size)},
-        "layouts": {}}
+        "config": config_name,
+        "devices": devices,
+        "batch_size": batch_size,
+        "llm_depth": full_depth,
+        "measured_llm_depths": depths,
+        "params": counts,
+        "model": {
+            "image_size": int(base.model.image_size),
+            "max_prompt_tokens": int(base.data.max_prompt_tokens),
+            "lora_rank": int(base.model.lora.rank),
+            "lora_alpha": float(base.model.lora.alpha),
+            "frozen_dtype": str(base.model.lora.get("frozen_dtype", "float32")),
+            "num_basis": int(base.model.head.num_basis),
+            "dtype": str(base.model.dtype),
+            "remat": bool(base.model.remat),
+            "min_shard_size": int(base.mesh.min_shard_size),
+        },
+        "layouts": {},
+    }
     for layout in layouts:
         data, fsdp = layout_mesh(layout, devices)
         measured = {}
@@ -234,8 +276,10 @@ def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
             config = scale_config(config_name, batch_size, depth, frozen_dtype)
             print(f"compiling {layout} (data={data}, fsdp={fsdp}), llm depth {depth} ...", flush=True)
             measured[depth] = compile_layout(config, data, fsdp)
-            print(f"  {measured[depth]['compile_s']:.1f} s, peak "
-                  f"{measured[depth]['memory']['peak'] / GB:.2f} GB/device", flush=True)
+            print(
+                f"  {measured[depth]['compile_s']:.1f} s, peak {measured[depth]['memory']['peak'] / GB:.2f} GB/device",
+                flush=True,
+            )
         if len(depths) == 1:
             row = measured[depths[0]]
             row["extrapolated_from"] = None
@@ -250,37 +294,54 @@ def run(config_name: str, devices: int, layouts: Sequence[str], batch_size: int,
 def print_tables(result: dict[str, Any]) -> None:
     """Parameter counts, per-device memory by kind with fits, and FLOPs / compile time per layout."""
     p, m = result["params"], result["model"]
-    print(f"\n{result['config']} MoS-VLA train step, {result['devices']} devices, global batch "
-          f"{result['batch_size']}, image {m['image_size']}, prompt {m['max_prompt_tokens']} tokens, LoRA r="
-          f"{m['lora_rank']} alpha={m['lora_alpha']:g} (frozen base in {m.get('frozen_dtype', 'float32')}), k="
-          f"{m['num_basis']}, {m['dtype']} compute, remat={m['remat']}")
-    print(f"parameters: total {p['total']:,} ({p['total'] / 1e9:.2f} B, LoRA factors excluded), trainable "
-          f"{p['trainable']:,} ({p['trainable'] / 1e6:.1f} M)")
+    print(
+        f"\n{result['config']} MoS-VLA train step, {result['devices']} devices, global batch "
+        f"{result['batch_size']}, image {m['image_size']}, prompt {m['max_prompt_tokens']} tokens, LoRA r="
+        f"{m['lora_rank']} alpha={m['lora_alpha']:g} (frozen base in {m.get('frozen_dtype', 'float32')}), k="
+        f"{m['num_basis']}, {m['dtype']} compute, remat={m['remat']}"
+    )
+    print(
+        f"parameters: total {p['total']:,} ({p['total'] / 1e9:.2f} B, LoRA factors excluded), trainable "
+        f"{p['trainable']:,} ({p['trainable'] / 1e6:.1f} M)"
+    )
     if len(result["measured_llm_depths"]) > 1:
-        print(f"(llm depths {result['measured_llm_depths']} compiled; figures extrapolated linearly to "
-              f"{result['llm_depth']} layers)")
+        print(
+            f"(llm depths {result['measured_llm_depths']} compiled; figures extrapolated linearly to "
+            f"{result['llm_depth']} layers)"
+        )
     print("\nPer-device memory (GB, XLA CPU memory_analysis; peak = argument + output - alias + temp + code)")
-    print(f"{'layout':<12}{'mesh':>8}{'state':>8}{'arg':>8}{'output':>8}{'alias':>8}{'temp':>8}{'code':>8}"
-          f"{'peak':>8}" + "".join(f"{c:>6}GB" for c in CAPACITIES_GB))
+    print(
+        f"{'layout':<12}{'mesh':>8}{'state':>8}{'arg':>8}{'output':>8}{'alias':>8}{'temp':>8}{'code':>8}"
+        f"{'peak':>8}" + "".join(f"{c:>6}GB" for c in CAPACITIES_GB)
+    )
     for name, row in result["layouts"].items():
         mem = row["memory"]
         mesh = f"{row['mesh']['data']}x{row['mesh']['fsdp']}"
-        print(f"{name:<12}{mesh:>8}{row['state_bytes_per_device'] / GB:>8.2f}"
-              + "".join(f"{mem[k] / GB:>8.2f}" for k in MEMORY_KINDS)
-              + "".join(f"{'yes' if ok else 'no':>8}" for ok in row["fits"].values()))
+        print(
+            f"{name:<12}{mesh:>8}{row['state_bytes_per_device'] / GB:>8.2f}"
+            + "".join(f"{mem[k] / GB:>8.2f}" for k in MEMORY_KINDS)
+            + "".join(f"{'yes' if ok else 'no':>8}" for ok in row["fits"].values())
+        )
     print("\nFLOPs and compile time")
     print(f"{'layout':<12}{'TFLOP/step':>12}{'TFLOP/dev':>11}{'XLA TFLOP/dev':>15}{'compile':>9}")
     for name, row in result["layouts"].items():
-        print(f"{name:<12}{row['flops_matmul'] / 1e12:>12.1f}{row['flops_matmul_per_device'] / 1e12:>11.2f}"
-              f"{row['flops_xla_per_device'] / 1e12:>15.2f}{row['compile_s']:>8.1f}s")
-    print("(TFLOP: jaxpr matmul FLOPs, scan bodies x length, remat recompute included; XLA: cost_analysis of "
-          "the per-device program, every scanned layer stack's body counted once)")
+        print(
+            f"{name:<12}{row['flops_matmul'] / 1e12:>12.1f}{row['flops_matmul_per_device'] / 1e12:>11.2f}"
+            f"{row['flops_xla_per_device'] / 1e12:>15.2f}{row['compile_s']:>8.1f}s"
+        )
+    print(
+        "(TFLOP: jaxpr matmul FLOPs, scan bodies x length, remat recompute included; XLA: cost_analysis of "
+        "the per-device program, every scanned layer stack's body counted once)"
+    )
 
 
 def _device_flag_env(devices: int) -> dict[str, str]:
     flags = [f for f in os.environ.get("XLA_FLAGS", "").split() if "xla_force_host_platform_device_count" not in f]
-    return {**os.environ, "XLA_FLAGS": " ".join([*flags, f"--xla_force_host_platform_device_count={devices}"]),
-            "JAX_PLATFORMS": "cpu"}
+    return {
+        **os.environ,
+        "XLA_FLAGS": " ".join([*flags, f"--xla_force_host_platform_device_count={devices}"]),
+        "JAX_PLATFORMS": "cpu",
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -289,13 +350,22 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--config", default="openvla_7b", choices=sorted(CONFIGS))
     parser.add_argument("--devices", type=int, default=32, help="fake CPU devices of the mesh")
-    parser.add_argument("--layouts", default="replicated,fsdp,fsdp8",
-                        help="comma-separated: replicated, fsdp (1 x N), fsdpK (N/K x K)")
+    parser.add_argument(
+        "--layouts", default="replicated,fsdp,fsdp8", help="comma-separated: replicated, fsdp (1 x N), fsdpK (N/K x K)"
+    )
     parser.add_argument("--batch_size", type=int, default=320, help="global batch (split over all devices)")
-    parser.add_argument("--llm_depth", default="", help="comma-separated Llama depths to compile instead of the "
-                        "config's; two or more are extrapolated linearly to the config's depth")
-    parser.add_argument("--frozen_dtype", default="", help="storage dtype of LoRA's frozen base weights "
-                        "(float32 or bfloat16); default: the config's model.lora.frozen_dtype")
+    parser.add_argument(
+        "--llm_depth",
+        default="",
+        help="comma-separated Llama depths to compile instead of the "
+        "config's; two or more are extrapolated linearly to the config's depth",
+    )
+    parser.add_argument(
+        "--frozen_dtype",
+        default="",
+        help="storage dtype of LoRA's frozen base weights "
+        "(float32 or bfloat16); default: the config's model.lora.frozen_dtype",
+    )
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     layouts = [s.strip() for s in args.layouts.split(",") if s.strip()]
@@ -311,16 +381,25 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         argv_list = list(sys.argv[1:] if argv is None else argv)
         if "--output" not in argv_list:
             argv_list += ["--output", str(output)]
-        subprocess.run([sys.executable, str(Path(__file__).resolve()), *argv_list], check=True, cwd=ROOT,
-                       env=_device_flag_env(args.devices))
+        subprocess.run(
+            [sys.executable, str(Path(__file__).resolve()), *argv_list],
+            check=True,
+            cwd=ROOT,
+            env=_device_flag_env(args.devices),
+        )
         return json.loads(output.read_text())
     depths = [int(d) for d in args.llm_depth.split(",") if d.strip()] or None
     start = time.perf_counter()
     result = run(args.config, args.devices, layouts, args.batch_size, depths, args.frozen_dtype or None)
     result["total_s"] = time.perf_counter() - start
-    result["machine"] = {"platform": platform.platform(), "processor": cpu_name(), "cpu_count": os.cpu_count(),
-                         "jax": jax.__version__, "backend": jax.default_backend(),
-                         "device_count": jax.device_count()}
+    result["machine"] = {
+        "platform": platform.platform(),
+        "processor": cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "jax": jax.__version__,
+        "backend": jax.default_backend(),
+        "device_count": jax.device_count(),
+    }
     print_tables(result)
     output.parent.mkdir(parents=True, exist_ok=True)
     output.write_text(json.dumps(result, indent=2) + "\n")

@@ -34,19 +34,26 @@ def summarise(eval_dir: Path, fit: str) -> dict[str, float]:
     rows = list(csv.DictReader((eval_dir / "results.csv").open()))
     fits = {r["fit"] for r in rows} - {"none"}
     if fit not in fits:
-        raise SystemExit(f"error: {eval_dir}/results.csv has no rows of fit {fit!r} (it has {sorted(fits)}); "
-                         "pass one of those with --fit")
+        raise SystemExit(
+            f"error: {eval_dir}/results.csv has no rows of fit {fit!r} (it has {sorted(fits)}); "
+            "pass one of those with --fit"
+        )
     l1 = {(r["dataset"], r["calibration"]): float(r["l1"]) for r in rows if r["fit"] in (fit, "none")}
     one_shot = [r for r in rows if r["fit"] == fit and r["calibration"] == "one_shot"]
     residual = {r["dataset"]: float(r["relative_residual"]) for r in one_shot}
     # the span diagnostic (folders written before it existed have no unexplained column), of one demonstration
     # and of 512 samples: one straight demonstration cannot show a reflection, many samples can
-    unexplained = {(r["dataset"], r["calibration"]): float(r.get("unexplained") or "nan") for r in rows
-                   if r["fit"] == fit and r["calibration"] in ("one_shot", "samples512")}
+    unexplained = {
+        (r["dataset"], r["calibration"]): float(r.get("unexplained") or "nan")
+        for r in rows
+        if r["fit"] == fit and r["calibration"] in ("one_shot", "samples512")
+    }
     train = sorted({r["dataset"] for r in rows if r["held_out"] == "false"})
-    out = {"train_one_shot": np.mean([l1[(n, "one_shot")] for n in train]),
-           "train_samples512": np.mean([l1[(n, "samples512")] for n in train]),
-           "train_baseline": np.mean([l1[(n, "none")] for n in train])}
+    out = {
+        "train_one_shot": np.mean([l1[(n, "one_shot")] for n in train]),
+        "train_samples512": np.mean([l1[(n, "samples512")] for n in train]),
+        "train_baseline": np.mean([l1[(n, "none")] for n in train]),
+    }
     out["train_one_shot_over_512"] = out["train_one_shot"] / out["train_samples512"]
     for name in IN_SPAN:
         out[f"{name}_one_shot_over_baseline"] = l1[(name, "one_shot")] / l1[(name, "none")]

@@ -33,8 +33,16 @@ RESULTS = Path(__file__).resolve().parent / "results" / "solvers.json"
 EXACT = ("highs", "cvxpy")
 
 
-def make_problem(seed: int, datasets: int, samples: int, k: int = 16, action_dims: int = 7,
-                 noise: float = 0.1, outliers: float = 0.05, outlier_scale: float = 10.0):
+def make_problem(
+    seed: int,
+    datasets: int,
+    samples: int,
+    k: int = 16,
+    action_dims: int = 7,
+    noise: float = 0.1,
+    outliers: float = 0.05,
+    outlier_scale: float = 10.0,
+):
     """basis (datasets, samples, k, action_dims) and targets (datasets, samples, action_dims), float32."""
     rng = np.random.default_rng(seed)
     basis = rng.normal(size=(datasets, samples, k, action_dims)).astype(np.float32)
@@ -70,9 +78,14 @@ def benchmark(name: str, basis: np.ndarray, targets: np.ndarray, repeats: int, v
             times[variant].append(run(variant)[0])
     median = {variant: float(np.median(t)) for variant, t in times.items()}
     best = np.min([objectives[v] for v, (solver, _) in variants.items() if solver in EXACT], axis=0)
-    return {variant: {"median_s": median[variant],
-                      "max_rel_gap": float(np.max((objectives[variant] - best) / best)),
-                      "speedup_vs_cvxpy": median["cvxpy"] / median[variant]} for variant in variants}
+    return {
+        variant: {
+            "median_s": median[variant],
+            "max_rel_gap": float(np.max((objectives[variant] - best) / best)),
+            "speedup_vs_cvxpy": median["cvxpy"] / median[variant],
+        }
+        for variant in variants
+    }
 
 
 def cpu_name() -> str:
@@ -109,22 +122,56 @@ def main() -> None:
 
     variants = {solver: (solver, {}) for solver in SOLVERS}
     variants["irls (pivots=0)"] = ("irls", {"pivots": 0})
-    problem = {"datasets": 27, "samples": 512, "action_dims": 7, "k": 16, "rows_per_dataset": 512 * 7,
-               "noise": "Laplace(0.1)", "outliers": "5% N(0, 10^2)", "dtype": "float32", "seed": args.seed}
-    one_shot = {"datasets": 1, "samples": 150, "action_dims": 7, "k": 16, "rows_per_dataset": 150 * 7,
-                "noise": "Laplace(0.1)", "outliers": "5% N(0, 10^2)", "dtype": "float32", "seed": args.seed + 1}
+    problem = {
+        "datasets": 27,
+        "samples": 512,
+        "action_dims": 7,
+        "k": 16,
+        "rows_per_dataset": 512 * 7,
+        "noise": "Laplace(0.1)",
+        "outliers": "5% N(0, 10^2)",
+        "dtype": "float32",
+        "seed": args.seed,
+    }
+    one_shot = {
+        "datasets": 1,
+        "samples": 150,
+        "action_dims": 7,
+        "k": 16,
+        "rows_per_dataset": 150 * 7,
+        "noise": "Laplace(0.1)",
+        "outliers": "5% N(0, 10^2)",
+        "dtype": "float32",
+        "seed": args.seed + 1,
+    }
 
     calibration = benchmark("calibration (27 x 3584 x 16)", *make_problem(args.seed, 27, 512), args.repeats, variants)
     demo = benchmark("one-shot (1 x 1050 x 16)", *make_problem(args.seed + 1, 1, 150), args.repeats, variants)
     print_table("Calibration: 27 problems of 512 x 7 rows, k = 16", calibration)
     print_table("One-shot: one 150-step demo, k = 16", demo)
 
-    machine = {"platform": platform.platform(), "processor": cpu_name(),
-               "cpu_count": os.cpu_count(), "jax_device": str(jax.devices()[0].device_kind),
-               "jax": jax.__version__, "cvxpy_default_solver": cvxpy_default_solver(), "repeats": args.repeats}
+    machine = {
+        "platform": platform.platform(),
+        "processor": cpu_name(),
+        "cpu_count": os.cpu_count(),
+        "jax_device": str(jax.devices()[0].device_kind),
+        "jax": jax.__version__,
+        "cvxpy_default_solver": cvxpy_default_solver(),
+        "repeats": args.repeats,
+    }
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"problem": problem, "solvers": calibration, "one_shot": {"problem": one_shot,
-                                   "solvers": demo}, "machine": machine}, indent=2) + "\n")
+    RESULTS.write_text(
+        json.dumps(
+            {
+                "problem": problem,
+                "solvers": calibration,
+                "one_shot": {"problem": one_shot, "solvers": demo},
+                "machine": machine,
+            },
+            indent=2,
+        )
+        + "\n"
+    )
     print(f"\nwrote {RESULTS.relative_to(Path.cwd()) if RESULTS.is_relative_to(Path.cwd()) else RESULTS}")
 
 

@@ -20,15 +20,43 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.remat = True
     # DINOv2 ViT-L/14 with 4 registers (timm vit_large_patch14_reg4_dinov2.lvd142m) and SigLIP ViT-SO400M/14
     # (vit_so400m_patch14_siglip_224); features from the second-to-last block, concatenated (1024 + 1152).
-    c.model.vision.dino = tiny._vit(width=1024, depth=24, heads=16, patch=14, registers=4, class_token=True,
-                                    layerscale=True, mean=c.model.vision.dino.mean, std=c.model.vision.dino.std)
-    c.model.vision.siglip = tiny._vit(width=1152, depth=27, heads=16, patch=14, registers=0, class_token=False,
-                                      layerscale=False, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
+    c.model.vision.dino = tiny._vit(
+        width=1024,
+        depth=24,
+        heads=16,
+        patch=14,
+        registers=4,
+        class_token=True,
+        layerscale=True,
+        mean=c.model.vision.dino.mean,
+        std=c.model.vision.dino.std,
+    )
+    c.model.vision.siglip = tiny._vit(
+        width=1152,
+        depth=27,
+        heads=16,
+        patch=14,
+        registers=0,
+        class_token=False,
+        layerscale=False,
+        mean=(0.5, 0.5, 0.5),
+        std=(0.5, 0.5, 0.5),
+    )
     c.model.vision.siglip.mlp_dim = 4304
     c.model.projector_hidden = 4 * (1024 + 1152)  # OpenVLA's fused projector: 2176 -> 8704 -> 4096 -> 4096
     # Llama-2 7B; vocabulary 32000 padded to a multiple of 64, RMSNorm eps as OpenVLA's HF checkpoint runs it.
-    c.model.llm = ConfigDict(dict(vocab_size=32064, width=4096, depth=32, heads=32, kv_heads=32, mlp_dim=11008,
-                                  rope_theta=10000.0, norm_eps=1e-6))
+    c.model.llm = ConfigDict(
+        dict(
+            vocab_size=32064,
+            width=4096,
+            depth=32,
+            heads=32,
+            kv_heads=32,
+            mlp_dim=11008,
+            rope_theta=10000.0,
+            norm_eps=1e-6,
+        )
+    )
     c.model.head.hidden = 4096  # the paper's MLP-ResNet width
     c.model.lora.rank = 32  # OpenVLA's recipe: LoRA r = 32, alpha = 16 on the backbone, the head fully trained
     c.model.lora.alpha = 16.0

@@ -14,10 +14,14 @@ from configs import openvla_7b
 from mosvla_jax.data.oxe import MIXTURES, SPECS
 
 # OpenVLA's configured datasets outside the mixture that it can load (EEF actions and a primary camera)
-HELD_OUT = ("columbia_cairlab_pusht_real", "ucsd_pick_and_place_dataset_converted_externally_to_rlds",
-            "cmu_franka_exploration_dataset_converted_externally_to_rlds",
-            "utokyo_xarm_pick_and_place_converted_externally_to_rlds",
-            "kaist_nonprehensile_converted_externally_to_rlds", "asu_table_top_converted_externally_to_rlds")
+HELD_OUT = (
+    "columbia_cairlab_pusht_real",
+    "ucsd_pick_and_place_dataset_converted_externally_to_rlds",
+    "cmu_franka_exploration_dataset_converted_externally_to_rlds",
+    "utokyo_xarm_pick_and_place_converted_externally_to_rlds",
+    "kaist_nonprehensile_converted_externally_to_rlds",
+    "asu_table_top_converted_externally_to_rlds",
+)
 
 
 def get_config(arg: str = "mos_vla") -> ConfigDict:
@@ -31,8 +35,9 @@ def get_config(arg: str = "mos_vla") -> ConfigDict:
     c.workdir = f"runs/oxe/{method}"
     c.data.data_dir = "data/oxe"  # a TFDS data_dir holding the datasets as <name>/<version>/ (see DATASETS.md)
     c.data.mixture = mixture  # for the record; the labs below are built from it
-    c.data.labs = ConfigDict({name: ConfigDict(dict(held_out=False, weight=float(weight)))
-                              for name, weight in MIXTURES[mixture]})
+    c.data.labs = ConfigDict(
+        {name: ConfigDict(dict(held_out=False, weight=float(weight))) for name, weight in MIXTURES[mixture]}
+    )
     for name in HELD_OUT:
         assert name in SPECS, name
         c.data.labs[name] = ConfigDict(dict(held_out=True, weight=0.0))

@@ -85,11 +85,28 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.remat = False  # rematerialise transformer layers in the backward pass (saves memory)
     # Vision encoders read the same image; their patch features are concatenated (Prismatic "fused" backbone).
     c.model.vision = ConfigDict()
-    c.model.vision.dino = _vit(width=32, depth=2, heads=2, patch=8, registers=4, class_token=True,
-                               layerscale=True, mean=(0.484375, 0.455078125, 0.40625),
-                               std=(0.228515625, 0.2236328125, 0.224609375))
-    c.model.vision.siglip = _vit(width=32, depth=2, heads=2, patch=8, registers=0, class_token=False,
-                                 layerscale=False, mean=(0.5, 0.5, 0.5), std=(0.5, 0.5, 0.5))
+    c.model.vision.dino = _vit(
+        width=32,
+        depth=2,
+        heads=2,
+        patch=8,
+        registers=4,
+        class_token=True,
+        layerscale=True,
+        mean=(0.484375, 0.455078125, 0.40625),
+        std=(0.228515625, 0.2236328125, 0.224609375),
+    )
+    c.model.vision.siglip = _vit(
+        width=32,
+        depth=2,
+        heads=2,
+        patch=8,
+        registers=0,
+        class_token=False,
+        layerscale=False,
+        mean=(0.5, 0.5, 0.5),
+        std=(0.5, 0.5, 0.5),
+    )
     c.model.projector_hidden = 128  # hidden width of the 3-layer GELU projector (fused features -> llm width)
     c.model.llm = ConfigDict()
     c.model.llm.vocab_size = 384  # token embedding rows; at least the tokenizer's vocabulary
@@ -212,14 +229,36 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     return c
 
 
-def _vit(*, width: int, depth: int, heads: int, patch: int, registers: int, class_token: bool,
-         layerscale: bool, mean: tuple[float, ...], std: tuple[float, ...]) -> ConfigDict:
+def _vit(
+    *,
+    width: int,
+    depth: int,
+    heads: int,
+    patch: int,
+    registers: int,
+    class_token: bool,
+    layerscale: bool,
+    mean: tuple[float, ...],
+    std: tuple[float, ...],
+) -> ConfigDict:
     """One ViT featurizer: features are the patch tokens after block `depth - 1` (OpenVLA's second-to-last)."""
-    return ConfigDict(dict(
-        width=width, depth=depth, heads=heads, mlp_dim=4 * width, patch_size=patch,
-        num_registers=registers, class_token=class_token, layerscale=layerscale,
-        mean=mean, std=std, norm_eps=1e-6,
-        # position embeddings start at std 1.0 (timm: 0.02): Adam grows a weight by ~lr per step, so from 0.02
-        # a random tiny ViT takes hundreds of steps before it knows where a patch is (benchmarks/README.md)
-        pos_embed_init="normal", pos_embed_init_std=1.0, layerscale_init=1e-5,
-    ))
+    return ConfigDict(
+        dict(
+            width=width,
+            depth=depth,
+            heads=heads,
+            mlp_dim=4 * width,
+            patch_size=patch,
+            num_registers=registers,
+            class_token=class_token,
+            layerscale=layerscale,
+            mean=mean,
+            std=std,
+            norm_eps=1e-6,
+            # position embeddings start at std 1.0 (timm: 0.02): Adam grows a weight by ~lr per step, so from 0.02
+            # a random tiny ViT takes hundreds of steps before it knows where a patch is (benchmarks/README.md)
+            pos_embed_init="normal",
+            pos_embed_init_std=1.0,
+            layerscale_init=1e-5,
+        )
+    )

@@ -50,8 +50,11 @@ def parse_flags(argv: list[str]) -> list[str]:
             unknown = key, next(iter(re.findall(r'Did you mean "([^"]+)"', str(error))), None)
         if unknown is not None:
             key, hint = unknown
-            _fail(f"unknown config key {key!r}" + (f" (did you mean {hint!r}?)" if hint else "")
-                  + "; the fields and their meaning are listed in the config file")
+            _fail(
+                f"unknown config key {key!r}"
+                + (f" (did you mean {hint!r}?)" if hint else "")
+                + "; the fields and their meaning are listed in the config file"
+            )
         _fail(f"bad flag or config: {str(error).splitlines()[-1].strip()}")
     return []
 
@@ -78,7 +81,7 @@ def _first_unknown_override(argv: list[str]) -> tuple[str, str | None] | None:
         module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
         spec.loader.exec_module(module)  # type: ignore[union-attr]
         config = module.get_config(config_arg) if config_arg else module.get_config()
-    except Exception:  # noqa: BLE001 - absl reports an unloadable config itself
+    except Exception:
         return None
     for arg in argv[1:]:
         if not arg.startswith("--config."):
@@ -100,8 +103,10 @@ def _fail_on_unloaded_config(parsed: object) -> None:
         value = parsed[name].value  # type: ignore[index]
         if type(value).__name__ == "_ErrorConfig":  # the placeholder config_flags leaves when loading failed
             error = str(vars(value).get("_error", "")).strip().splitlines() or ["unreadable"]
-            _fail(f"cannot load the config file of --{name} ({error[-1].strip()}); pass an existing file such as "
-                  "configs/tiny.py (or configs/tiny.py:baseline)")
+            _fail(
+                f"cannot load the config file of --{name} ({error[-1].strip()}); pass an existing file such as "
+                "configs/tiny.py (or configs/tiny.py:baseline)"
+            )
 
 
 def _underscore_flag_name(arg: str) -> str:

@@ -17,12 +17,12 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
-from pathlib import Path  # noqa: E402
+from pathlib import Path
 
-import pytest  # noqa: E402
-from ml_collections import ConfigDict  # noqa: E402
+import pytest
+from ml_collections import ConfigDict
 
-from configs.tiny import get_config  # noqa: E402
+from configs.tiny import get_config
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -25,18 +25,49 @@ def test_real_shapes_match_openvla_7b_size():
 def test_benchmark_small_setting(tmp_path: Path):
     output = tmp_path / "backbone.json"
     parts = "A,B,C"
-    result = backbone.main(["--parts", parts, "--matmul_sizes", "64,128", "--matmul_repeats", "2", "--models",
-                            "tiny", "--steps", "2", "--batch_size", "4", "--llm_layers", "1", "--width_divisor",
-                            "8", "--vocab_size", "512", "--workdir", str(tmp_path), "--output", str(output)])
+    result = backbone.main(
+        [
+            "--parts",
+            parts,
+            "--matmul_sizes",
+            "64,128",
+            "--matmul_repeats",
+            "2",
+            "--models",
+            "tiny",
+            "--steps",
+            "2",
+            "--batch_size",
+            "4",
+            "--llm_layers",
+            "1",
+            "--width_divisor",
+            "8",
+            "--vocab_size",
+            "512",
+            "--workdir",
+            str(tmp_path),
+            "--output",
+            str(output),
+        ]
+    )
     assert json.loads(output.read_text()) == json.loads(json.dumps(result))
 
     assert set(result["matmul"]["sizes"]) == {"64", "128"}
     assert _positive(result["matmul"]["peak_flops_per_s"])
     row = result["models"]["tiny"]
-    assert _positive(row["params"]) and row["batch_size"] == 4
+    assert _positive(row["params"])
+    assert row["batch_size"] == 4
     for fn in ("forward", "train_step"):
-        for key in ("compile_s", "median_s", "samples_per_s", "flops_xla", "flops_matmul", "flops_per_s",
-                    "fraction_of_peak"):
+        for key in (
+            "compile_s",
+            "median_s",
+            "samples_per_s",
+            "flops_xla",
+            "flops_matmul",
+            "flops_per_s",
+            "fraction_of_peak",
+        ):
             assert _positive(row[fn][key]), (fn, key, row[fn][key])
     # a train step does about 3x a forward's matmuls (backward: 2x)
     assert 2 < row["train_step"]["flops_matmul"] / row["forward"]["flops_matmul"] < 4

@@ -18,8 +18,16 @@ def test_benchmark_tiny(tmp_path: Path) -> None:
     result = benchmark.main(["--models", "tiny", "--repeats", "1", "--dir", str(tmp_path), "--output", str(output)])
     assert json.loads(output.read_text()) == result
     row = result["models"]["tiny"]
-    for key in ("params", "param_bytes", "state_bytes", "disk_bytes", "blocking_s", "async_blocked_s",
-                "async_total_s", "restore_s"):
+    for key in (
+        "params",
+        "param_bytes",
+        "state_bytes",
+        "disk_bytes",
+        "blocking_s",
+        "async_blocked_s",
+        "async_total_s",
+        "restore_s",
+    ):
         assert _positive(row[key]), key
     assert row["state_bytes"] > row["param_bytes"] == 4 * row["params"]  # float32 parameters + Adam moments
     assert row["async_blocked_s"] <= row["async_total_s"]

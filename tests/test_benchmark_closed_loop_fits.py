@@ -33,8 +33,7 @@ def test_each_stage_that_was_never_reached_names_the_failure():
     assert failure_mode(PICK_UP, [far, far], 0) == "aim"
     assert failure_mode(TOUCH, [far, above, above_low], 0) == "descend"
     assert failure_mode(PICK_UP, [far, above, down, down], 0) == "grasp"  # at the block, never closed on it
-    assert failure_mode(PICK_UP, [far, above, down, _state(0.3, -0.2, TOUCH_Z, held=1, open_=0.0)], 0) == \
-        "wrong block"
+    assert failure_mode(PICK_UP, [far, above, down, _state(0.3, -0.2, TOUCH_Z, held=1, open_=0.0)], 0) == "wrong block"
     holding = _state(0.3, -0.2, TOUCH_Z + LIFT_SUCCESS_HEIGHT / 2, held=0, block_z=LIFT_SUCCESS_HEIGHT / 2, open_=0.0)
     assert failure_mode(PICK_UP, [far, above, down, holding], 0) == "lift"
     assert failure_mode(MOVE_ABOVE, [far, above_low], 0) == "height"

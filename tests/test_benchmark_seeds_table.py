@@ -8,8 +8,7 @@ import pytest
 from benchmarks.seeds_table import summarise
 from mosvla_jax.evaluation.report import COLUMNS
 
-LABS = {"lab_a": False, "lab_b": False, "heldout_rot45": True, "heldout_rot135_inverted": True,
-        "heldout_mirror": True}
+LABS = {"lab_a": False, "lab_b": False, "heldout_rot45": True, "heldout_rot135_inverted": True, "heldout_mirror": True}
 
 
 def _write(folder, l1, unexplained):
@@ -20,13 +19,38 @@ def _write(folder, l1, unexplained):
         for name, held in LABS.items():
             for calibration in ("one_shot", "samples512"):
                 for fit, scale in (("lad_prior", 1.0), ("lad", 5.0)):
-                    writer.writerow(dict(dataset=name, held_out=str(held).lower(), method="mos_vla",
-                                         calibration=calibration, num_calib=1, l1=scale * l1[(name, calibration)],
-                                         l1_q25=0, l1_q75=0, draws=10, fit=fit, relative_residual=0.3,
-                                         unexplained=unexplained[(name, calibration)]))
-            writer.writerow(dict(dataset=name, held_out=str(held).lower(), method="baseline", calibration="none",
-                                 num_calib=0, l1=0.2, l1_q25=0, l1_q75=0, draws=1, fit="none",
-                                 relative_residual="nan", unexplained="nan"))
+                    writer.writerow(
+                        dict(
+                            dataset=name,
+                            held_out=str(held).lower(),
+                            method="mos_vla",
+                            calibration=calibration,
+                            num_calib=1,
+                            l1=scale * l1[(name, calibration)],
+                            l1_q25=0,
+                            l1_q75=0,
+                            draws=10,
+                            fit=fit,
+                            relative_residual=0.3,
+                            unexplained=unexplained[(name, calibration)],
+                        )
+                    )
+            writer.writerow(
+                dict(
+                    dataset=name,
+                    held_out=str(held).lower(),
+                    method="baseline",
+                    calibration="none",
+                    num_calib=0,
+                    l1=0.2,
+                    l1_q25=0,
+                    l1_q75=0,
+                    draws=1,
+                    fit="none",
+                    relative_residual="nan",
+                    unexplained="nan",
+                )
+            )
 
 
 def test_ratios_and_span_diagnostics_of_the_main_fit(tmp_path):

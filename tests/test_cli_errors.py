@@ -23,8 +23,13 @@ def assert_clear_error(result: subprocess.CompletedProcess, *needles: str) -> No
 
 
 def test_missing_data_dir_says_how_to_generate(tmp_path):
-    result = run_cli("train.py", "--config", "configs/tiny.py", f"--config.data.data_dir={tmp_path / 'nothing'}",
-                     f"--config.workdir={tmp_path / 'run'}")
+    result = run_cli(
+        "train.py",
+        "--config",
+        "configs/tiny.py",
+        f"--config.data.data_dir={tmp_path / 'nothing'}",
+        f"--config.workdir={tmp_path / 'run'}",
+    )
     assert_clear_error(result, "missing or empty", "make data")
     assert not (tmp_path / "run" / "checkpoints").exists() or not any((tmp_path / "run" / "checkpoints").iterdir())
 
@@ -57,14 +62,23 @@ def test_missing_config_file_is_named():
     assert_clear_error(result, "cannot load the config file", "configs/no_such_config.py")
 
 
-@pytest.mark.parametrize("override,needle", [
-    ("--config.model.head.num_basis=0", "config.model.head.num_basis=0"),
-    ("--config.data.source=bogus", "config.data.source='bogus'"),
-    ("--config.train.steps=0", "config.train.steps=0"),
-])
+@pytest.mark.parametrize(
+    ("override", "needle"),
+    [
+        ("--config.model.head.num_basis=0", "config.model.head.num_basis=0"),
+        ("--config.data.source=bogus", "config.data.source='bogus'"),
+        ("--config.train.steps=0", "config.train.steps=0"),
+    ],
+)
 def test_a_bad_value_is_refused_before_anything_is_written(tmp_path, override, needle):
-    result = run_cli("train.py", "--config", "configs/tiny.py", override, f"--config.workdir={tmp_path / 'run'}",
-                     f"--config.data.data_dir={tmp_path / 'no_data'}")
+    result = run_cli(
+        "train.py",
+        "--config",
+        "configs/tiny.py",
+        override,
+        f"--config.workdir={tmp_path / 'run'}",
+        f"--config.data.data_dir={tmp_path / 'no_data'}",
+    )
     assert_clear_error(result, needle)
     assert not (tmp_path / "run").exists()
 
@@ -84,17 +98,29 @@ def test_closed_loop_without_demonstrations_is_refused(tmp_path):
 
 
 def test_generator_and_param_count_refuse_bad_values(tmp_path):
-    result = run_cli("-m", "mosvla_jax.data.generate", "--config.data.generator.train_episodes=-1",
-                     f"--data_dir={tmp_path / 'data'}")
+    result = run_cli(
+        "-m", "mosvla_jax.data.generate", "--config.data.generator.train_episodes=-1", f"--data_dir={tmp_path / 'data'}"
+    )
     assert_clear_error(result, "config.data.generator.train_episodes=-1")
     assert not (tmp_path / "data").exists()
     result = run_cli("-m", "mosvla_jax.models.param_count", "--config.model.llm.heads=3")
     assert_clear_error(result, "config.model.llm.heads=3")
 
 
-RUN_FIELDS = ("train.steps", "train.batch_size", "calibration.every", "calibration.buffer_size", "train.log_every",
-              "train.checkpoint_every", "model.head.num_basis", "calibration.forward_batch", "train.keep_checkpoints",
-              "mesh.data", "calibration.one_hot_warmup_steps", "train.warmup_steps")
+RUN_FIELDS = (
+    "train.steps",
+    "train.batch_size",
+    "calibration.every",
+    "calibration.buffer_size",
+    "train.log_every",
+    "train.checkpoint_every",
+    "model.head.num_basis",
+    "calibration.forward_batch",
+    "train.keep_checkpoints",
+    "mesh.data",
+    "calibration.one_hot_warmup_steps",
+    "train.warmup_steps",
+)
 
 
 @settings(max_examples=4, deadline=None, derandomize=True, suppress_health_check=list(HealthCheck))
@@ -102,11 +128,23 @@ RUN_FIELDS = ("train.steps", "train.batch_size", "calibration.every", "calibrati
 def test_garbage_in_a_field_is_exit_2_or_a_run_never_a_traceback(data_dir, tmp_path_factory, field, value):
     """The real CLI on the test data, 2 steps: a value is refused with one line (exit 2) or the run trains."""
     workdir = tmp_path_factory.mktemp("garbage") / "run"
-    base = {"train.steps": 2, "train.batch_size": 8, "calibration.buffer_size": 16, "calibration.forward_batch": 16,
-            "calibration.one_hot_warmup_steps": 0, "train.log_every": 1}
+    base = {
+        "train.steps": 2,
+        "train.batch_size": 8,
+        "calibration.buffer_size": 16,
+        "calibration.forward_batch": 16,
+        "calibration.one_hot_warmup_steps": 0,
+        "train.log_every": 1,
+    }
     flags = [f"--config.{k}={v}" for k, v in {**base, field: value}.items()]
-    result = run_cli("train.py", "--config", "configs/tiny.py", f"--config.data.data_dir={data_dir}",
-                     f"--config.workdir={workdir}", *flags)
+    result = run_cli(
+        "train.py",
+        "--config",
+        "configs/tiny.py",
+        f"--config.data.data_dir={data_dir}",
+        f"--config.workdir={workdir}",
+        *flags,
+    )
     assert "Traceback" not in result.stderr, result.stderr[-3000:]
     assert result.returncode in (0, 2), result.stderr[-3000:]
     if result.returncode == 2:

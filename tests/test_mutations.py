@@ -30,54 +30,100 @@ class Mutant:
 
 
 MUTANTS = (
-    Mutant("gram term subtracted", "mosvla_jax/training/step.py", "loss = action_loss + gram_weight * gram",
-           "loss = action_loss - gram_weight * gram",
-           ("tests/training/test_loss_terms.py::test_gram_term_adds_with_its_weight",)),
-    Mutant("gram pulled to minus the identity", "mosvla_jax/skills/gram.py",
-           "jnp.sum((gram - jnp.eye(gram.shape[0], dtype=gram.dtype)) ** 2)",
-           "jnp.sum((gram + jnp.eye(gram.shape[0], dtype=gram.dtype)) ** 2)",
-           ("tests/skills/test_combine_and_gram.py::test_gram_gradient_matches_finite_differences_and_descends",)),
-    Mutant("LoRA scale alpha * r", "mosvla_jax/models/lora.py", "self.scale = alpha / rank",
-           "self.scale = alpha * rank",
-           ("tests/models/test_lora.py::test_lora_layer_is_the_base_plus_alpha_over_rank_times_the_factors",)),
-    Mutant("every sample uses dataset 0's coefficients", "mosvla_jax/training/step.py",
-           'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
-           'alpha = jax.lax.stop_gradient(coefficients)[jnp.zeros_like(batch["dataset_id"])]',
-           ("tests/training/test_loss_terms.py::test_each_sample_uses_its_own_datasets_row",)),
-    Mutant("the coefficient table is trained", "mosvla_jax/training/step.py",
-           'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
-           'alpha = coefficients[batch["dataset_id"]]',
-           ("tests/training/test_loss_terms.py::test_the_frozen_table_gets_no_gradient",)),
-    Mutant("BOUNDS_Q99 maps to [0, 1]", "mosvla_jax/data/statistics.py",
-           "scaled = xp.clip(2 * (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)",
-           "scaled = xp.clip((x - q01) / (q99 - q01 + 1e-8), -1, 1)",
-           ("tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",
-            "tests/data/test_bridge_and_statistics.py::test_pipeline_normalises_actions_and_proprio_by_hand")),
-    Mutant("the gripper is normalised too", "mosvla_jax/data/statistics.py",
-           "EEF_POS_MASK = np.array([True] * 6 + [False])", "EEF_POS_MASK = np.array([True] * 7)",
-           ("tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",)),
-    Mutant("frames tagged with the wrong dataset", "mosvla_jax/data/mixture.py",
-           "parts.append(self.frame_sets[d].batch(indices, int(d)))",
-           "parts.append(self.frame_sets[d].batch(indices, int(d + 1) % len(self.frame_sets)))",
-           ("tests/data/test_frames_and_sampling.py::test_every_sampled_frame_carries_its_own_datasets_id",)),
-    Mutant("the demonstration ignores its task", "mosvla_jax/evaluation/adaptation.py",
-           "of_task = np.flatnonzero(np.asarray(tasks) == task)", "of_task = np.arange(len(tasks))",
-           ("tests/evaluation/test_calibration_draws.py",)),
-    Mutant("a resumed run starts again from step 0", "mosvla_jax/training/loop.py",
-           "TrainState(abstract.graphdef, restored.state), restored.step, \\",
-           "TrainState(abstract.graphdef, restored.state), 0, \\",
-           ("tests/training/test_run_safety.py::test_a_resumed_run_trains_only_the_steps_after_its_checkpoint",)),
-    Mutant("noisy demonstrations executed as labelled", "mosvla_jax/data/scene.py",
-           "executed[:3] = np.clip(executed[:3] + rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
-           "executed[:3] = np.clip(executed[:3] + 0.0 * rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
-           ("tests/data/test_scene.py::test_execution_noise_labels_the_corrective_action_in_the_states_reached",)),
-    Mutant("the wrist camera ignores the gripper's height", "mosvla_jax/data/scene.py",
-           "return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)",
-           "return 1.0",
-           ("tests/data/test_scene.py::test_perspective_gripper_camera_magnifies_the_table_as_it_descends",)),
-    Mutant("the memory source ignores config.data.augment", "mosvla_jax/training/data_source.py",
-           "        if self.augment:\n", "        if False:\n",
-           ("tests/training/test_memory_augment.py::test_memory_source_augments_reproducibly_and_only_the_pixels",)),
+    Mutant(
+        "gram term subtracted",
+        "mosvla_jax/training/step.py",
+        "loss = action_loss + gram_weight * gram",
+        "loss = action_loss - gram_weight * gram",
+        ("tests/training/test_loss_terms.py::test_gram_term_adds_with_its_weight",),
+    ),
+    Mutant(
+        "gram pulled to minus the identity",
+        "mosvla_jax/skills/gram.py",
+        "jnp.sum((gram - jnp.eye(gram.shape[0], dtype=gram.dtype)) ** 2)",
+        "jnp.sum((gram + jnp.eye(gram.shape[0], dtype=gram.dtype)) ** 2)",
+        ("tests/skills/test_combine_and_gram.py::test_gram_gradient_matches_finite_differences_and_descends",),
+    ),
+    Mutant(
+        "LoRA scale alpha * r",
+        "mosvla_jax/models/lora.py",
+        "self.scale = alpha / rank",
+        "self.scale = alpha * rank",
+        ("tests/models/test_lora.py::test_lora_layer_is_the_base_plus_alpha_over_rank_times_the_factors",),
+    ),
+    Mutant(
+        "every sample uses dataset 0's coefficients",
+        "mosvla_jax/training/step.py",
+        'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
+        'alpha = jax.lax.stop_gradient(coefficients)[jnp.zeros_like(batch["dataset_id"])]',
+        ("tests/training/test_loss_terms.py::test_each_sample_uses_its_own_datasets_row",),
+    ),
+    Mutant(
+        "the coefficient table is trained",
+        "mosvla_jax/training/step.py",
+        'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
+        'alpha = coefficients[batch["dataset_id"]]',
+        ("tests/training/test_loss_terms.py::test_the_frozen_table_gets_no_gradient",),
+    ),
+    Mutant(
+        "BOUNDS_Q99 maps to [0, 1]",
+        "mosvla_jax/data/statistics.py",
+        "scaled = xp.clip(2 * (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)",
+        "scaled = xp.clip((x - q01) / (q99 - q01 + 1e-8), -1, 1)",
+        (
+            "tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",
+            "tests/data/test_bridge_and_statistics.py::test_pipeline_normalises_actions_and_proprio_by_hand",
+        ),
+    ),
+    Mutant(
+        "the gripper is normalised too",
+        "mosvla_jax/data/statistics.py",
+        "EEF_POS_MASK = np.array([True] * 6 + [False])",
+        "EEF_POS_MASK = np.array([True] * 7)",
+        ("tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",),
+    ),
+    Mutant(
+        "frames tagged with the wrong dataset",
+        "mosvla_jax/data/mixture.py",
+        "parts.append(self.frame_sets[d].batch(indices, int(d)))",
+        "parts.append(self.frame_sets[d].batch(indices, int(d + 1) % len(self.frame_sets)))",
+        ("tests/data/test_frames_and_sampling.py::test_every_sampled_frame_carries_its_own_datasets_id",),
+    ),
+    Mutant(
+        "the demonstration ignores its task",
+        "mosvla_jax/evaluation/adaptation.py",
+        "of_task = np.flatnonzero(np.asarray(tasks) == task)",
+        "of_task = np.arange(len(tasks))",
+        ("tests/evaluation/test_calibration_draws.py",),
+    ),
+    Mutant(
+        "a resumed run starts again from step 0",
+        "mosvla_jax/training/loop.py",
+        "TrainState(abstract.graphdef, restored.state), restored.step, \\",
+        "TrainState(abstract.graphdef, restored.state), 0, \\",
+        ("tests/training/test_run_safety.py::test_a_resumed_run_trains_only_the_steps_after_its_checkpoint",),
+    ),
+    Mutant(
+        "noisy demonstrations executed as labelled",
+        "mosvla_jax/data/scene.py",
+        "executed[:3] = np.clip(executed[:3] + rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
+        "executed[:3] = np.clip(executed[:3] + 0.0 * rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
+        ("tests/data/test_scene.py::test_execution_noise_labels_the_corrective_action_in_the_states_reached",),
+    ),
+    Mutant(
+        "the wrist camera ignores the gripper's height",
+        "mosvla_jax/data/scene.py",
+        "return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)",
+        "return 1.0",
+        ("tests/data/test_scene.py::test_perspective_gripper_camera_magnifies_the_table_as_it_descends",),
+    ),
+    Mutant(
+        "the memory source ignores config.data.augment",
+        "mosvla_jax/training/data_source.py",
+        "        if self.augment:\n",
+        "        if False:\n",
+        ("tests/training/test_memory_augment.py::test_memory_source_augments_reproducibly_and_only_the_pixels",),
+    ),
 )
 
 
@@ -99,11 +145,22 @@ def _mutated_copy(mutant: Mutant, folder: Path) -> Path:
 def test_the_tests_named_for_a_bug_catch_it(mutant: Mutant, tmp_path: Path) -> None:
     copy = _mutated_copy(mutant, tmp_path / "repo")
     # the copy comes first on sys.path (pytest's pythonpath = ["."]), ahead of the editable install
-    probe = subprocess.run([sys.executable, "-c", "import mosvla_jax; print(mosvla_jax.__file__)"], cwd=copy,
-                           capture_output=True, text=True, timeout=120)
+    probe = subprocess.run(
+        [sys.executable, "-c", "import mosvla_jax; print(mosvla_jax.__file__)"],
+        cwd=copy,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert probe.stdout.strip().startswith(str(copy)), probe.stdout + probe.stderr
-    result = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *mutant.tests],
-                            cwd=copy, capture_output=True, text=True, timeout=900)
-    assert result.returncode == 1, (f"{mutant.name}: expected a test failure (exit 1), got exit {result.returncode}"
-                                    f"\n{result.stdout[-3000:]}")
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *mutant.tests],
+        cwd=copy,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
+    assert result.returncode == 1, (
+        f"{mutant.name}: expected a test failure (exit 1), got exit {result.returncode}\n{result.stdout[-3000:]}"
+    )
     assert "failed" in result.stdout.splitlines()[-1]

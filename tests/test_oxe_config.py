@@ -14,14 +14,18 @@ from mosvla_jax.training.lab_data import lab_names
 def test_magic_soup_plus_config():
     config = oxe_magic_soup.get_config("mos_vla")
     training = lab_names(config.data, held_out=False)
-    assert len(training) == 27 and len(lab_names(config.data, held_out=True)) == len(oxe_magic_soup.HELD_OUT)
+    assert len(training) == 27
+    assert len(lab_names(config.data, held_out=True)) == len(oxe_magic_soup.HELD_OUT)
     assert {n: config.data.labs[n].weight for n in training} == dict(MIXTURES["oxe_magic_soup_plus"])
     for name in lab_names(config.data):
         assert spec_for(name).name == name
     cfg = stream_config(config, training, process_index=1, process_count=4)
-    assert cfg.batch_size == 80 and cfg.shuffle_buffer == 256_000 and cfg.process_index == 1
+    assert cfg.batch_size == 80
+    assert cfg.shuffle_buffer == 256_000
+    assert cfg.process_index == 1
     minus = oxe_magic_soup.get_config("baseline,oxe_magic_soup_plus_minus")
-    assert len(lab_names(minus.data, held_out=False)) == 25 and minus.model.head.num_basis == 1
+    assert len(lab_names(minus.data, held_out=False)) == 25
+    assert minus.model.head.num_basis == 1
     with pytest.raises(ValueError, match="unknown mixture"):
         oxe_magic_soup.get_config("mos_vla,no_such_mix")
 

@@ -56,8 +56,11 @@ def backbone_parameter_shapes(model_cfg: Any) -> dict[tuple[str, ...], tuple[int
     return openvla_names.unstack_paths(stacked)
 
 
-def plan_conversion(hf_config: dict, shapes: dict[str, tuple[tuple[int, ...], str]], model_cfg: Any,
-                    ) -> tuple[dict[str, tuple[str, ...]], dict[str, str]]:
+def plan_conversion(
+    hf_config: dict,
+    shapes: dict[str, tuple[tuple[int, ...], str]],
+    model_cfg: Any,
+) -> tuple[dict[str, tuple[str, ...]], dict[str, str]]:
     """Match checkpoint tensors to parameters.
 
     Takes config.json, {tensor name: (shape, dtype)} and our model config. Returns ({tensor name: parameter
@@ -76,8 +79,7 @@ def plan_conversion(hf_config: dict, shapes: dict[str, tuple[tuple[int, ...], st
         if name not in shapes:
             missing.append(name)
             continue
-        want = openvla_names.expected_torch_shape(path, flax_shape, patch.get(path[1]) if path[0] == "vision"
-                                                  else None)
+        want = openvla_names.expected_torch_shape(path, flax_shape, patch.get(path[1]) if path[0] == "vision" else None)
         if tuple(shapes[name][0]) != want:
             wrong.append(f"{name}: {tuple(shapes[name][0])} (expected {want})")
         mapping[name] = path
@@ -98,9 +100,12 @@ def plan_conversion(hf_config: dict, shapes: dict[str, tuple[tuple[int, ...], st
     if unexpected:
         problems.append(f"{len(unexpected)} unexpected tensors: {_first(unexpected)}")
     if problems:
-        raise InvalidInputError("checkpoint does not match an OpenVLA model of the inferred shape ("
-                                + "; ".join(problems) + "); known unused tensors are listed in "
-                                "mosvla_jax/convert/openvla_names.py KNOWN_UNUSED")
+        raise InvalidInputError(
+            "checkpoint does not match an OpenVLA model of the inferred shape ("
+            + "; ".join(problems)
+            + "); known unused tensors are listed in "
+            "mosvla_jax/convert/openvla_names.py KNOWN_UNUSED"
+        )
     return mapping, unused
 
 
@@ -114,9 +119,15 @@ def _nest(tree: dict, path: tuple[str, ...], value: np.ndarray) -> None:
     tree[path[-1]] = value
 
 
-def convert_openvla(src: str | Path, dst: str | Path, *, vision_heads: tuple[int, ...] | None = None,
-                    llm_heads: int | None = None, llm_kv_heads: int | None = None,
-                    progress: bool = True) -> dict[str, Any]:
+def convert_openvla(
+    src: str | Path,
+    dst: str | Path,
+    *,
+    vision_heads: tuple[int, ...] | None = None,
+    llm_heads: int | None = None,
+    llm_kv_heads: int | None = None,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Convert the OpenVLA checkpoint directory `src` into a mosvla_jax checkpoint at `dst`.
 
     Head-count overrides are for checkpoints whose architecture ids the converter does not know (one value per
@@ -131,15 +142,18 @@ def convert_openvla(src: str | Path, dst: str | Path, *, vision_heads: tuple[int
         raise InvalidInputError(f"SRC {src} is not a directory; pass the directory of an OpenVLA checkpoint")
     absent = [f for f in REQUIRED_FILES if not (src / f).is_file()]
     if absent:
-        raise InvalidInputError(f"SRC {src} lacks {absent}; an OpenVLA checkpoint directory has "
-                                f"{list(REQUIRED_FILES)} and its safetensors shards")
+        raise InvalidInputError(
+            f"SRC {src} lacks {absent}; an OpenVLA checkpoint directory has "
+            f"{list(REQUIRED_FILES)} and its safetensors shards"
+        )
     if dst.exists():
         raise FileExistsError(f"DST {dst} already exists; remove it or choose another path")
     hf_config = _read_json(src / "config.json", "an OpenVLA config.json")
     statistics = _read_json(src / "dataset_statistics.json", "OpenVLA's dataset_statistics.json")
     shapes = tensor_shapes(src)
-    model_cfg = openvla_config.model_config(hf_config, shapes, vision_heads=vision_heads, llm_heads=llm_heads,
-                                            llm_kv_heads=llm_kv_heads)
+    model_cfg = openvla_config.model_config(
+        hf_config, shapes, vision_heads=vision_heads, llm_heads=llm_heads, llm_kv_heads=llm_kv_heads
+    )
     _check_tokenizer(src / "tokenizer.model", model_cfg.llm.vocab_size)
     mapping, unused = plan_conversion(hf_config, shapes, model_cfg)
 
@@ -177,8 +191,13 @@ def convert_openvla(src: str | Path, dst: str | Path, *, vision_heads: tuple[int
     except BaseException:
         shutil.rmtree(staging, ignore_errors=True)
         raise
-    return {"tensors": len(mapping), "bytes": total_bytes, "seconds": time.perf_counter() - start,
-            "unused_tensors": unused, "model": model_cfg.to_dict()}
+    return {
+        "tensors": len(mapping),
+        "bytes": total_bytes,
+        "seconds": time.perf_counter() - start,
+        "unused_tensors": unused,
+        "model": model_cfg.to_dict(),
+    }
 
 
 def _read_json(path: Path, what: str) -> dict[str, Any]:
@@ -217,8 +236,10 @@ def _check_tokenizer(path: Path, vocab_size: int) -> None:
     except (OSError, RuntimeError) as error:
         raise InvalidInputError(f"{path} is not a sentencepiece model ({error})") from error
     if sp.get_piece_size() > vocab_size:
-        raise InvalidInputError(f"tokenizer {path} has {sp.get_piece_size()} pieces but the embedding has only "
-                                f"{vocab_size} rows; tokenizer and weights do not belong together")
+        raise InvalidInputError(
+            f"tokenizer {path} has {sp.get_piece_size()} pieces but the embedding has only "
+            f"{vocab_size} rows; tokenizer and weights do not belong together"
+        )
 
 
 def _source_facts(hf_config: dict, shapes: dict, model_cfg: Any) -> dict[str, Any]:
@@ -259,8 +280,7 @@ def main(argv: list[str] | None = None) -> None:
     from mosvla_jax.cli import quiet_logs
     from mosvla_jax.errors import MosVlaError
 
-    parser = argparse.ArgumentParser(prog="python -m mosvla_jax.convert.openvla",
-                                     description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m mosvla_jax.convert.openvla", description=__doc__.split("\n\n")[0])
     parser.add_argument("src", help="OpenVLA Hugging Face checkpoint directory")
     parser.add_argument("dst", help="output directory (must not exist)")
     parser.add_argument("--vision_heads", "--vision-heads", help="attention heads per featurizer, e.g. 16,16")
@@ -270,13 +290,21 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     quiet_logs()
     try:
-        report = convert_openvla(args.src, args.dst, vision_heads=_parse_ints(args.vision_heads),
-                                 llm_heads=args.llm_heads, llm_kv_heads=args.llm_kv_heads, progress=not args.quiet)
+        report = convert_openvla(
+            args.src,
+            args.dst,
+            vision_heads=_parse_ints(args.vision_heads),
+            llm_heads=args.llm_heads,
+            llm_kv_heads=args.llm_kv_heads,
+            progress=not args.quiet,
+        )
     except (MosVlaError, FileExistsError) as error:
         print(f"error: {error}", file=sys.stderr)
         sys.exit(2)
-    print(f"converted {report['tensors']} tensors ({report['bytes'] / 1e9:.2f} GB) in {report['seconds']:.1f} s "
-          f"to {args.dst}; skipped {len(report['unused_tensors'])} unused tensors")
+    print(
+        f"converted {report['tensors']} tensors ({report['bytes'] / 1e9:.2f} GB) in {report['seconds']:.1f} s "
+        f"to {args.dst}; skipped {len(report['unused_tensors'])} unused tensors"
+    )
 
 
 if __name__ == "__main__":

@@ -26,8 +26,14 @@ TIMM_HEADS = {
     "vit_base_patch16_224.augreg2_in21k_ft_in1k": 12,
 }
 # attention heads of the Prismatic LLM backbones (Llama-2 7B / 13B)
-LLM_HEADS = {"llama2-7b-pure": 32, "llama2-7b-chat": 32, "llama2-13b-pure": 40, "llama2-13b-chat": 40,
-             "vicuna-v15-7b": 32, "vicuna-v15-13b": 40}
+LLM_HEADS = {
+    "llama2-7b-pure": 32,
+    "llama2-7b-chat": 32,
+    "llama2-13b-pure": 40,
+    "llama2-13b-chat": 40,
+    "vicuna-v15-7b": 32,
+    "vicuna-v15-13b": 40,
+}
 
 # per-family featurizer name and input normalisation (DINOv2: ImageNet statistics as stored in bf16)
 FAMILIES = {
@@ -44,12 +50,14 @@ def featurizer_family(timm_id: str) -> tuple[str, tuple[float, ...], tuple[float
     for key, value in FAMILIES.items():
         if key in timm_id:
             return value
-    raise InvalidInputError(f"timm model {timm_id!r} is not supported by the converter: only DINOv2 and SigLIP "
-                            f"featurizers are ({', '.join(FAMILIES)})")
+    raise InvalidInputError(
+        f"timm model {timm_id!r} is not supported by the converter: only DINOv2 and SigLIP "
+        f"featurizers are ({', '.join(FAMILIES)})"
+    )
 
 
 def _count_layers(shapes: dict[str, Any], prefix: str) -> int:
-    indices = {int(name[len(prefix):].split(".", 1)[0]) for name in shapes if name.startswith(prefix)}
+    indices = {int(name[len(prefix) :].split(".", 1)[0]) for name in shapes if name.startswith(prefix)}
     if indices != set(range(len(indices))):
         raise InvalidInputError(f"layers under {prefix}* are not numbered 0..n-1: found {sorted(indices)}")
     return len(indices)
@@ -57,8 +65,10 @@ def _count_layers(shapes: dict[str, Any], prefix: str) -> int:
 
 def _shape(shapes: dict[str, Any], name: str) -> tuple[int, ...]:
     if name not in shapes:
-        raise InvalidInputError(f"checkpoint has no tensor {name!r}; it is not an OpenVLA (Prismatic) checkpoint "
-                                "or the download is incomplete")
+        raise InvalidInputError(
+            f"checkpoint has no tensor {name!r}; it is not an OpenVLA (Prismatic) checkpoint "
+            "or the download is incomplete"
+        )
     return tuple(shapes[name][0])
 
 
@@ -69,44 +79,71 @@ def vision_config(shapes: dict[str, Any], prefix: str, timm_id: str, heads: int 
     registers = _shape(shapes, f"{prefix}.reg_token")[1] if f"{prefix}.reg_token" in shapes else 0
     if heads is None:
         if timm_id not in TIMM_HEADS:
-            raise InvalidInputError(f"the number of attention heads of {timm_id!r} is unknown; pass it with "
-                                    "--vision_heads")
+            raise InvalidInputError(
+                f"the number of attention heads of {timm_id!r} is unknown; pass it with --vision_heads"
+            )
         heads = TIMM_HEADS[timm_id]
     _, mean, std = featurizer_family(timm_id)
-    return ConfigDict(dict(
-        width=width, depth=_count_layers(shapes, f"{prefix}.blocks."), heads=int(heads),
-        mlp_dim=_shape(shapes, f"{prefix}.blocks.0.mlp.fc1.weight")[0], patch_size=patch,
-        num_registers=registers, class_token=f"{prefix}.cls_token" in shapes,
-        layerscale=f"{prefix}.blocks.0.ls1.scale_factor" in shapes or f"{prefix}.blocks.0.ls1.gamma" in shapes,
-        mean=mean, std=std, norm_eps=1e-6))
+    return ConfigDict(
+        dict(
+            width=width,
+            depth=_count_layers(shapes, f"{prefix}.blocks."),
+            heads=int(heads),
+            mlp_dim=_shape(shapes, f"{prefix}.blocks.0.mlp.fc1.weight")[0],
+            patch_size=patch,
+            num_registers=registers,
+            class_token=f"{prefix}.cls_token" in shapes,
+            layerscale=f"{prefix}.blocks.0.ls1.scale_factor" in shapes or f"{prefix}.blocks.0.ls1.gamma" in shapes,
+            mean=mean,
+            std=std,
+            norm_eps=1e-6,
+        )
+    )
 
 
-def llm_config(shapes: dict[str, Any], hf_config: dict[str, Any], heads: int | None,
-               kv_heads: int | None) -> ConfigDict:
+def llm_config(
+    shapes: dict[str, Any], hf_config: dict[str, Any], heads: int | None, kv_heads: int | None
+) -> ConfigDict:
     """The Llama config (fields of configs/tiny.py `model.llm`) from shapes and config.json."""
     text = hf_config.get("text_config") or {}
     vocab, width = _shape(shapes, "language_model.model.embed_tokens.weight")
     heads = heads or text.get("num_attention_heads") or LLM_HEADS.get(hf_config.get("llm_backbone_id", ""))
     if not heads:
-        raise InvalidInputError(f"the number of attention heads of LLM {hf_config.get('llm_backbone_id')!r} is "
-                                "unknown; pass it with --llm_heads")
+        raise InvalidInputError(
+            f"the number of attention heads of LLM {hf_config.get('llm_backbone_id')!r} is "
+            "unknown; pass it with --llm_heads"
+        )
     head_dim = width // heads
     kv_out = _shape(shapes, "language_model.model.layers.0.self_attn.k_proj.weight")[0]
     kv_heads = kv_heads or text.get("num_key_value_heads") or kv_out // head_dim
     if kv_heads * head_dim != kv_out:
-        raise InvalidInputError(f"k_proj has {kv_out} outputs, not kv_heads {kv_heads} x head_dim {head_dim}; "
-                                "check --llm_heads / --llm_kv_heads")
+        raise InvalidInputError(
+            f"k_proj has {kv_out} outputs, not kv_heads {kv_heads} x head_dim {head_dim}; "
+            "check --llm_heads / --llm_kv_heads"
+        )
     rope = text.get("rope_theta") or (text.get("rope_parameters") or {}).get("rope_theta") or DEFAULT_ROPE_THETA
-    return ConfigDict(dict(
-        vocab_size=vocab, width=width, depth=_count_layers(shapes, "language_model.model.layers."),
-        heads=int(heads), kv_heads=int(kv_heads),
-        mlp_dim=_shape(shapes, "language_model.model.layers.0.mlp.gate_proj.weight")[0],
-        rope_theta=float(rope), norm_eps=float(text.get("rms_norm_eps") or DEFAULT_RMS_EPS)))
+    return ConfigDict(
+        dict(
+            vocab_size=vocab,
+            width=width,
+            depth=_count_layers(shapes, "language_model.model.layers."),
+            heads=int(heads),
+            kv_heads=int(kv_heads),
+            mlp_dim=_shape(shapes, "language_model.model.layers.0.mlp.gate_proj.weight")[0],
+            rope_theta=float(rope),
+            norm_eps=float(text.get("rms_norm_eps") or DEFAULT_RMS_EPS),
+        )
+    )
 
 
-def model_config(hf_config: dict[str, Any], shapes: dict[str, Any], *,
-                 vision_heads: tuple[int, ...] | None = None, llm_heads: int | None = None,
-                 llm_kv_heads: int | None = None) -> ConfigDict:
+def model_config(
+    hf_config: dict[str, Any],
+    shapes: dict[str, Any],
+    *,
+    vision_heads: tuple[int, ...] | None = None,
+    llm_heads: int | None = None,
+    llm_kv_heads: int | None = None,
+) -> ConfigDict:
     """Our `config.model` for an OpenVLA checkpoint.
 
     Takes the parsed config.json, {tensor name: (shape, dtype)} from the safetensors headers and optional
@@ -116,20 +153,26 @@ def model_config(hf_config: dict[str, Any], shapes: dict[str, Any], *,
     """
     arch = hf_config.get("arch_specifier", "")
     if "fused-gelu-mlp" not in arch:
-        raise InvalidInputError(f"projector {arch!r} is not supported: the converter handles OpenVLA's fused "
-                                "backbone with its 3-layer GELU projector (arch_specifier *fused-gelu-mlp)")
+        raise InvalidInputError(
+            f"projector {arch!r} is not supported: the converter handles OpenVLA's fused "
+            "backbone with its 3-layer GELU projector (arch_specifier *fused-gelu-mlp)"
+        )
     timm_ids = list(hf_config.get("timm_model_ids") or [])
     overrides = list(hf_config.get("timm_override_act_layers") or [None] * len(timm_ids))
     if any(o is not None for o in overrides):
-        raise InvalidInputError(f"timm_override_act_layers={overrides}: only the models' own (exact GELU) "
-                                "activations are supported")
+        raise InvalidInputError(
+            f"timm_override_act_layers={overrides}: only the models' own (exact GELU) activations are supported"
+        )
     prefixes = [p for p in FEATURIZER_PREFIXES if f"{p}.pos_embed" in shapes]
     if len(prefixes) != len(timm_ids) or not prefixes:
-        raise InvalidInputError(f"config.json names {len(timm_ids)} timm featurizers {timm_ids} but the checkpoint "
-                                f"holds {len(prefixes)} ({prefixes})")
+        raise InvalidInputError(
+            f"config.json names {len(timm_ids)} timm featurizers {timm_ids} but the checkpoint "
+            f"holds {len(prefixes)} ({prefixes})"
+        )
     if vision_heads is not None and len(vision_heads) != len(prefixes):
-        raise InvalidInputError(f"--vision_heads needs {len(prefixes)} values (one per featurizer), got "
-                                f"{list(vision_heads)}")
+        raise InvalidInputError(
+            f"--vision_heads needs {len(prefixes)} values (one per featurizer), got {list(vision_heads)}"
+        )
     vision = ConfigDict()
     for i, (prefix, timm_id) in enumerate(zip(prefixes, timm_ids, strict=True)):
         name = featurizer_family(timm_id)[0]

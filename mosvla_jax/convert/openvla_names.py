@@ -24,13 +24,11 @@ from mosvla_jax.models.pretrained import STACKED
 
 # OpenVLA checkpoint tensors that no output of the model depends on, and why.
 KNOWN_UNUSED = {
-    r"vision_backbone\.(fused_)?featurizer\.norm\.(weight|bias)":
-        "final ViT norm: OpenVLA reads block outputs before it",
+    r"vision_backbone\.(fused_)?featurizer\.norm\.(weight|bias)": "final ViT norm: OpenVLA reads block outputs before it",
     r"vision_backbone\.(fused_)?featurizer\.fc_norm\.(weight|bias)": "ViT classifier norm, not used by OpenVLA",
     r"vision_backbone\.(fused_)?featurizer\.attn_pool\..+": "SigLIP attention-pooling head, not used by OpenVLA",
     r"vision_backbone\.(fused_)?featurizer\.head\.(weight|bias)": "ViT classifier head, not used by OpenVLA",
-    r"language_model\.model\.layers\.\d+\.self_attn\.rotary_emb\.inv_freq":
-        "rotary frequencies saved by older transformers; recomputed from rope_theta",
+    r"language_model\.model\.layers\.\d+\.self_attn\.rotary_emb\.inv_freq": "rotary frequencies saved by older transformers; recomputed from rope_theta",
 }
 
 _LEAF_TO_TORCH = {"kernel": "weight", "scale": "weight", "embedding": "weight"}
@@ -66,8 +64,9 @@ def source_name(path: tuple[str, ...], featurizer_prefixes: dict[str, str]) -> s
     raise ValueError(f"parameter {'.'.join(path)} is not part of the OpenVLA backbone")
 
 
-def expected_torch_shape(path: tuple[str, ...], flax_shape: tuple[int, ...],
-                         patch_size: int | None = None) -> tuple[int, ...]:
+def expected_torch_shape(
+    path: tuple[str, ...], flax_shape: tuple[int, ...], patch_size: int | None = None
+) -> tuple[int, ...]:
     """Shape the checkpoint tensor of parameter `path` must have, given our (unstacked) shape.
 
     A kernel (in, out) is stored (out, in); the patch-embedding kernel (p*p*3, out) is stored (out, 3, p, p)
@@ -111,5 +110,5 @@ def unstack_paths(stacked: dict[tuple[str, ...], tuple[int, ...]]) -> dict[tuple
             out[path] = tuple(shape)
             continue
         for layer in range(shape[0]):
-            out[path[: at + 1] + (str(layer),) + path[at + 1:]] = tuple(shape[1:])
+            out[(*path[: at + 1], str(layer), *path[at + 1 :])] = tuple(shape[1:])
     return out

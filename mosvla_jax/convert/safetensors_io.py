@@ -25,8 +25,18 @@ from mosvla_jax.errors import InvalidInputError
 
 INDEX_NAME = "model.safetensors.index.json"
 SINGLE_NAME = "model.safetensors"
-NUMPY_DTYPES = {"BF16": ml_dtypes.bfloat16, "F16": np.float16, "F32": np.float32, "F64": np.float64,
-                "I64": np.int64, "I32": np.int32, "I16": np.int16, "I8": np.int8, "U8": np.uint8, "BOOL": np.bool_}
+NUMPY_DTYPES = {
+    "BF16": ml_dtypes.bfloat16,
+    "F16": np.float16,
+    "F32": np.float32,
+    "F64": np.float64,
+    "I64": np.int64,
+    "I32": np.int32,
+    "I16": np.int16,
+    "I8": np.int8,
+    "U8": np.uint8,
+    "BOOL": np.bool_,
+}
 
 
 def read_header(path: str | Path) -> tuple[dict[str, dict], int]:
@@ -69,14 +79,18 @@ def tensor_locations(checkpoint_dir: str | Path) -> dict[str, Path]:
         files = {shard: root / shard for shard in set(weight_map.values())}
         missing = sorted(shard for shard, path in files.items() if not path.is_file())
         if missing:
-            raise InvalidInputError(f"{index} lists shards that are not in {root}: {missing}; the download is "
-                                    "incomplete, fetch the missing files")
+            raise InvalidInputError(
+                f"{index} lists shards that are not in {root}: {missing}; the download is "
+                "incomplete, fetch the missing files"
+            )
         return {name: files[shard] for name, shard in weight_map.items()}
     single = root / SINGLE_NAME
     if single.is_file():
         return {name: single for name in read_header(single)[0]}
-    raise InvalidInputError(f"{root} has neither {INDEX_NAME} nor {SINGLE_NAME}; point SRC at the directory of "
-                            "an OpenVLA Hugging Face checkpoint")
+    raise InvalidInputError(
+        f"{root} has neither {INDEX_NAME} nor {SINGLE_NAME}; point SRC at the directory of "
+        "an OpenVLA Hugging Face checkpoint"
+    )
 
 
 def tensor_shapes(checkpoint_dir: str | Path) -> dict[str, tuple[tuple[int, ...], str]]:
@@ -121,8 +135,9 @@ def iter_tensors(checkpoint_dir: str | Path, names: Iterable[str]) -> Iterator[t
             handle.close()
 
 
-def write_sharded(checkpoint_dir: str | Path, tensors: Iterable[tuple[str, np.ndarray]],
-                  max_shard_bytes: int = 2 * 1024**3) -> list[Path]:
+def write_sharded(
+    checkpoint_dir: str | Path, tensors: Iterable[tuple[str, np.ndarray]], max_shard_bytes: int = 2 * 1024**3
+) -> list[Path]:
     """Write tensors as Hugging Face safetensors shards plus `model.safetensors.index.json`.
 
     Takes the output directory, an iterable of (name, array) (consumed lazily: at most one shard is held in

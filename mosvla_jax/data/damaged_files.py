@@ -43,8 +43,12 @@ def data_loss_error(error: Exception, data_dir: str | Path, names: Sequence[str]
     damaged = [(name, path) for name in names for path in tfrecord_files(data_dir, name) if is_truncated(path)]
     if damaged:
         listing = "; ".join(f"dataset {name!r}: {str(path)!r}" for name, path in damaged)
-        return InvalidInputError(f"truncated data file(s) ({listing}): TensorFlow reports {detail!r}. Copy or "
-                                 "regenerate the dataset again (python -m mosvla_jax.data.generate for the "
-                                 "generated labs)")
-    return InvalidInputError(f"a data file of dataset(s) {list(names)} under {str(data_dir)!r} is damaged: "
-                             f"TensorFlow reports {detail!r}. Copy or regenerate the dataset again")
+        return InvalidInputError(
+            f"truncated data file(s) ({listing}): TensorFlow reports {detail!r}. Copy or "
+            "regenerate the dataset again (python -m mosvla_jax.data.generate for the "
+            "generated labs)"
+        )
+    return InvalidInputError(
+        f"a data file of dataset(s) {list(names)} under {str(data_dir)!r} is damaged: "
+        f"TensorFlow reports {detail!r}. Copy or regenerate the dataset again"
+    )

@@ -62,14 +62,24 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
     """Resize uint8 images (N, H, W, 3) to (N, size, size, 3) with Lanczos3 + antialias, as OpenVLA does."""
     if images.shape[1:3] == (size, size):
         return images
-    out = [resize_uint8(tf.constant(images[start:start + 1024]), size).numpy()
-           for start in range(0, len(images), 1024)]
+    out = [
+        resize_uint8(tf.constant(images[start : start + 1024]), size).numpy() for start in range(0, len(images), 1024)
+    ]
     return np.concatenate(out) if out else np.zeros((0, size, size, 3), np.uint8)
 
 
-def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int, max_tokens: int,
-                tokenizer: Tokenizer, statistics: dict | None = None, on_bad_data: str = "error",
-                num_parallel_reads: int = 4) -> FrameSet:
+def load_frames(
+    data_dir: str | Path,
+    name: str,
+    split: str,
+    *,
+    image_size: int,
+    max_tokens: int,
+    tokenizer: Tokenizer,
+    statistics: dict | None = None,
+    on_bad_data: str = "error",
+    num_parallel_reads: int = 4,
+) -> FrameSet:
     """Read one split of one RLDS dataset into memory as a FrameSet.
 
     Args:
@@ -87,8 +97,14 @@ def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int,
     from mosvla_jax.data.stream.pipeline import StreamConfig, declared_image_size, ordered_trajectories
     from mosvla_jax.data.stream.validate import numpy_items
 
-    cfg = StreamConfig(data_dir=str(data_dir), datasets=((name, 1.0),), image_size=image_size, batch_size=1,
-                       on_bad_data=on_bad_data, num_parallel_reads=num_parallel_reads)
+    cfg = StreamConfig(
+        data_dir=str(data_dir),
+        datasets=((name, 1.0),),
+        image_size=image_size,
+        batch_size=1,
+        on_bad_data=on_bad_data,
+        num_parallel_reads=num_parallel_reads,
+    )
     declared = declared_image_size(cfg, name)
     instructions: list[str] = []
     images, actions, prompt_ids, episode_ids = [], [], [], []
@@ -100,9 +116,11 @@ def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int,
         keep = np.asarray([declared is None or p.shape[:2] == declared for p in pictures], bool)
         if not keep.all() and on_bad_data == "error":
             shape = next(p.shape[:2] for p in pictures if p.shape[:2] != declared)
-            raise InvalidInputError(f"an image's size differs from what features.json declares: dataset {name!r} "
-                                    f"declares (H, W) {declared}, got {shape} - fix the data or set "
-                                    "config.data.on_bad_data='skip'")
+            raise InvalidInputError(
+                f"an image's size differs from what features.json declares: dataset {name!r} "
+                f"declares (H, W) {declared}, got {shape} - fix the data or set "
+                "config.data.on_bad_data='skip'"
+            )
         dropped += int((~keep).sum())
         if not keep.any():
             continue
@@ -114,14 +132,21 @@ def load_frames(data_dir: str | Path, name: str, split: str, *, image_size: int,
         prompt_ids.append(np.full(int(keep.sum()), instructions.index(instruction), np.int32))
         episode_ids.append(np.full(int(keep.sum()), len(episode_ids), np.int32))
     if dropped:
-        log.warning("skipped %d frames of dataset %s whose image size differs from features.json's %s", dropped,
-                    name, declared)
+        log.warning(
+            "skipped %d frames of dataset %s whose image size differs from features.json's %s", dropped, name, declared
+        )
     if not actions:
-        raise InvalidInputError(f"dataset {name!r} split {split!r} has no usable frames (on_bad_data="
-                                f"{on_bad_data!r}); check the data")
+        raise InvalidInputError(
+            f"dataset {name!r} split {split!r} has no usable frames (on_bad_data={on_bad_data!r}); check the data"
+        )
     tokens, token_mask = tokenize_prompts(instructions, tokenizer, max_tokens)
     return FrameSet(
-        name=name, images=resize_images(np.concatenate(images), image_size), actions=np.concatenate(actions),
-        prompt_ids=np.concatenate(prompt_ids), episode_ids=np.concatenate(episode_ids), tokens=tokens,
-        token_mask=token_mask, instructions=instructions,
+        name=name,
+        images=resize_images(np.concatenate(images), image_size),
+        actions=np.concatenate(actions),
+        prompt_ids=np.concatenate(prompt_ids),
+        episode_ids=np.concatenate(episode_ids),
+        tokens=tokens,
+        token_mask=token_mask,
+        instructions=instructions,
     )

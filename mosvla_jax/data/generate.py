@@ -36,45 +36,76 @@ FINGERPRINT_FILE = "generation.json"
 def episode_features(image_size: int) -> tfds.features.FeaturesDict:
     """The RLDS feature spec of a generated dataset (the layout of BridgeData-style OXE datasets)."""
     f = tfds.features
-    return f.FeaturesDict({
-        "steps": f.Dataset({
-            "observation": f.FeaturesDict({
-                "image": f.Image(shape=(image_size, image_size, 3), dtype=np.uint8, encoding_format="png",
-                                 doc="Top-down RGB camera."),
-                "state": f.Tensor(shape=(7,), dtype=np.float32,
-                                  doc="Gripper x, y, z, 3 zeros (no rotation), open (1) / closed (0)."),
-            }),
-            "action": f.Tensor(shape=(ACTION_DIM,), dtype=np.float32,
-                               doc="dx, dy, dz, droll, dpitch, dyaw, gripper, in the lab's convention."),
-            "language_instruction": f.Text(),
-            "is_first": f.Scalar(dtype=np.bool_),
-            "is_last": f.Scalar(dtype=np.bool_),
-            "is_terminal": f.Scalar(dtype=np.bool_),
-            "reward": f.Scalar(dtype=np.float32),
-            "discount": f.Scalar(dtype=np.float32),
-        }),
-        "episode_metadata": f.FeaturesDict({"episode_id": f.Scalar(dtype=np.int32), "lab": f.Text()}),
-    })
+    return f.FeaturesDict(
+        {
+            "steps": f.Dataset(
+                {
+                    "observation": f.FeaturesDict(
+                        {
+                            "image": f.Image(
+                                shape=(image_size, image_size, 3),
+                                dtype=np.uint8,
+                                encoding_format="png",
+                                doc="Top-down RGB camera.",
+                            ),
+                            "state": f.Tensor(
+                                shape=(7,),
+                                dtype=np.float32,
+                                doc="Gripper x, y, z, 3 zeros (no rotation), open (1) / closed (0).",
+                            ),
+                        }
+                    ),
+                    "action": f.Tensor(
+                        shape=(ACTION_DIM,),
+                        dtype=np.float32,
+                        doc="dx, dy, dz, droll, dpitch, dyaw, gripper, in the lab's convention.",
+                    ),
+                    "language_instruction": f.Text(),
+                    "is_first": f.Scalar(dtype=np.bool_),
+                    "is_last": f.Scalar(dtype=np.bool_),
+                    "is_terminal": f.Scalar(dtype=np.bool_),
+                    "reward": f.Scalar(dtype=np.float32),
+                    "discount": f.Scalar(dtype=np.float32),
+                }
+            ),
+            "episode_metadata": f.FeaturesDict({"episode_id": f.Scalar(dtype=np.int32), "lab": f.Text()}),
+        }
+    )
 
 
 def _rlds_episode(episode: Episode, episode_id: int, lab_name: str) -> dict:
     """Turn an Episode into the nested dict the feature spec encodes."""
     T = len(episode.actions)
-    steps = [{
-        "observation": {"image": episode.images[t], "state": episode.states[t]},
-        "action": episode.actions[t],
-        "language_instruction": episode.instruction,
-        "is_first": t == 0, "is_last": t == T - 1, "is_terminal": t == T - 1,
-        "reward": float(t == T - 1), "discount": 1.0,
-    } for t in range(T)]
+    steps = [
+        {
+            "observation": {"image": episode.images[t], "state": episode.states[t]},
+            "action": episode.actions[t],
+            "language_instruction": episode.instruction,
+            "is_first": t == 0,
+            "is_last": t == T - 1,
+            "is_terminal": t == T - 1,
+            "reward": float(t == T - 1),
+            "discount": 1.0,
+        }
+        for t in range(T)
+    ]
     return {"steps": steps, "episode_metadata": {"episode_id": episode_id, "lab": lab_name}}
 
 
 def lab_fingerprint(name: str, lab: ConfigDict, generator: ConfigDict, image_size: int) -> str:
     """A hash of everything that determines a lab's generated data (changes => the lab is regenerated)."""
-    payload = json.dumps({"name": name, "lab": lab.to_dict(), "generator": generator.to_dict(),
-                          "image_size": image_size, "version": VERSION,
-                          "revision": GENERATOR_REVISION}, sort_keys=True, default=list)
+    payload = json.dumps(
+        {
+            "name": name,
+            "lab": lab.to_dict(),
+            "generator": generator.to_dict(),
+            "image_size": image_size,
+            "version": VERSION,
+            "revision": GENERATOR_REVISION,
+        },
+        sort_keys=True,
+        default=list,
+    )
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 
@@ -89,21 +120,29 @@ def lab_episodes(name: str, lab: ConfigDict, generator: ConfigDict, image_size: 
 
 def _write_lab(name: str, lab: ConfigDict, data_config: ConfigDict, fingerprint: str, data_dir: Path) -> None:
     """Write one lab's RLDS dataset to `data_dir/name/VERSION` atomically."""
-    splits = {split: lab_episodes(name, lab, data_config.generator, data_config.image_size, split)
-              for split in ("train", "val")}
+    splits = {
+        split: lab_episodes(name, lab, data_config.generator, data_config.image_size, split)
+        for split in ("train", "val")
+    }
     with tempfile.TemporaryDirectory(dir=data_dir, prefix=f".tmp_{name}_") as tmp:
         builder = tfds.dataset_builders.AdhocBuilder(
-            name=name, version=VERSION, features=episode_features(data_config.image_size),
-            split_datasets={split: [(f"{split}_{i}", _rlds_episode(e, i, name)) for i, e in enumerate(eps)]
-                            for split, eps in splits.items()},
-            data_dir=tmp, disable_shuffling=True,  # keep episodes in generation order
+            name=name,
+            version=VERSION,
+            features=episode_features(data_config.image_size),
+            split_datasets={
+                split: [(f"{split}_{i}", _rlds_episode(e, i, name)) for i, e in enumerate(eps)]
+                for split, eps in splits.items()
+            },
+            data_dir=tmp,
+            disable_shuffling=True,  # keep episodes in generation order
             description=f"mosvla_jax generated lab '{name}': {json.dumps(lab.to_dict(), default=list)}",
         )
         with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
             builder.download_and_prepare()
         built = Path(tmp) / name / VERSION
-        (built / FINGERPRINT_FILE).write_text(json.dumps({"fingerprint": fingerprint, "lab": lab.to_dict()},
-                                                         default=list, indent=1))
+        (built / FINGERPRINT_FILE).write_text(
+            json.dumps({"fingerprint": fingerprint, "lab": lab.to_dict()}, default=list, indent=1)
+        )
         target = data_dir / name / VERSION
         if target.exists():
             shutil.rmtree(target)
@@ -130,8 +169,10 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
     """
     real = sorted(n for n, lab in data_config.labs.items() if "rotation_deg" not in lab)
     if real:
-        raise InvalidInputError(f"config.data.labs names datasets that are not generated labs ({real[:4]}...): they "
-                                "are real RLDS datasets; point config.data.data_dir at their TFDS data_dir instead")
+        raise InvalidInputError(
+            f"config.data.labs names datasets that are not generated labs ({real[:4]}...): they "
+            "are real RLDS datasets; point config.data.data_dir at their TFDS data_dir instead"
+        )
     root = Path(data_dir or data_config.data_dir)
     root.mkdir(parents=True, exist_ok=True)
     todo = []

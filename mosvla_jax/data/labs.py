@@ -26,16 +26,32 @@ from ml_collections import ConfigDict
 _NEUTRAL = (1.0, 1.0, 1.0)
 
 
-def lab(*, rotation_deg: float = 0.0, mirror_x: bool = False, gain: float = 1.0,
-        gripper_inverted: bool = False, tint: tuple[float, float, float] = _NEUTRAL,
-        camera_shift: tuple[int, int] = (0, 0), action_noise: float = 0.05, held_out: bool = False,
-        weight: float = 1.0) -> ConfigDict:
+def lab(
+    *,
+    rotation_deg: float = 0.0,
+    mirror_x: bool = False,
+    gain: float = 1.0,
+    gripper_inverted: bool = False,
+    tint: tuple[float, float, float] = _NEUTRAL,
+    camera_shift: tuple[int, int] = (0, 0),
+    action_noise: float = 0.05,
+    held_out: bool = False,
+    weight: float = 1.0,
+) -> ConfigDict:
     """Return one lab's ConfigDict with the fields documented in this module."""
-    return ConfigDict(dict(
-        held_out=held_out, weight=weight, rotation_deg=float(rotation_deg), mirror_x=mirror_x,
-        gain=float(gain), gripper_inverted=gripper_inverted, tint=tuple(float(t) for t in tint),
-        camera_shift=tuple(int(s) for s in camera_shift), action_noise=float(action_noise),
-    ))
+    return ConfigDict(
+        dict(
+            held_out=held_out,
+            weight=weight,
+            rotation_deg=float(rotation_deg),
+            mirror_x=mirror_x,
+            gain=float(gain),
+            gripper_inverted=gripper_inverted,
+            tint=tuple(float(t) for t in tint),
+            camera_shift=tuple(int(s) for s in camera_shift),
+            action_noise=float(action_noise),
+        )
+    )
 
 
 def default_labs() -> ConfigDict:
@@ -45,17 +61,20 @@ def default_labs() -> ConfigDict:
     (an unseen rotation angle and gain is a linear combination of seen ones); `heldout_mirror` does not
     (a reflection is not a combination of rotations).
     """
-    return ConfigDict(dict(
-        lab_rot000_g10=lab(rotation_deg=0, gain=1.0),
-        lab_rot090_g10_inv=lab(rotation_deg=90, gain=1.0, gripper_inverted=True),
-        lab_rot180_g06=lab(rotation_deg=180, gain=0.6),
-        lab_rot270_g06_inv=lab(rotation_deg=270, gain=0.6, gripper_inverted=True),
-        lab_rot000_g06_inv=lab(rotation_deg=0, gain=0.6, gripper_inverted=True),
-        lab_rot090_g06=lab(rotation_deg=90, gain=0.6),
-        lab_rot180_g10_inv=lab(rotation_deg=180, gain=1.0, gripper_inverted=True),
-        lab_rot270_g10=lab(rotation_deg=270, gain=1.0),
-        heldout_rot45=lab(rotation_deg=45, gain=0.8, held_out=True),
-        heldout_rot135_inverted=lab(rotation_deg=135, gain=1.0, gripper_inverted=True, tint=(0.95, 1.0, 0.9),
-                                    held_out=True),
-        heldout_mirror=lab(rotation_deg=0, mirror_x=True, gain=1.0, camera_shift=(1, -1), held_out=True),
-    ))
+    return ConfigDict(
+        dict(
+            lab_rot000_g10=lab(rotation_deg=0, gain=1.0),
+            lab_rot090_g10_inv=lab(rotation_deg=90, gain=1.0, gripper_inverted=True),
+            lab_rot180_g06=lab(rotation_deg=180, gain=0.6),
+            lab_rot270_g06_inv=lab(rotation_deg=270, gain=0.6, gripper_inverted=True),
+            lab_rot000_g06_inv=lab(rotation_deg=0, gain=0.6, gripper_inverted=True),
+            lab_rot090_g06=lab(rotation_deg=90, gain=0.6),
+            lab_rot180_g10_inv=lab(rotation_deg=180, gain=1.0, gripper_inverted=True),
+            lab_rot270_g10=lab(rotation_deg=270, gain=1.0),
+            heldout_rot45=lab(rotation_deg=45, gain=0.8, held_out=True),
+            heldout_rot135_inverted=lab(
+                rotation_deg=135, gain=1.0, gripper_inverted=True, tint=(0.95, 1.0, 0.9), held_out=True
+            ),
+            heldout_mirror=lab(rotation_deg=0, mirror_x=True, gain=1.0, camera_shift=(1, -1), held_out=True),
+        )
+    )

@@ -39,10 +39,21 @@ def train_prompt_tokenizer(instructions: list[str], vocab_size: int) -> bytes:
     prompts = [build_prompt(i) for i in sorted(set(instructions))]
     model = io.BytesIO()
     spm.SentencePieceTrainer.train(
-        sentence_iterator=iter(prompts * 16), model_writer=model, vocab_size=vocab_size, model_type="bpe",
-        byte_fallback=True, hard_vocab_limit=False, character_coverage=1.0, normalization_rule_name="identity",
-        remove_extra_whitespaces=False, pad_id=PAD_ID, bos_id=BOS_ID, eos_id=EOS_ID, unk_id=UNK_ID,
-        num_threads=1, minloglevel=2,
+        sentence_iterator=iter(prompts * 16),
+        model_writer=model,
+        vocab_size=vocab_size,
+        model_type="bpe",
+        byte_fallback=True,
+        hard_vocab_limit=False,
+        character_coverage=1.0,
+        normalization_rule_name="identity",
+        remove_extra_whitespaces=False,
+        pad_id=PAD_ID,
+        bos_id=BOS_ID,
+        eos_id=EOS_ID,
+        unk_id=UNK_ID,
+        num_threads=1,
+        minloglevel=2,
     )
     return model.getvalue()
 
@@ -80,7 +91,7 @@ class Tokenizer:
 
     def encode(self, text: str) -> list[int]:
         """Return `[bos] + ids` of `text`."""
-        return [self.bos_id] + self._sp.encode(text)
+        return [self.bos_id, *self._sp.encode(text)]
 
     def encode_for_inference(self, text: str) -> list[int]:
         """`encode`, then OpenVLA's inference rule (`openvla_inference_tokens`) when the vocabulary has "▁"."""
@@ -100,11 +111,10 @@ def openvla_inference_tokens(ids: list[int], empty_piece_id: int = OPENVLA_EMPTY
     `Tokenizer.empty_piece_id`, or call `Tokenizer.encode_for_inference`. Returns a new list.
     """
     ids = list(ids)
-    return ids if ids and ids[-1] == empty_piece_id else ids + [int(empty_piece_id)]
+    return ids if ids and ids[-1] == empty_piece_id else [*ids, int(empty_piece_id)]
 
 
-def tokenize_prompts(instructions: list[str], tokenizer: Tokenizer, max_tokens: int
-                     ) -> tuple[np.ndarray, np.ndarray]:
+def tokenize_prompts(instructions: list[str], tokenizer: Tokenizer, max_tokens: int) -> tuple[np.ndarray, np.ndarray]:
     """Tokenise the prompts of `instructions`, right-padded to `max_tokens`.
 
     Returns:
@@ -117,8 +127,10 @@ def tokenize_prompts(instructions: list[str], tokenizer: Tokenizer, max_tokens: 
     for row, instruction in enumerate(instructions):
         ids = tokenizer.encode(build_prompt(instruction))
         if len(ids) > max_tokens:
-            raise InvalidInputError(f"the prompt for {instruction!r} has {len(ids)} tokens, more than "
-                             f"data.max_prompt_tokens={max_tokens}; raise data.max_prompt_tokens")
+            raise InvalidInputError(
+                f"the prompt for {instruction!r} has {len(ids)} tokens, more than "
+                f"data.max_prompt_tokens={max_tokens}; raise data.max_prompt_tokens"
+            )
         tokens[row, : len(ids)] = ids
         mask[row, : len(ids)] = True
     return tokens, mask

@@ -16,8 +16,10 @@ def require_data_dir(data_dir: str | Path) -> Path:
     """Return `data_dir` as a Path; raise DataNotFoundError (saying how to fill it) if it is missing or empty."""
     root = Path(data_dir)
     if not root.is_dir() or not any(root.iterdir()):
-        raise DataNotFoundError(f"data directory {str(root)!r} is missing or empty; {GENERATE_HINT}, "
-                                "or point config.data.data_dir at a TFDS data_dir")
+        raise DataNotFoundError(
+            f"data directory {str(root)!r} is missing or empty; {GENERATE_HINT}, "
+            "or point config.data.data_dir at a TFDS data_dir"
+        )
     return root
 
 
@@ -29,13 +31,17 @@ def dataset_path(data_dir: str | Path, name: str) -> Path:
     """
     root = require_data_dir(data_dir)
     folder = root / name
-    versions = sorted((p for p in folder.glob("*") if (p / "dataset_info.json").exists()),
-                      key=lambda p: tuple(int(x) if x.isdigit() else 0 for x in p.name.split(".")))
+    versions = sorted(
+        (p for p in folder.glob("*") if (p / "dataset_info.json").exists()),
+        key=lambda p: tuple(int(x) if x.isdigit() else 0 for x in p.name.split(".")),
+    )
     if not versions:
         present = sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
-        raise DataNotFoundError(f"no TFDS dataset {name!r} under {str(root)!r} (looked for "
-                                f"{str(folder)}/<version>/dataset_info.json); present: {present}. "
-                                f"For the default labs, {GENERATE_HINT}")
+        raise DataNotFoundError(
+            f"no TFDS dataset {name!r} under {str(root)!r} (looked for "
+            f"{folder!s}/<version>/dataset_info.json); present: {present}. "
+            f"For the default labs, {GENERATE_HINT}"
+        )
     return versions[-1]
 
 
@@ -52,11 +58,15 @@ def read_episodes(builder: tfds.core.DatasetBuilder, split: str) -> list[dict]:
       `ep["observation"]["image"]` (T, H, W, 3) uint8, `ep["language_instruction"]` (T,) bytes.
     """
     if split not in builder.info.splits:
-        raise DataNotFoundError(f"dataset {builder.name!r} has no split {split!r}; it has "
-                                f"{sorted(builder.info.splits)}")
+        raise DataNotFoundError(
+            f"dataset {builder.name!r} has no split {split!r}; it has {sorted(builder.info.splits)}"
+        )
     ds = builder.as_dataset(split=split, shuffle_files=False)
-    ds = ds.map(lambda episode: episode["steps"].batch(1 << 20).get_single_element(),
-                num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
+    ds = ds.map(
+        lambda episode: episode["steps"].batch(1 << 20).get_single_element(),
+        num_parallel_calls=tf.data.AUTOTUNE,
+        deterministic=True,
+    )
     return [_to_numpy(ep) for ep in tfds.as_numpy(ds)]
 
 

@@ -78,9 +78,13 @@ def sample_world(rng: np.random.Generator, task: int | None = None, target: int 
     blocks = np.concatenate([blocks_xy, np.zeros((3, 1))], axis=1)
     gripper = np.array([*rng.uniform(-0.9, 0.9, size=2), TRAVEL_Z, 1.0])
     drawn_target, drawn_task = int(rng.integers(3)), int(rng.integers(len(TASKS)))
-    return WorldState(gripper=gripper, blocks=blocks, held=-1,
-                      target=drawn_target if target is None else int(target),
-                      task=drawn_task if task is None else int(task))
+    return WorldState(
+        gripper=gripper,
+        blocks=blocks,
+        held=-1,
+        target=drawn_target if target is None else int(target),
+        task=drawn_task if task is None else int(task),
+    )
 
 
 def expert_action(world: WorldState) -> tuple[np.ndarray, bool]:
@@ -219,15 +223,24 @@ def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict
     shift = rng.integers(-generator.max_camera_shift, generator.max_camera_shift + 1, size=2)
     distractors = int(generator.get("distractors", 2))
     if not 0 <= distractors <= 2:
-        raise InvalidInputError(f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks "
-                                "besides the target that the camera shows)")
+        raise InvalidInputError(
+            f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks "
+            "besides the target that the camera shows)"
+        )
     camera_height = float(generator.get("camera_height", 0.0))
     if not (np.isfinite(camera_height) and camera_height >= 0):
-        raise InvalidInputError(f"config.data.generator.camera_height={camera_height} must be a finite number >= 0 "
-                                "(the gripper camera's height above the gripper; 0 = orthographic)")
-    return View(tint=tint * np.asarray(lab.tint, np.float32), camera_shift=shift + np.asarray(lab.camera_shift),
-                camera=camera, distractors=distractors, block_size=float(generator.get("block_size", 3.0)),
-                camera_height=camera_height)
+        raise InvalidInputError(
+            f"config.data.generator.camera_height={camera_height} must be a finite number >= 0 "
+            "(the gripper camera's height above the gripper; 0 = orthographic)"
+        )
+    return View(
+        tint=tint * np.asarray(lab.tint, np.float32),
+        camera_shift=shift + np.asarray(lab.camera_shift),
+        camera=camera,
+        distractors=distractors,
+        block_size=float(generator.get("block_size", 3.0)),
+        camera_height=camera_height,
+    )
 
 
 def render(world: WorldState, size: int, view: View) -> np.ndarray:
@@ -261,7 +274,7 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
         else:
             patch[...] = color
 
-    shown = [i for i in range(3) if i != world.target][:view.distractors] + [world.target]
+    shown = [*[i for i in range(3) if i != world.target][: view.distractors], world.target]
     # lifted blocks drawn last; at equal height the instructed block is drawn last, so it is never hidden
     order = sorted(shown, key=lambda i: world.blocks[i, 2])
     for i in order:

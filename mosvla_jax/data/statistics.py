@@ -17,10 +17,19 @@ def action_statistics(actions: np.ndarray, num_trajectories: int) -> dict[str, n
       default interpolation), plus "num_transitions" and "num_trajectories".
     """
     a = np.asarray(actions, np.float64)
-    stats = {"mean": a.mean(0), "std": a.std(0), "min": a.min(0), "max": a.max(0),
-             "q01": np.quantile(a, 0.01, axis=0), "q99": np.quantile(a, 0.99, axis=0)}
-    return {**{k: v.astype(np.float32) for k, v in stats.items()}, "num_transitions": len(a),
-            "num_trajectories": int(num_trajectories)}
+    stats = {
+        "mean": a.mean(0),
+        "std": a.std(0),
+        "min": a.min(0),
+        "max": a.max(0),
+        "q01": np.quantile(a, 0.01, axis=0),
+        "q99": np.quantile(a, 0.99, axis=0),
+    }
+    return {
+        **{k: v.astype(np.float32) for k, v in stats.items()},
+        "num_transitions": len(a),
+        "num_trajectories": int(num_trajectories),
+    }
 
 
 def normalize_bounds_q99(actions: Any, stats: dict, mask: Any, xp: Any = np) -> Any:

@@ -5,8 +5,8 @@ import os
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("TF_ENABLE_ONEDNN_OPTS", "0")  # TF only decodes and resizes here; skip its oneDNN banner
 
-import tensorflow as tf  # noqa: E402
-import tensorflow_datasets as tfds  # noqa: E402
+import tensorflow as tf
+import tensorflow_datasets as tfds
 
 tf.config.set_visible_devices([], "GPU")
 tf.get_logger().setLevel("ERROR")

@@ -34,7 +34,7 @@ class CalibrationSet:
 
     @property
     def name(self) -> str:
-        """"one_shot", "demos<N>" or "samples<N>" (the calibration column of results.csv)."""
+        """ "one_shot", "demos<N>" or "samples<N>" (the calibration column of results.csv)."""
         if self.demos:
             return "one_shot" if self.demos == 1 else f"demos{self.demos}"
         return f"samples{self.samples}"
@@ -43,10 +43,10 @@ class CalibrationSet:
 def calibration_sets(demo_counts: tuple[int, ...], sample_counts: tuple[int, ...]) -> list[CalibrationSet]:
     """The calibration sets of `config.eval.demo_counts` and `config.eval.sample_counts`, in that order."""
     if any(int(n) < 1 for n in (*demo_counts, *sample_counts)):
-        raise InvalidInputError(f"eval.demo_counts and eval.sample_counts must be positive, got {demo_counts} and "
-                         f"{sample_counts}")
-    return [CalibrationSet(demos=int(n)) for n in demo_counts] + [CalibrationSet(samples=int(n))
-                                                                    for n in sample_counts]
+        raise InvalidInputError(
+            f"eval.demo_counts and eval.sample_counts must be positive, got {demo_counts} and {sample_counts}"
+        )
+    return [CalibrationSet(demos=int(n)) for n in demo_counts] + [CalibrationSet(samples=int(n)) for n in sample_counts]
 
 
 def episode_tasks(episode_ids: np.ndarray, frame_tasks: list[str]) -> list[str]:
@@ -55,8 +55,15 @@ def episode_tasks(episode_ids: np.ndarray, frame_tasks: list[str]) -> list[str]:
     return [frame_tasks[i] for i in first]
 
 
-def draw_calibration(name: str, episode_ids: np.ndarray, tasks: list[str], calibration: CalibrationSet, draw: int,
-                     seed: int, min_steps: int = 1) -> tuple[np.ndarray, np.ndarray, str | None]:
+def draw_calibration(
+    name: str,
+    episode_ids: np.ndarray,
+    tasks: list[str],
+    calibration: CalibrationSet,
+    draw: int,
+    seed: int,
+    min_steps: int = 1,
+) -> tuple[np.ndarray, np.ndarray, str | None]:
     """Draw `draw` (0, 1, ...) of one calibration set from a dataset's training split.
 
     Args:
@@ -84,8 +91,15 @@ def draw_calibration(name: str, episode_ids: np.ndarray, tasks: list[str], calib
     return indices, np.ones(len(indices), bool), task
 
 
-def fit_alpha(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, fit: str, table: np.ndarray,
-              prior_weight: float, solver: str) -> tuple[np.ndarray, float]:
+def fit_alpha(
+    basis: np.ndarray,
+    targets: np.ndarray,
+    mask: np.ndarray,
+    fit: str,
+    table: np.ndarray,
+    prior_weight: float,
+    solver: str,
+) -> tuple[np.ndarray, float]:
     """Fit one lab's coefficients.
 
     Args:
@@ -135,12 +149,13 @@ def unexplained_share(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, 
 JITTED_SOLVERS = ("lstsq", "irls")  # compiled per input shape; every demonstration has its own length
 
 
-def _pad_rows(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray
-              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _pad_rows(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pad (n, k, d_a), (n, d_a), (n,) with masked rows up to the next power of two (at least 16)."""
     n = len(mask)
     padded = max(16, 1 << max(n - 1, 0).bit_length())
     extra = padded - n
-    return (np.concatenate([basis, np.zeros((extra, *basis.shape[1:]), basis.dtype)]),
-            np.concatenate([targets, np.zeros((extra, *targets.shape[1:]), targets.dtype)]),
-            np.concatenate([np.asarray(mask, bool), np.zeros(extra, bool)]))
+    return (
+        np.concatenate([basis, np.zeros((extra, *basis.shape[1:]), basis.dtype)]),
+        np.concatenate([targets, np.zeros((extra, *targets.shape[1:]), targets.dtype)]),
+        np.concatenate([np.asarray(mask, bool), np.zeros(extra, bool)]),
+    )

@@ -17,12 +17,12 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from ml_collections import ConfigDict  # noqa: E402
-from tqdm import tqdm  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from ml_collections import ConfigDict
+from tqdm import tqdm
 
-from mosvla_jax.data.scene import (  # noqa: E402
+from mosvla_jax.data.scene import (
     ACTION_DIM,
     TASKS,
     View,
@@ -39,6 +39,7 @@ from mosvla_jax.data.scene import (  # noqa: E402
 
 # policy(images (B, S, S, 3) uint8, instructions (B,), worlds (B,)) -> actions (B, 7) in the lab's convention
 Policy = Callable[[np.ndarray, list[str], list[WorldState]], np.ndarray]
+
 
 def expert_policy(lab: ConfigDict, rng: np.random.Generator) -> Policy:
     """The scripted expert as a policy: `corrective_expert_action` per world, reported in the lab's convention
@@ -75,8 +76,9 @@ class Rollouts:
         return self.frames[index, : end + 1], bool(self.success[index])
 
 
-def sample_scenes(lab: ConfigDict, generator: ConfigDict, task: int, episodes: int, seed: int,
-                  lab_name: str = "") -> tuple[list[WorldState], list[View]]:
+def sample_scenes(
+    lab: ConfigDict, generator: ConfigDict, task: int, episodes: int, seed: int, lab_name: str = ""
+) -> tuple[list[WorldState], list[View]]:
     """The evaluation scenes of one (lab, task): `episodes` worlds with the task fixed and their views.
 
     Seeded by (seed, crc32 of `lab_name` or else of the task text, task), independent of the dataset's seeds.
@@ -90,8 +92,16 @@ def sample_scenes(lab: ConfigDict, generator: ConfigDict, task: int, episodes: i
     return worlds, views
 
 
-def rollout_lockstep(policy: Policy, worlds: list[WorldState], views: list[View], lab: ConfigDict,
-                     image_size: int, max_steps: int, record: bool = False, progress: bool = False) -> Rollouts:
+def rollout_lockstep(
+    policy: Policy,
+    worlds: list[WorldState],
+    views: list[View],
+    lab: ConfigDict,
+    image_size: int,
+    max_steps: int,
+    record: bool = False,
+    progress: bool = False,
+) -> Rollouts:
     """Run `policy` on the given scenes (modified in place), one batched policy call per step over the episodes
     still running. An episode ends at its first state where `task_success` holds (checked at the start and after
     every executed action) or after `max_steps` actions. Returns the Rollouts (frames only if `record`)."""
@@ -105,8 +115,9 @@ def rollout_lockstep(policy: Policy, worlds: list[WorldState], views: list[View]
     for t in range(1, max_steps + 1):
         if not running:
             break
-        actions = np.asarray(policy(current[running], [worlds[e].instruction for e in running],
-                                    [worlds[e] for e in running]), np.float64)
+        actions = np.asarray(
+            policy(current[running], [worlds[e].instruction for e in running], [worlds[e] for e in running]), np.float64
+        )
         if actions.shape != (len(running), ACTION_DIM):
             raise ValueError(f"policy returned shape {actions.shape}, expected {(len(running), ACTION_DIM)}")
         for action, e in zip(actions, running, strict=True):
@@ -122,13 +133,24 @@ def rollout_lockstep(policy: Policy, worlds: list[WorldState], views: list[View]
     stacked = None
     if frames is not None:
         stacked = np.stack([np.stack(f + [f[-1]] * (max_steps + 1 - len(f))) for f in frames])
-    return Rollouts(success=success, steps_to_success=steps, frames=stacked,
-                    instructions=[w.instruction for w in worlds])
+    return Rollouts(
+        success=success, steps_to_success=steps, frames=stacked, instructions=[w.instruction for w in worlds]
+    )
 
 
-def run_episodes(policy: Policy, lab: ConfigDict, generator: ConfigDict, image_size: int, task: int,
-                 episodes: int, seed: int, max_steps: int, record: bool = False, lab_name: str = "",
-                 progress: bool = False) -> Rollouts:
+def run_episodes(
+    policy: Policy,
+    lab: ConfigDict,
+    generator: ConfigDict,
+    image_size: int,
+    task: int,
+    episodes: int,
+    seed: int,
+    max_steps: int,
+    record: bool = False,
+    lab_name: str = "",
+    progress: bool = False,
+) -> Rollouts:
     """Closed-loop evaluation of `policy` on `episodes` fresh scenes of `task` (index into TASKS) in `lab`.
 
     Scenes come from `sample_scenes(lab, generator, task, episodes, seed, lab_name)` (pass the lab's name so labs
@@ -207,10 +229,17 @@ def filmstrip(strips: dict[str, tuple[np.ndarray, bool]], path: Path, title: str
     success or failure. `strips` maps method -> (episode frames (T, S, S, 3) uint8, success). The image is
     (160 * rows + 60) x (160 * frames + 160) pixels (height x width); frames are upscaled nearest-neighbour."""
     dpi, panel = 80, 2.0  # 160 px per frame
-    fig, axes = plt.subplots(len(strips), frames, squeeze=False, dpi=dpi,
-                             figsize=(panel * frames + panel, panel * len(strips) + 0.75))
-    fig.subplots_adjust(left=panel / (panel * frames + panel), right=1.0, bottom=0.0,
-                        top=1.0 - 0.75 / (panel * len(strips) + 0.75), wspace=0.05, hspace=0.05)
+    fig, axes = plt.subplots(
+        len(strips), frames, squeeze=False, dpi=dpi, figsize=(panel * frames + panel, panel * len(strips) + 0.75)
+    )
+    fig.subplots_adjust(
+        left=panel / (panel * frames + panel),
+        right=1.0,
+        bottom=0.0,
+        top=1.0 - 0.75 / (panel * len(strips) + 0.75),
+        wspace=0.05,
+        hspace=0.05,
+    )
     for row, (method, (episode, ok)) in enumerate(strips.items()):
         scale = max(1, 128 // episode.shape[1])
         for col, index in enumerate(np.linspace(0, len(episode) - 1, frames).round().astype(int)):
@@ -219,8 +248,9 @@ def filmstrip(strips: dict[str, tuple[np.ndarray, bool]], path: Path, title: str
             ax.set_xticks([])
             ax.set_yticks([])
             ax.text(0.03, 0.97, f"t={index}", transform=ax.transAxes, fontsize=7, color="white", va="top")
-        axes[row, 0].set_ylabel(f"{method}\n{'success' if ok else 'failure'}", fontsize=9,
-                                color="tab:green" if ok else "tab:red")
+        axes[row, 0].set_ylabel(
+            f"{method}\n{'success' if ok else 'failure'}", fontsize=9, color="tab:green" if ok else "tab:red"
+        )
     fig.suptitle(title, fontsize=10)
     fig.savefig(path, dpi=dpi)
     plt.close(fig)

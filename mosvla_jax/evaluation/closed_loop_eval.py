@@ -53,9 +53,18 @@ def model_policy(run: TrainedRun, tokenizer: Tokenizer, alphas: dict[int, np.nda
     return policy
 
 
-def run_lab(lab_name: str, lab: ConfigDict, generator: ConfigDict, image_size: int, policies: dict[str, Policy],
-            alphas: dict[str, tuple[dict[int, np.ndarray], list[np.ndarray]]], episodes: int, seed: int,
-            max_steps: int, record: bool) -> dict[str, list[Rollouts]]:
+def run_lab(
+    lab_name: str,
+    lab: ConfigDict,
+    generator: ConfigDict,
+    image_size: int,
+    policies: dict[str, Policy],
+    alphas: dict[str, tuple[dict[int, np.ndarray], list[np.ndarray]]],
+    episodes: int,
+    seed: int,
+    max_steps: int,
+    record: bool,
+) -> dict[str, list[Rollouts]]:
     """Roll out every method on `episodes` fresh scenes of each task of one lab.
 
     Args:
@@ -102,10 +111,17 @@ def episode_alphas(draws: np.ndarray, tasks: list, episodes: int) -> list[np.nda
     return per_task
 
 
-def closed_loop_for_lab(lab_name: str, held_out: bool, config: ConfigDict, mos: TrainedRun | None,
-                        baseline: TrainedRun | None, tokenizer: Tokenizer, one_shot: tuple[np.ndarray, list],
-                        samples: tuple[str, np.ndarray] | None, record: bool
-                        ) -> tuple[list[ClosedLoopRow], dict[str, list[Rollouts]]]:
+def closed_loop_for_lab(
+    lab_name: str,
+    held_out: bool,
+    config: ConfigDict,
+    mos: TrainedRun | None,
+    baseline: TrainedRun | None,
+    tokenizer: Tokenizer,
+    one_shot: tuple[np.ndarray, list],
+    samples: tuple[str, np.ndarray] | None,
+    record: bool,
+) -> tuple[list[ClosedLoopRow], dict[str, list[Rollouts]]]:
     """Closed-loop success of every method on one lab.
 
     Args:
@@ -136,10 +152,29 @@ def closed_loop_for_lab(lab_name: str, held_out: bool, config: ConfigDict, mos: 
         if samples is not None:
             name, alpha = samples
             add(f"mos_vla ({name})", mos, [np.tile(alpha, (episodes, 1))] * len(TASKS), mos.method, name)
-    rollouts = run_lab(lab_name, lab, config.data.generator, config.data.image_size, policies, alphas, episodes,
-                       seed, int(config.eval.closed_loop_max_steps), record)
-    rows = [ClosedLoopRow(dataset=lab_name, held_out=held_out, task=task_name(task), method=methods[label][0],
-                          calibration=methods[label][1], episodes=episodes,
-                          success_rate=float(np.mean(per_task[task].success)))
-            for label, per_task in rollouts.items() for task in range(len(TASKS))]
+    rollouts = run_lab(
+        lab_name,
+        lab,
+        config.data.generator,
+        config.data.image_size,
+        policies,
+        alphas,
+        episodes,
+        seed,
+        int(config.eval.closed_loop_max_steps),
+        record,
+    )
+    rows = [
+        ClosedLoopRow(
+            dataset=lab_name,
+            held_out=held_out,
+            task=task_name(task),
+            method=methods[label][0],
+            calibration=methods[label][1],
+            episodes=episodes,
+            success_rate=float(np.mean(per_task[task].success)),
+        )
+        for label, per_task in rollouts.items()
+        for task in range(len(TASKS))
+    ]
     return rows, rollouts

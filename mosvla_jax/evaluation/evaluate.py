@@ -44,9 +44,13 @@ def run_labels(methods: list[str], workdirs: list[str | Path]) -> list[str]:
     return [m if methods.count(m) == 1 else f"{m}:{p}" for m, p in zip(methods, paths, strict=True)]
 
 
-def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CALIBRATIONS,
-                  datasets: list[str] | None = None, data_dir: str | None = None, closed_loop: bool = False
-                  ) -> Evaluation:
+def evaluate_runs(
+    workdirs: list[str | Path],
+    calibrations: tuple[str, ...] = CALIBRATIONS,
+    datasets: list[str] | None = None,
+    data_dir: str | None = None,
+    closed_loop: bool = False,
+) -> Evaluation:
     """Score each run on each dataset.
 
     MoS-VLA: every calibration set of `config.eval` (demonstration sets if "one_shot" is in `calibrations`,
@@ -64,8 +68,10 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
         if calibration not in CALIBRATIONS:
             raise InvalidInputError(f"unknown calibration {calibration!r}; choose from {CALIBRATIONS}")
     if closed_loop and "one_shot" not in calibrations:
-        raise InvalidInputError("closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
-                         "(--calibration both or one_shot)")
+        raise InvalidInputError(
+            "closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
+            "(--calibration both or one_shot)"
+        )
     runs = [load_trained_run(w, data_dir=data_dir) for w in workdirs]
     labels = run_labels([r.method for r in runs], workdirs)
     for run in runs:
@@ -97,8 +103,10 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
                 rows.append(dataclasses.replace(baseline_row(run, name, held_out, lab), run=label))
                 continue
             ev = run.config.eval
-            sets = calibration_sets(tuple(ev.demo_counts) if "one_shot" in calibrations else (),
-                                    tuple(ev.sample_counts) if "samples" in calibrations else ())
+            sets = calibration_sets(
+                tuple(ev.demo_counts) if "one_shot" in calibrations else (),
+                tuple(ev.sample_counts) if "samples" in calibrations else (),
+            )
             for fit in dict.fromkeys((ev.fit, *ev.ablation_fits)):
                 for calibration in sets:
                     draws = ev.draws if calibration.demos else ev.sample_draws
@@ -107,13 +115,26 @@ def evaluate_runs(workdirs: list[str | Path], calibrations: tuple[str, ...] = CA
                     if fit == ev.fit and run is mos:
                         adapted[calibration.name] = result
         if closed_loop and "one_shot" in adapted:
-            largest = max((a for a in adapted.values() if a.calibration.samples), default=None,
-                          key=lambda a: a.calibration.samples)
+            largest = max(
+                (a for a in adapted.values() if a.calibration.samples),
+                default=None,
+                key=lambda a: a.calibration.samples,
+            )
             samples = None if largest is None else (largest.calibration.name, largest.alphas[0])
-            demos = adapt(mos, mos_lab, CalibrationSet(demos=1), mos.config.eval.fit,
-                          closed_loop_demo_draws(loop_config))  # one demonstration per episode
-            lab_rows, rollouts = closed_loop_for_lab(name, held_out, loop_config, mos, baseline, tokenizer,
-                                                     (demos.alphas, demos.tasks), samples, record=held_out)
+            demos = adapt(
+                mos, mos_lab, CalibrationSet(demos=1), mos.config.eval.fit, closed_loop_demo_draws(loop_config)
+            )  # one demonstration per episode
+            lab_rows, rollouts = closed_loop_for_lab(
+                name,
+                held_out,
+                loop_config,
+                mos,
+                baseline,
+                tokenizer,
+                (demos.alphas, demos.tasks),
+                samples,
+                record=held_out,
+            )
             loop_rows += lab_rows
             if held_out:
                 recorded[name] = rollouts

@@ -70,17 +70,23 @@ class LabBasis:
         if len(val) > run.config.eval.max_val_samples:
             rng = np.random.default_rng([run.config.seed + 1, 7])
             scored = np.sort(rng.choice(len(val), run.config.eval.max_val_samples, replace=False))
-        return cls(train=train, train_basis=evaluate_basis(run.basis, train, np.arange(len(train)), size),
-                   train_tasks=episode_tasks(train.episode_ids, list(frame_tasks(train))),
-                   val_basis=evaluate_basis(run.basis, val, scored, size), val_actions=val.actions[scored],
-                   val_tasks=frame_tasks(val)[scored])
+        return cls(
+            train=train,
+            train_basis=evaluate_basis(run.basis, train, np.arange(len(train)), size),
+            train_tasks=episode_tasks(train.episode_ids, list(frame_tasks(train))),
+            val_basis=evaluate_basis(run.basis, val, scored, size),
+            val_actions=val.actions[scored],
+            val_tasks=frame_tasks(val)[scored],
+        )
 
     def val_l1(self, alpha: np.ndarray, task: str | None = None) -> float:
         """Mean |alpha . g(s) - y| over the scored val frames (of `task` only, when given) and action dims."""
         rows = np.flatnonzero(self.val_tasks == task) if task is not None else np.arange(len(self.val_actions))
         if len(rows) == 0:
-            raise InvalidInputError(f"{self.train.name}: the val split has no episode of task {task!r}; generate more "
-                             "val episodes (config.data.generator.val_episodes)")
+            raise InvalidInputError(
+                f"{self.train.name}: the val split has no episode of task {task!r}; generate more "
+                "val episodes (config.data.generator.val_episodes)"
+            )
         predictions = np.asarray(combine(alpha, self.val_basis[rows]))
         return float(np.mean(np.abs(predictions - self.val_actions[rows])))
 
@@ -104,32 +110,64 @@ def adapt(run: TrainedRun, lab: LabBasis, calibration: CalibrationSet, fit: str,
     seed = run.config.seed + 1  # a different draw from the training buffers
     alphas, tasks, l1s, residuals, unexplained, used = [], [], [], [], [], []
     for draw in range(draws):
-        indices, mask, task = draw_calibration(lab.train.name, lab.train.episode_ids, lab.train_tasks, calibration,
-                                               draw, seed, run.config.eval.one_shot_min_steps)
-        alpha, residual = fit_alpha(lab.train_basis[indices], lab.train.actions[indices], mask, fit,
-                                    run.coefficients, run.config.eval.prior_weight, run.config.calibration.solver)
+        indices, mask, task = draw_calibration(
+            lab.train.name,
+            lab.train.episode_ids,
+            lab.train_tasks,
+            calibration,
+            draw,
+            seed,
+            run.config.eval.one_shot_min_steps,
+        )
+        alpha, residual = fit_alpha(
+            lab.train_basis[indices],
+            lab.train.actions[indices],
+            mask,
+            fit,
+            run.coefficients,
+            run.config.eval.prior_weight,
+            run.config.calibration.solver,
+        )
         alphas.append(alpha)
         tasks.append(task)
         l1s.append(lab.val_l1(alpha, task))
         residuals.append(residual)
         unexplained.append(unexplained_share(lab.train_basis[indices], lab.train.actions[indices], mask, alpha))
         used.append(int(mask.sum()))
-    return Adapted(calibration, fit, np.stack(alphas), tasks, np.asarray(l1s), np.asarray(residuals),
-                   np.asarray(unexplained), int(np.median(used)))
+    return Adapted(
+        calibration,
+        fit,
+        np.stack(alphas),
+        tasks,
+        np.asarray(l1s),
+        np.asarray(residuals),
+        np.asarray(unexplained),
+        int(np.median(used)),
+    )
 
 
 def result_row(name: str, held_out: bool, method: str, adapted: Adapted) -> ResultRow:
     """The results.csv line of one calibration set: median and quartiles over its draws."""
     q25, median, q75 = np.percentile(adapted.l1s, [25, 50, 75])
-    return ResultRow(dataset=name, held_out=held_out, method=method, calibration=adapted.calibration.name,
-                     num_calib=adapted.num_calib, l1=float(median), l1_q25=float(q25), l1_q75=float(q75),
-                     draws=len(adapted.l1s), fit=adapted.fit,
-                     relative_residual=float(np.median(adapted.residuals)),
-                     unexplained=float(np.median(adapted.unexplained)))
+    return ResultRow(
+        dataset=name,
+        held_out=held_out,
+        method=method,
+        calibration=adapted.calibration.name,
+        num_calib=adapted.num_calib,
+        l1=float(median),
+        l1_q25=float(q25),
+        l1_q75=float(q75),
+        draws=len(adapted.l1s),
+        fit=adapted.fit,
+        relative_residual=float(np.median(adapted.residuals)),
+        unexplained=float(np.median(adapted.unexplained)),
+    )
 
 
 def baseline_row(run: TrainedRun, name: str, held_out: bool, lab: LabBasis) -> ResultRow:
     """The single-head baseline has no coefficients (alpha = [1]): one row, scored on the whole val split."""
     l1 = lab.val_l1(np.ones(run.coefficients.shape[1], np.float32))
-    return ResultRow(dataset=name, held_out=held_out, method=run.method, calibration="none", num_calib=0, l1=l1,
-                     l1_q25=l1, l1_q75=l1)
+    return ResultRow(
+        dataset=name, held_out=held_out, method=run.method, calibration="none", num_calib=0, l1=l1, l1_q25=l1, l1_q75=l1
+    )

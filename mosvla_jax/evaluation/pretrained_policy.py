@@ -33,8 +33,10 @@ from mosvla_jax.models.token_actions import predict_actions
 def check_instructions(instructions: list[str]) -> None:
     """Raise InvalidInputError unless `instructions` is a non-empty list (or tuple) of strings."""
     if isinstance(instructions, str | bytes):
-        raise InvalidInputError(f"instructions must be a list of strings, one per image, got the bare string "
-                                f"{instructions!r}; wrap it: [{instructions!r}]")
+        raise InvalidInputError(
+            f"instructions must be a list of strings, one per image, got the bare string "
+            f"{instructions!r}; wrap it: [{instructions!r}]"
+        )
     if not isinstance(instructions, list | tuple) or not all(isinstance(i, str) for i in instructions):
         raise InvalidInputError(f"instructions must be a list of strings, got {type(instructions).__name__}")
     if not instructions:
@@ -56,11 +58,12 @@ def preprocess_images(images: np.ndarray, size: int) -> np.ndarray:
             raise InvalidInputError("images hold NaN or inf values")
         low, high = float(images.min()), float(images.max())
         if low < 0.0 or high > 1.0:
-            raise InvalidInputError(f"float images must lie in [0, 1], got values in [{low:.3g}, {high:.3g}]; "
-                                    "pass uint8 images, or divide by 255")
+            raise InvalidInputError(
+                f"float images must lie in [0, 1], got values in [{low:.3g}, {high:.3g}]; "
+                "pass uint8 images, or divide by 255"
+            )
         images = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
-    out = [np.asarray(Image.fromarray(im).resize((size, size), Image.BICUBIC), np.float32) / 255.0
-           for im in images]
+    out = [np.asarray(Image.fromarray(im).resize((size, size), Image.BICUBIC), np.float32) / 255.0 for im in images]
     return np.stack(out)
 
 
@@ -79,8 +82,9 @@ class PretrainedPolicy:
         dtype ("bfloat16" for the 7B on an accelerator)."""
         model, info = load_pretrained(checkpoint_dir, dtype=dtype)
         facts = info.openvla
-        action_tokenizer = ActionTokenizer(vocab_size=int(facts["action_vocab_size"]),
-                                           n_bins=int(facts.get("n_action_bins", 256)))
+        action_tokenizer = ActionTokenizer(
+            vocab_size=int(facts["action_vocab_size"]), n_bins=int(facts.get("n_action_bins", 256))
+        )
         return cls(model, info, Tokenizer(info.tokenizer_path), action_tokenizer)
 
     def prompt_tokens(self, instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -106,20 +110,19 @@ class PretrainedPolicy:
         (B, 7, llm width) float32."""
         return np.asarray(self.model.action_hidden_states(*self._inputs(images, instructions)), np.float32)
 
-    def predict_action(self, images: np.ndarray, instructions: list[str], unnorm_key: str | None = None
-                       ) -> np.ndarray:
+    def predict_action(self, images: np.ndarray, instructions: list[str], unnorm_key: str | None = None) -> np.ndarray:
         """OpenVLA's predict_action: images (B, H, W, 3) uint8 and B instructions -> (B, 7) float32 actions,
         un-normalised with the statistics of dataset `unnorm_key` (optional when the checkpoint has one)."""
-        normalized = np.asarray(predict_actions(self.model, *self._inputs(images, instructions),
-                                                self.action_tokenizer))
+        normalized = np.asarray(predict_actions(self.model, *self._inputs(images, instructions), self.action_tokenizer))
         stats = self.info.statistics
         if unnorm_key is None:
             if len(stats) != 1:
                 raise InvalidInputError(f"the checkpoint has statistics for {sorted(stats)}; pass unnorm_key")
             unnorm_key = next(iter(stats))
         if unnorm_key not in stats:
-            raise InvalidInputError(f"unnorm_key {unnorm_key!r} is not in the checkpoint's statistics; choose one "
-                                    f"of {sorted(stats)}")
+            raise InvalidInputError(
+                f"unnorm_key {unnorm_key!r} is not in the checkpoint's statistics; choose one of {sorted(stats)}"
+            )
         action = stats[unnorm_key]["action"]
         mask = np.asarray(action.get("mask", [True] * (len(action["q01"]) - 1) + [False]), bool)
         return unnormalize_bounds_q99(normalized, action, mask)

@@ -10,10 +10,10 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
 
-from mosvla_jax.evaluation.closed_loop import (  # noqa: E402
+from mosvla_jax.evaluation.closed_loop import (
     ClosedLoopRow,
     Rollouts,
     closed_loop_markdown,
@@ -21,10 +21,23 @@ from mosvla_jax.evaluation.closed_loop import (  # noqa: E402
     variant_label,
     write_closed_loop_csv,
 )
-from mosvla_jax.evaluation.l1_table import ResultRow  # noqa: E402
+from mosvla_jax.evaluation.l1_table import ResultRow
 
-COLUMNS = ("dataset", "held_out", "method", "run", "calibration", "num_calib", "l1", "l1_q25", "l1_q75", "draws", "fit",
-           "relative_residual", "unexplained")
+COLUMNS = (
+    "dataset",
+    "held_out",
+    "method",
+    "run",
+    "calibration",
+    "num_calib",
+    "l1",
+    "l1_q25",
+    "l1_q75",
+    "draws",
+    "fit",
+    "relative_residual",
+    "unexplained",
+)
 TABLE_CALIBRATIONS = ("samples512", "one_shot", "none")  # the columns of the main table, when present
 
 
@@ -55,7 +68,7 @@ def write_csv(rows: list[ResultRow], path: Path) -> None:
 def largest_sample_set(calibrations) -> str | None:
     """The "samples<N>" name with the largest N among `calibrations` (names such as "one_shot"), or None."""
     samples = [c for c in calibrations if c.startswith("samples")]
-    return max(samples, key=lambda c: int(c[len("samples"):])) if samples else None
+    return max(samples, key=lambda c: int(c[len("samples") :])) if samples else None
 
 
 def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None = TABLE_CALIBRATIONS) -> str:
@@ -73,14 +86,16 @@ def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None =
     fitted = {(r.dataset, r.calibration): r for r in rows if r.fit != "none"}
     present = {c for _, c in fitted}
     diagnosed = [c for c in ("one_shot", largest_sample_set(present)) if c in present]
-    header = [*variants, *(["one-shot residual"] if "one_shot" in diagnosed else []),
-              *(f"unexplained ({c})" for c in diagnosed)]
+    header = [
+        *variants,
+        *(["one-shot residual"] if "one_shot" in diagnosed else []),
+        *(f"unexplained ({c})" for c in diagnosed),
+    ]
     lines = ["| dataset | held out | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
     for name in datasets:
         cells = [f"{value[(name, v)]:.4f}" if (name, v) in value else "" for v in variants]
         if "one_shot" in diagnosed:
-            cells.append(f"{fitted[(name, 'one_shot')].relative_residual:.3f}" if (name, "one_shot") in fitted
-                         else "")
+            cells.append(f"{fitted[(name, 'one_shot')].relative_residual:.3f}" if (name, "one_shot") in fitted else "")
         cells += [f"{fitted[(name, c)].unexplained:.3f}" if (name, c) in fitted else "" for c in diagnosed]
         lines.append(f"| {name} | {'yes' if held[name] else 'no'} | " + " | ".join(cells) + " |")
     for label, keep in (("mean (training labs)", False), ("mean (held-out labs)", True)):
@@ -99,8 +114,11 @@ def fit_ablation_table(rows: list[ResultRow]) -> str:
     mos = [r for r in rows if r.fit != "none"]
     keys = list(dict.fromkeys((r.run, r.calibration, r.fit) for r in mos))
     several = len({r.run for r in mos}) > 1
-    lines = [f"| {'run | ' if several else ''}calibration | fit | training labs | held-out labs (in span) | "
-             "heldout_mirror |", "|---|---|---|---|---|" + ("---|" if several else "")]
+    lines = [
+        f"| {'run | ' if several else ''}calibration | fit | training labs | held-out labs (in span) | "
+        "heldout_mirror |",
+        "|---|---|---|---|---|" + ("---|" if several else ""),
+    ]
     for run, calibration, fit in keys:
         group = [r for r in mos if (r.run, r.calibration, r.fit) == (run, calibration, fit)]
         train = [r.l1 for r in group if not r.held_out]
@@ -123,8 +141,14 @@ def calibration_plot(rows: list[ResultRow], path: Path) -> None:
         lab = sorted((r for r in mos if r.dataset == name), key=lambda r: r.num_calib)
         held = lab[0].held_out
         x = [r.num_calib for r in lab]
-        ax.plot(x, [r.l1 for r in lab], marker="o", lw=2.0 if held else 0.8, color=color,
-                label=f"{name}{' (held out)' if held else ''}")
+        ax.plot(
+            x,
+            [r.l1 for r in lab],
+            marker="o",
+            lw=2.0 if held else 0.8,
+            color=color,
+            label=f"{name}{' (held out)' if held else ''}",
+        )
         if held:
             ax.fill_between(x, [r.l1_q25 for r in lab], [r.l1_q75 for r in lab], color=color, alpha=0.15)
             if name in base:
@@ -154,8 +178,7 @@ def bar_chart(rows: list[ResultRow], path: Path) -> None:
     for j, variant in enumerate(variants):
         heights = [value.get((n, variant), np.nan) for n in datasets]
         ax.bar(x - 0.4 + width * (j + 0.5), heights, width, label=variant, zorder=2)
-    ax.set_xticks(x, [f"{n}\n(held out)" if held[n] else n for n in datasets], rotation=60, ha="right",
-                  fontsize=7)
+    ax.set_xticks(x, [f"{n}\n(held out)" if held[n] else n for n in datasets], rotation=60, ha="right", fontsize=7)
     ax.set_ylabel("mean L1 action error (val)")
     ax.set_title("Action error per lab: lower is better; shaded = held out")
     ax.legend(fontsize=8)
@@ -164,19 +187,34 @@ def bar_chart(rows: list[ResultRow], path: Path) -> None:
     plt.close(fig)
 
 
-def write_report(rows: list[ResultRow], output_dir: Path, fit: str = "lad",
-                 closed_loop: list[ClosedLoopRow] | None = None,
-                 rollouts: dict[str, dict[str, list[Rollouts]]] | None = None) -> dict[str, Path]:
+def write_report(
+    rows: list[ResultRow],
+    output_dir: Path,
+    fit: str = "lad",
+    closed_loop: list[ClosedLoopRow] | None = None,
+    rollouts: dict[str, dict[str, list[Rollouts]]] | None = None,
+) -> dict[str, Path]:
     """Write results.csv (every row), results.md (the main fit's table, the fit ablation and, with closed-loop
     rows, their table), results.png, calibration_size.png and, with closed loop, closed_loop.csv and
     closed_loop.png (one held-out rollout per method) into `output_dir`. Returns the paths by kind."""
     output_dir.mkdir(parents=True, exist_ok=True)
-    paths = {"csv": output_dir / "results.csv", "markdown": output_dir / "results.md",
-             "plot": output_dir / "results.png", "calibration_plot": output_dir / "calibration_size.png"}
+    paths = {
+        "csv": output_dir / "results.csv",
+        "markdown": output_dir / "results.md",
+        "plot": output_dir / "results.png",
+        "calibration_plot": output_dir / "calibration_size.png",
+    }
     main = main_rows(rows, fit)
     write_csv(rows, paths["csv"])
-    text = ["## Mean L1 action error on the val split (median over draws)", "", markdown_table(main), "",
-            "## Every calibration set", "", markdown_table(main, None)]
+    text = [
+        "## Mean L1 action error on the val split (median over draws)",
+        "",
+        markdown_table(main),
+        "",
+        "## Every calibration set",
+        "",
+        markdown_table(main, None),
+    ]
     if any(r.fit not in (fit, "none") for r in rows):
         text += ["", "## Fit ablation (mean over labs of the median L1)", "", fit_ablation_table(rows)]
     if closed_loop:

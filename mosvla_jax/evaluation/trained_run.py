@@ -29,7 +29,7 @@ class TrainedRun:
 
     @property
     def method(self) -> str:
-        """"mos_vla" or "baseline"."""
+        """ "mos_vla" or "baseline"."""
         return self.config.method
 
 
@@ -59,8 +59,13 @@ def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str
     if data_dir is not None:
         config.data.data_dir = data_dir
     basis_fn = make_basis_fn(abstract.graphdef)
-    return TrainedRun(config=config, step=int(meta["step"]), datasets=list(meta["datasets"]),
-                      coefficients=coefficients, basis=lambda batch: basis_fn(state, batch))
+    return TrainedRun(
+        config=config,
+        step=int(meta["step"]),
+        datasets=list(meta["datasets"]),
+        coefficients=coefficients,
+        basis=lambda batch: basis_fn(state, batch),
+    )
 
 
 def _readable_config(workdir: str | Path, steps: list[int]) -> ConfigDict:
@@ -72,5 +77,7 @@ def _readable_config(workdir: str | Path, steps: list[int]) -> ConfigDict:
             continue
     if not steps:
         checkpoints.read_meta(workdir)  # raises CheckpointNotFoundError with its hint
-    raise CheckpointError(f"no checkpoint in {str(checkpoints.checkpoint_dir(workdir))!r} has readable metadata "
-                          f"(steps {steps}); the run cannot be evaluated")
+    raise CheckpointError(
+        f"no checkpoint in {str(checkpoints.checkpoint_dir(workdir))!r} has readable metadata "
+        f"(steps {steps}); the run cannot be evaluated"
+    )

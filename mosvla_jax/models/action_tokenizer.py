@@ -43,11 +43,12 @@ class ActionTokenizer:
 
     def __post_init__(self):
         if self.n_bins < 2 or self.vocab_size < self.n_bins:
-            raise ValueError(f"ActionTokenizer needs 2 <= n_bins <= vocab_size, got n_bins={self.n_bins}, "
-                             f"vocab_size={self.vocab_size}")
+            raise ValueError(
+                f"ActionTokenizer needs 2 <= n_bins <= vocab_size, got n_bins={self.n_bins}, "
+                f"vocab_size={self.vocab_size}"
+            )
         if not self.min_action < self.max_action:
-            raise ValueError(f"ActionTokenizer needs min_action < max_action, got {self.min_action}, "
-                             f"{self.max_action}")
+            raise ValueError(f"ActionTokenizer needs min_action < max_action, got {self.min_action}, {self.max_action}")
 
     @property
     def bins(self) -> np.ndarray:

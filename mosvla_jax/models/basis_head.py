@@ -42,17 +42,18 @@ class BasisHead(nnx.Module):
 
     def __init__(self, in_dim: int, cfg: Any, action_dim: int, *, dtype: str = "float32", rngs: nnx.Rngs):
         if cfg.num_basis < 1 or cfg.num_blocks < 0:
-            raise ValueError(f"config.model.head needs num_basis >= 1 and num_blocks >= 0, got "
-                             f"{cfg.num_basis} and {cfg.num_blocks}")
+            raise ValueError(
+                f"config.model.head needs num_basis >= 1 and num_blocks >= 0, got {cfg.num_basis} and {cfg.num_blocks}"
+            )
         dt = compute_dtype(dtype)
         self.num_basis, self.action_dim = int(cfg.num_basis), int(action_dim)
         self.layer_norm1 = LayerNorm32(in_dim, epsilon=1e-5, rngs=rngs)
         self.fc1 = nnx.Linear(in_dim, cfg.hidden, dtype=dt, param_dtype=jnp.float32, rngs=rngs)
-        self.blocks = nnx.List(
-            [ResidualBlock(cfg.hidden, dtype=dt, rngs=rngs) for _ in range(cfg.num_blocks)])
+        self.blocks = nnx.List([ResidualBlock(cfg.hidden, dtype=dt, rngs=rngs) for _ in range(cfg.num_blocks)])
         self.layer_norm2 = LayerNorm32(cfg.hidden, epsilon=1e-5, rngs=rngs)
-        self.fc2 = nnx.Linear(cfg.hidden, self.num_basis * self.action_dim, dtype=dt, param_dtype=jnp.float32,
-                              rngs=rngs)
+        self.fc2 = nnx.Linear(
+            cfg.hidden, self.num_basis * self.action_dim, dtype=dt, param_dtype=jnp.float32, rngs=rngs
+        )
 
     def __call__(self, x: jax.Array) -> jax.Array:
         """Map features (B, in_dim) -> basis (B, num_basis, action_dim), float32."""
@@ -60,6 +61,4 @@ class BasisHead(nnx.Module):
         for block in self.blocks:
             x = block(x)
         out = self.fc2(self.layer_norm2(x)).astype(jnp.float32)
-        return out.reshape(x.shape[:-1] + (self.num_basis, self.action_dim))
-
-
+        return out.reshape((*x.shape[:-1], self.num_basis, self.action_dim))

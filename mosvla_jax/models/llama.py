@@ -92,11 +92,12 @@ class LlamaAttention(nnx.Module):
     multi-head attention). Head dim = width // heads.
     """
 
-    def __init__(self, width: int, heads: int, kv_heads: int, rope_theta: float, *, dtype: Any,
-                 rngs: nnx.Rngs):
+    def __init__(self, width: int, heads: int, kv_heads: int, rope_theta: float, *, dtype: Any, rngs: nnx.Rngs):
         if width % heads or heads % kv_heads:
-            raise ValueError(f"llm width {width}, heads {heads}, kv_heads {kv_heads}: need "
-                             "width % heads == 0 and heads % kv_heads == 0")
+            raise ValueError(
+                f"llm width {width}, heads {heads}, kv_heads {kv_heads}: need "
+                "width % heads == 0 and heads % kv_heads == 0"
+            )
         self.heads, self.kv_heads = heads, kv_heads
         self.head_dim = width // heads
         self.rope_theta = rope_theta
@@ -118,9 +119,16 @@ class LlamaAttention(nnx.Module):
         out = jax.nn.dot_product_attention(q, k, v, mask=attention_mask[:, None, :, :])
         return self.o_proj(out.reshape(B, S, self.heads * self.head_dim))
 
-    def forward_with_cache(self, x: jax.Array, cos: jax.Array, sin: jax.Array, attention_mask: jax.Array,
-                           k_cache: jax.Array, v_cache: jax.Array, index: jax.Array
-                           ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def forward_with_cache(
+        self,
+        x: jax.Array,
+        cos: jax.Array,
+        sin: jax.Array,
+        attention_mask: jax.Array,
+        k_cache: jax.Array,
+        v_cache: jax.Array,
+        index: jax.Array,
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """Attend with cached keys/values.
 
         Takes x (B, T, width), cos/sin (B, T, head_dim), attention_mask (B, T, M) bool [query, cache slot],
@@ -131,8 +139,9 @@ class LlamaAttention(nnx.Module):
         q, k, v = self._qkv(x, cos, sin)
         k_cache = jax.lax.dynamic_update_slice(k_cache, k.astype(k_cache.dtype), (0, index, 0, 0))
         v_cache = jax.lax.dynamic_update_slice(v_cache, v.astype(v_cache.dtype), (0, index, 0, 0))
-        out = jax.nn.dot_product_attention(q, k_cache.astype(q.dtype), v_cache.astype(q.dtype),
-                                           mask=attention_mask[:, None, :, :])
+        out = jax.nn.dot_product_attention(
+            q, k_cache.astype(q.dtype), v_cache.astype(q.dtype), mask=attention_mask[:, None, :, :]
+        )
         return self.o_proj(out.reshape(B, T, self.heads * self.head_dim)), k_cache, v_cache
 
     def _qkv(self, x: jax.Array, cos: jax.Array, sin: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -163,8 +172,7 @@ class LlamaDecoderLayer(nnx.Module):
 
     def __init__(self, cfg: Any, *, dtype: Any, rngs: nnx.Rngs):
         self.input_layernorm = RMSNorm(cfg.width, cfg.norm_eps)
-        self.self_attn = LlamaAttention(cfg.width, cfg.heads, cfg.kv_heads, cfg.rope_theta, dtype=dtype,
-                                        rngs=rngs)
+        self.self_attn = LlamaAttention(cfg.width, cfg.heads, cfg.kv_heads, cfg.rope_theta, dtype=dtype, rngs=rngs)
         self.post_attention_layernorm = RMSNorm(cfg.width, cfg.norm_eps)
         self.mlp = LlamaMLP(cfg.width, cfg.mlp_dim, dtype=dtype, rngs=rngs)
 
@@ -173,12 +181,20 @@ class LlamaDecoderLayer(nnx.Module):
         x = x + self.self_attn(self.input_layernorm(x), cos, sin, attention_mask)
         return x + self.mlp(self.post_attention_layernorm(x))
 
-    def forward_with_cache(self, x: jax.Array, cos: jax.Array, sin: jax.Array, attention_mask: jax.Array,
-                           k_cache: jax.Array, v_cache: jax.Array, index: jax.Array
-                           ) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def forward_with_cache(
+        self,
+        x: jax.Array,
+        cos: jax.Array,
+        sin: jax.Array,
+        attention_mask: jax.Array,
+        k_cache: jax.Array,
+        v_cache: jax.Array,
+        index: jax.Array,
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         """`__call__` with this layer's cache (see `LlamaAttention.forward_with_cache` for the shapes)."""
-        a, k_cache, v_cache = self.self_attn.forward_with_cache(self.input_layernorm(x), cos, sin,
-                                                                attention_mask, k_cache, v_cache, index)
+        a, k_cache, v_cache = self.self_attn.forward_with_cache(
+            self.input_layernorm(x), cos, sin, attention_mask, k_cache, v_cache, index
+        )
         x = x + a
         return x + self.mlp(self.post_attention_layernorm(x)), k_cache, v_cache
 
@@ -215,8 +231,7 @@ class Llama(nnx.Module):
         self.rope_theta = float(cfg.rope_theta)
         if self.depth < 1:
             raise ValueError(f"config.model.llm.depth must be >= 1, got {self.depth}")
-        self.embed_tokens = nnx.Embed(cfg.vocab_size, cfg.width, dtype=self.dtype, param_dtype=jnp.float32,
-                                      rngs=rngs)
+        self.embed_tokens = nnx.Embed(cfg.vocab_size, cfg.width, dtype=self.dtype, param_dtype=jnp.float32, rngs=rngs)
 
         @nnx.split_rngs(splits=self.depth)
         @nnx.vmap(in_axes=(0,), out_axes=0)
@@ -226,8 +241,9 @@ class Llama(nnx.Module):
         self.layers = make_layers(rngs)
         self.norm = RMSNorm(cfg.width, cfg.norm_eps)
         # OpenVLA's action-token head; the basis path does not use it
-        self.lm_head = nnx.Linear(cfg.width, cfg.vocab_size, use_bias=False, dtype=self.dtype,
-                                  param_dtype=jnp.float32, rngs=rngs)
+        self.lm_head = nnx.Linear(
+            cfg.width, cfg.vocab_size, use_bias=False, dtype=self.dtype, param_dtype=jnp.float32, rngs=rngs
+        )
 
     def embed(self, tokens: jax.Array) -> jax.Array:
         """Look up token embeddings: tokens (B, L) int32 -> (B, L, width) in the compute dtype."""
@@ -253,11 +269,16 @@ class Llama(nnx.Module):
     def init_cache(self, batch: int, max_len: int) -> KVCache:
         """An empty cache for `batch` rows and `max_len` slots (prefill + generated tokens)."""
         shape = (self.depth, batch, max_len, self.kv_heads, self.head_dim)
-        return KVCache(k=jnp.zeros(shape, self.dtype), v=jnp.zeros(shape, self.dtype),
-                       valid=jnp.zeros((batch, max_len), bool), index=jnp.zeros((), jnp.int32))
+        return KVCache(
+            k=jnp.zeros(shape, self.dtype),
+            v=jnp.zeros(shape, self.dtype),
+            valid=jnp.zeros((batch, max_len), bool),
+            index=jnp.zeros((), jnp.int32),
+        )
 
-    def forward_with_cache(self, embeddings: jax.Array, positions: jax.Array, valid: jax.Array,
-                           cache: KVCache) -> tuple[jax.Array, KVCache]:
+    def forward_with_cache(
+        self, embeddings: jax.Array, positions: jax.Array, valid: jax.Array, cache: KVCache
+    ) -> tuple[jax.Array, KVCache]:
         """Run the decoder on T new tokens after the cached ones (causal attention over valid slots).
 
         Takes embeddings (B, T, width), positions (B, T) int32 (rotary positions), valid (B, T) bool (False =
@@ -270,7 +291,7 @@ class Llama(nnx.Module):
         """
         B, T = valid.shape
         max_len = cache.valid.shape[1]
-        if T > max_len:
+        if max_len < T:
             raise ValueError(f"{T} new tokens do not fit a KV cache of {max_len} slots")
         index = cache.index
         key_valid = jax.lax.dynamic_update_slice(cache.valid, valid.astype(bool), (0, index))
@@ -280,8 +301,9 @@ class Llama(nnx.Module):
         cos, sin = rope_cos_sin(positions, self.head_dim, self.rope_theta)
         x = embeddings.astype(self.dtype)
 
-        def body(h: jax.Array, layer: LlamaDecoderLayer, k: jax.Array, v: jax.Array
-                 ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+        def body(
+            h: jax.Array, layer: LlamaDecoderLayer, k: jax.Array, v: jax.Array
+        ) -> tuple[jax.Array, tuple[jax.Array, jax.Array]]:
             h, k, v = layer.forward_with_cache(h, cos, sin, mask, k, v, index)
             return h, (k, v)
 

@@ -28,8 +28,9 @@ class LoRALinear(nnx.Module):
         *lead, fan_in, fan_out = base.kernel.shape
         # A ~ U(-1/sqrt(in), 1/sqrt(in)) as PEFT's kaiming-uniform(a=sqrt(5)) default; B = 0
         bound = 1.0 / math.sqrt(fan_in)
-        self.lora_a = nnx.LoRAParam(jax.random.uniform(rngs.params(), (*lead, fan_in, rank), jnp.float32,
-                                                       -bound, bound))
+        self.lora_a = nnx.LoRAParam(
+            jax.random.uniform(rngs.params(), (*lead, fan_in, rank), jnp.float32, -bound, bound)
+        )
         self.lora_b = nnx.LoRAParam(jnp.zeros((*lead, rank, fan_out), jnp.float32))
 
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -42,16 +43,25 @@ class LoRALinear(nnx.Module):
         return y + self.scale * ((x @ self.lora_a[...].astype(dtype)) @ self.lora_b[...].astype(dtype))
 
 
-def add_lora(model: nnx.Module, parts: tuple[str, ...], rank: int, alpha: float, seed: int,
-             exclude: tuple[str, ...] = ("lm_head",)) -> int:
+def add_lora(
+    model: nnx.Module,
+    parts: tuple[str, ...],
+    rank: int,
+    alpha: float,
+    seed: int,
+    exclude: tuple[str, ...] = ("lm_head",),
+) -> int:
     """Replace, in place, every nnx.Linear inside `model.<part>` for `part` in `parts` (except attributes
     named in `exclude`) by a LoRALinear of the given rank and alpha. Returns the number of layers adapted."""
     rngs = nnx.Rngs(params=seed)
     count = 0
     for part in parts:
         root = getattr(model, part)
-        targets = [(path, module) for path, module in nnx.iter_modules(root)
-                   if isinstance(module, nnx.Linear) and path and path[-1] not in exclude]
+        targets = [
+            (path, module)
+            for path, module in nnx.iter_modules(root)
+            if isinstance(module, nnx.Linear) and path and path[-1] not in exclude
+        ]
         for path, linear in targets:
             parent = root
             for key in path[:-1]:

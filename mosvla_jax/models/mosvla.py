@@ -63,8 +63,9 @@ def featurizer_names(vision_cfg: Any) -> tuple[str, ...]:
     return names
 
 
-def sequence_layout(token_mask: jax.Array, num_image_tokens: int,
-                    num_actions: int) -> tuple[jax.Array, jax.Array, jax.Array]:
+def sequence_layout(
+    token_mask: jax.Array, num_image_tokens: int, num_actions: int
+) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Validity, placeholder flags and positions of the decoder sequence.
 
     Takes token_mask (B, L) bool (position 0 = bos) and returns, for S = L + num_image_tokens + num_actions:
@@ -72,10 +73,11 @@ def sequence_layout(token_mask: jax.Array, num_image_tokens: int,
     """
     B, L = token_mask.shape
     token_mask = token_mask.astype(bool)
-    valid = jnp.concatenate([token_mask[:, :1], jnp.ones((B, num_image_tokens), bool), token_mask[:, 1:],
-                             jnp.ones((B, num_actions), bool)], axis=1)
-    is_action = jnp.concatenate([jnp.zeros((B, L + num_image_tokens), bool),
-                                 jnp.ones((B, num_actions), bool)], axis=1)
+    valid = jnp.concatenate(
+        [token_mask[:, :1], jnp.ones((B, num_image_tokens), bool), token_mask[:, 1:], jnp.ones((B, num_actions), bool)],
+        axis=1,
+    )
+    is_action = jnp.concatenate([jnp.zeros((B, L + num_image_tokens), bool), jnp.ones((B, num_actions), bool)], axis=1)
     positions = jnp.maximum(jnp.cumsum(valid.astype(jnp.int32), axis=1) - 1, 0)
     return valid, is_action, positions
 
@@ -109,14 +111,18 @@ class MoSVLA(nnx.Module):
         self.action_dim = int(cfg.action_dim)
         self.image_size = int(cfg.image_size)
         self.names = featurizer_names(cfg.vision)
-        self.vision = nnx.Dict({
-            name: ViT(cfg.vision[name], self.image_size, dtype=cfg.dtype, remat=cfg.remat, rngs=rngs)
-            for name in self.names
-        })
+        self.vision = nnx.Dict(
+            {
+                name: ViT(cfg.vision[name], self.image_size, dtype=cfg.dtype, remat=cfg.remat, rngs=rngs)
+                for name in self.names
+            }
+        )
         num_patches = {self.vision[n].num_patches for n in self.names}
         if len(num_patches) != 1:
-            raise ValueError(f"featurizers {self.names} give different patch counts {sorted(num_patches)} at "
-                             f"image_size {self.image_size}; fused features need equal patch grids")
+            raise ValueError(
+                f"featurizers {self.names} give different patch counts {sorted(num_patches)} at "
+                f"image_size {self.image_size}; fused features need equal patch grids"
+            )
         self.num_image_tokens = num_patches.pop()
         vision_dim = sum(int(cfg.vision[n].width) for n in self.names)
         width = int(cfg.llm.width)
@@ -135,8 +141,9 @@ class MoSVLA(nnx.Module):
         feats = jnp.concatenate([self.vision[n](images) for n in self.names], axis=-1)
         return self.projector(feats)
 
-    def prefix_embeddings(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                          proprio: jax.Array | None = None) -> jax.Array:
+    def prefix_embeddings(
+        self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array, proprio: jax.Array | None = None
+    ) -> jax.Array:
         """Decoder input embeddings of `[bos] [image tokens] ([proprio token]) [prompt tokens 1 .. L-1]`.
 
         Takes images (B, S, S, 3) float32 in [0, 1] with S = cfg.image_size, tokens (B, L) int32 (bos first,
@@ -152,8 +159,9 @@ class MoSVLA(nnx.Module):
             parts.append(self.proprio_projector(proprio)[:, None, :].astype(tok.dtype))
         return jnp.concatenate([*parts, tok[:, 1:]], axis=1)
 
-    def action_hidden_states(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                             proprio: jax.Array | None = None) -> jax.Array:
+    def action_hidden_states(
+        self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array, proprio: jax.Array | None = None
+    ) -> jax.Array:
         """Final decoder hidden states at the action placeholders.
 
         Takes images (B, S, S, 3) float32 in [0, 1] with S = cfg.image_size, tokens (B, L) int32 (bos first,
@@ -166,10 +174,11 @@ class MoSVLA(nnx.Module):
         x = jnp.concatenate([prefix, placeholders], axis=1)
         valid, is_action, positions = sequence_layout(token_mask, self.num_prefix_tokens, self.action_dim)
         hidden = self.llm(x, positions, attention_mask(valid, is_action))
-        return hidden[:, -self.action_dim:]
+        return hidden[:, -self.action_dim :]
 
-    def __call__(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                 proprio: jax.Array | None = None) -> jax.Array:
+    def __call__(
+        self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array, proprio: jax.Array | None = None
+    ) -> jax.Array:
         """Basis functions for each sample.
 
         Takes images (B, S, S, 3) float32 in [0, 1], tokens (B, L) int32, token_mask (B, L) bool, proprio
@@ -179,28 +188,35 @@ class MoSVLA(nnx.Module):
         h = self.action_hidden_states(images, tokens, token_mask, proprio)
         return self.head(h.reshape(h.shape[0], -1))
 
-    def _check_inputs(self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                      proprio: jax.Array | None) -> None:
+    def _check_inputs(
+        self, images: jax.Array, tokens: jax.Array, token_mask: jax.Array, proprio: jax.Array | None
+    ) -> None:
         if tokens.ndim != 2 or tokens.shape[1] < 1:
-            raise InvalidInputError(
-                f"tokens must be (B, L) with L >= 1 (bos first), got {tuple(tokens.shape)}")
+            raise InvalidInputError(f"tokens must be (B, L) with L >= 1 (bos first), got {tuple(tokens.shape)}")
         if token_mask.shape != tokens.shape:
-            raise InvalidInputError(f"token_mask shape {tuple(token_mask.shape)} differs from tokens shape "
-                                    f"{tuple(tokens.shape)}")
+            raise InvalidInputError(
+                f"token_mask shape {tuple(token_mask.shape)} differs from tokens shape {tuple(tokens.shape)}"
+            )
         expected = (tokens.shape[0], self.image_size, self.image_size, 3)
         if tuple(images.shape) != expected:
             raise InvalidInputError(
                 f"images must be {expected} (batch of tokens, config.model.image_size, RGB), got "
-                f"{tuple(images.shape)}; resize them to config.model.image_size before the model")
+                f"{tuple(images.shape)}; resize them to config.model.image_size before the model"
+            )
         if self.proprio_dim and proprio is None:
-            raise InvalidInputError(f"config.model.proprio_dim={self.proprio_dim}: pass proprio (B, "
-                                    f"{self.proprio_dim}), the normalised proprioceptive state")
+            raise InvalidInputError(
+                f"config.model.proprio_dim={self.proprio_dim}: pass proprio (B, "
+                f"{self.proprio_dim}), the normalised proprioceptive state"
+            )
         if not self.proprio_dim and proprio is not None:
-            raise InvalidInputError("got proprio, but this model has no proprio token (config.model.proprio_dim"
-                                    " = 0); drop the argument or set config.model.proprio_dim")
+            raise InvalidInputError(
+                "got proprio, but this model has no proprio token (config.model.proprio_dim"
+                " = 0); drop the argument or set config.model.proprio_dim"
+            )
         if proprio is not None and tuple(proprio.shape) != (tokens.shape[0], self.proprio_dim):
-            raise InvalidInputError(f"proprio must be (B, proprio_dim) = {(tokens.shape[0], self.proprio_dim)}, "
-                                    f"got {tuple(proprio.shape)}")
+            raise InvalidInputError(
+                f"proprio must be (B, proprio_dim) = {(tokens.shape[0], self.proprio_dim)}, got {tuple(proprio.shape)}"
+            )
 
 
 def create_model(model_cfg: Any, seed: int) -> MoSVLA:

@@ -1,6 +1,6 @@
 """Count a config's parameters without allocating them (jax.eval_shape), per part of the model.
 
-    python -m mosvla_jax.models.param_count --config configs/openvla_7b.py
+python -m mosvla_jax.models.param_count --config configs/openvla_7b.py
 """
 
 from __future__ import annotations

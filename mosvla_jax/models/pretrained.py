@@ -49,12 +49,15 @@ def read_pretrained_info(checkpoint_dir: str | Path) -> PretrainedInfo:
     root = Path(checkpoint_dir)
     config_file = root / "config.json"
     if not config_file.is_file() or not (root / "params").is_dir():
-        raise CheckpointNotFoundError(f"{root} is not a converted OpenVLA checkpoint (no config.json and params/); "
-                                      "create one with `python -m mosvla_jax.convert.openvla SRC DST`")
+        raise CheckpointNotFoundError(
+            f"{root} is not a converted OpenVLA checkpoint (no config.json and params/); "
+            "create one with `python -m mosvla_jax.convert.openvla SRC DST`"
+        )
     meta = json.loads(config_file.read_text())
     if meta.get("format") != FORMAT:
-        raise InvalidInputError(f"{config_file} has format {meta.get('format')!r}, expected {FORMAT!r}; "
-                                "re-run the converter")
+        raise InvalidInputError(
+            f"{config_file} has format {meta.get('format')!r}, expected {FORMAT!r}; re-run the converter"
+        )
     stats_file = root / "dataset_statistics.json"
     statistics = json.loads(stats_file.read_text()) if stats_file.is_file() else {}
     return PretrainedInfo(ConfigDict(meta["model"]), root / "tokenizer.model", statistics, meta.get("openvla", {}))
@@ -86,34 +89,45 @@ def read_backbone_params(checkpoint_dir: str | Path) -> dict[tuple[str, ...], np
 
     params_dir = Path(checkpoint_dir) / "params"
     if not params_dir.is_dir():
-        raise CheckpointNotFoundError(f"{params_dir} does not exist; convert a checkpoint into "
-                                      f"{checkpoint_dir} first")
+        raise CheckpointNotFoundError(f"{params_dir} does not exist; convert a checkpoint into {checkpoint_dir} first")
     return dict(_flatten(_stack_layers(v1.load_pytree(params_dir))))
 
 
-def _fill(targets: dict[tuple[str, ...], Any], stored: dict[tuple[str, ...], np.ndarray],
-          place: Callable[[tuple[str, ...], np.ndarray], Any]) -> dict:
+def _fill(
+    targets: dict[tuple[str, ...], Any],
+    stored: dict[tuple[str, ...], np.ndarray],
+    place: Callable[[tuple[str, ...], np.ndarray], Any],
+) -> dict:
     """{path: target Variable holding place(path, checkpoint array cast on the host to the target's dtype)} for
     every path of `targets` (abstract Variables); InvalidInputError on a missing, extra or mis-shaped array."""
     extra = sorted(".".join(k) for k in stored if k not in targets)
     missing = sorted(".".join(k) for k in targets if k not in stored)
     if extra or missing:
-        raise InvalidInputError(f"converted checkpoint and model config disagree: parameters only in the checkpoint "
-                                f"{extra[:5]}, only in the model {missing[:5]}; build the model from the "
-                                "checkpoint's config (read_pretrained_info)")
+        raise InvalidInputError(
+            f"converted checkpoint and model config disagree: parameters only in the checkpoint "
+            f"{extra[:5]}, only in the model {missing[:5]}; build the model from the "
+            "checkpoint's config (read_pretrained_info)"
+        )
     out = {}
     for key, target in targets.items():
         array = stored[key]
         if tuple(target.shape) != tuple(array.shape):
-            raise InvalidInputError(f"parameter {'.'.join(key)}: checkpoint shape {tuple(array.shape)}, model "
-                                    f"shape {tuple(target.shape)}; build the model from the checkpoint's config")
+            raise InvalidInputError(
+                f"parameter {'.'.join(key)}: checkpoint shape {tuple(array.shape)}, model "
+                f"shape {tuple(target.shape)}; build the model from the checkpoint's config"
+            )
         out[key] = target.replace(place(key, np.asarray(array).astype(target.dtype, copy=False)))
     return out
 
 
-def initialise(build: Callable[[], Any], backbone_dir: str | Path | None = None, *,
-               model_path: tuple[Any, ...] = (), shardings: Any = None,
-               place: Callable[[tuple[Any, ...], np.ndarray], Any] | None = None) -> tuple[nnx.GraphDef, nnx.State]:
+def initialise(
+    build: Callable[[], Any],
+    backbone_dir: str | Path | None = None,
+    *,
+    model_path: tuple[Any, ...] = (),
+    shardings: Any = None,
+    place: Callable[[tuple[Any, ...], np.ndarray], Any] | None = None,
+) -> tuple[nnx.GraphDef, nnx.State]:
     """(graphdef, state) of `build()`, initialised by one jitted computation, with the backbone taken from the
     converted checkpoint `backbone_dir` (when given) instead of drawn: left out of the jit's outputs, its random
     draws are dead code, so a 7B backbone is never initialised randomly.
@@ -143,7 +157,7 @@ def initialise(build: Callable[[], Any], backbone_dir: str | Path | None = None,
 
 def _flatten(tree: Any, prefix: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
     if isinstance(tree, dict):
-        return [item for k, v in tree.items() for item in _flatten(v, prefix + (str(k),))]
+        return [item for k, v in tree.items() for item in _flatten(v, (*prefix, str(k)))]
     return [(prefix, tree)]
 
 
@@ -158,8 +172,10 @@ def check_architecture(model_cfg: Any, checkpoint_cfg: Any) -> None:
     for key, value in _flatten(json.loads(json.dumps(_plain(theirs)))):
         ours = _lookup(json.loads(json.dumps(_plain(mine))), key)
         if ours != value:
-            raise InvalidInputError(f"config.model.{'.'.join(key)} = {ours!r} but the pretrained checkpoint has "
-                                    f"{value!r}; set it to the checkpoint's value (see its config.json)")
+            raise InvalidInputError(
+                f"config.model.{'.'.join(key)} = {ours!r} but the pretrained checkpoint has "
+                f"{value!r}; set it to the checkpoint's value (see its config.json)"
+            )
 
 
 def _plain(value: Any) -> Any:
@@ -180,9 +196,14 @@ def _lookup(tree: Any, key: tuple[str, ...]) -> Any:
     return tree
 
 
-def load_pretrained(checkpoint_dir: str | Path, *, head: dict[str, Any] | None = None,
-                    lora: dict[str, Any] | None = None, dtype: str | None = None,
-                    seed: int = 0) -> tuple[MoSVLA, PretrainedInfo]:
+def load_pretrained(
+    checkpoint_dir: str | Path,
+    *,
+    head: dict[str, Any] | None = None,
+    lora: dict[str, Any] | None = None,
+    dtype: str | None = None,
+    seed: int = 0,
+) -> tuple[MoSVLA, PretrainedInfo]:
     """Build a MoSVLA with a converted OpenVLA backbone.
 
     Takes the converted checkpoint directory and optional overrides of `config.model.head` (e.g.

@@ -33,5 +33,3 @@ class Projector(nnx.Module):
         x = jax.nn.gelu(self.fc1(x), approximate=False)
         x = jax.nn.gelu(self.fc2(x), approximate=False)
         return self.fc3(x)
-
-

@@ -23,8 +23,9 @@ from mosvla_jax.models.llama import Llama
 from mosvla_jax.models.mosvla import MoSVLA, attention_mask, sequence_layout
 
 
-def causal_logits(model: MoSVLA, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                  proprio: jax.Array | None = None) -> jax.Array:
+def causal_logits(
+    model: MoSVLA, images: jax.Array, tokens: jax.Array, token_mask: jax.Array, proprio: jax.Array | None = None
+) -> jax.Array:
     """lm_head logits of the plain causal forward over the whole prefix (no cache).
 
     Takes images (B, H, W, 3) float32 in [0, 1] (H = W = cfg.image_size), tokens (B, L) int32 (bos first,
@@ -38,9 +39,14 @@ def causal_logits(model: MoSVLA, images: jax.Array, tokens: jax.Array, token_mas
     return model.llm.logits(hidden)
 
 
-def generate_action_tokens(model: MoSVLA, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                           num_actions: int = 7, proprio: jax.Array | None = None
-                           ) -> tuple[jax.Array, jax.Array]:
+def generate_action_tokens(
+    model: MoSVLA,
+    images: jax.Array,
+    tokens: jax.Array,
+    token_mask: jax.Array,
+    num_actions: int = 7,
+    proprio: jax.Array | None = None,
+) -> tuple[jax.Array, jax.Array]:
     """Greedy decoding of `num_actions` tokens after the prompt, with a KV cache.
 
     Takes the inputs of `causal_logits` and a static `num_actions` >= 1. Returns ids (B, num_actions) int32
@@ -63,26 +69,41 @@ def generate_action_tokens(model: MoSVLA, images: jax.Array, tokens: jax.Array, 
     def step(llm: Llama, carry: tuple, t: jax.Array) -> tuple[tuple, tuple[jax.Array, jax.Array]]:
         cache, logits = carry
         ids = jnp.argmax(logits, axis=-1).astype(jnp.int32)
-        h, cache = llm.forward_with_cache(llm.embed(ids[:, None]), (next_position + t)[:, None],
-                                          jnp.ones((B, 1), bool), cache)
+        h, cache = llm.forward_with_cache(
+            llm.embed(ids[:, None]), (next_position + t)[:, None], jnp.ones((B, 1), bool), cache
+        )
         return (cache, llm.logits(h[:, 0])), (ids, logits)
 
     (_, final_logits), (ids, all_logits) = nnx.scan(step, in_axes=(None, nnx.Carry, 0), out_axes=(nnx.Carry, 0))(
-        llm, (cache, logits), jnp.arange(num_actions - 1))
+        llm, (cache, logits), jnp.arange(num_actions - 1)
+    )
     all_logits = jnp.concatenate([jnp.moveaxis(all_logits, 0, 1), final_logits[:, None]], axis=1)
-    ids = jnp.concatenate([jnp.moveaxis(ids, 0, 1), jnp.argmax(final_logits, axis=-1).astype(jnp.int32)[:, None]],
-                          axis=1)
+    ids = jnp.concatenate(
+        [jnp.moveaxis(ids, 0, 1), jnp.argmax(final_logits, axis=-1).astype(jnp.int32)[:, None]], axis=1
+    )
     return ids, all_logits
 
 
-def predict_action_tokens(model: MoSVLA, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                          num_actions: int = 7, proprio: jax.Array | None = None) -> jax.Array:
+def predict_action_tokens(
+    model: MoSVLA,
+    images: jax.Array,
+    tokens: jax.Array,
+    token_mask: jax.Array,
+    num_actions: int = 7,
+    proprio: jax.Array | None = None,
+) -> jax.Array:
     """OpenVLA's greedy action tokens: (B, num_actions) int32 (see `generate_action_tokens` for the inputs)."""
     return generate_action_tokens(model, images, tokens, token_mask, num_actions, proprio)[0]
 
 
-def predict_actions(model: MoSVLA, images: jax.Array, tokens: jax.Array, token_mask: jax.Array,
-                    action_tokenizer: ActionTokenizer, proprio: jax.Array | None = None) -> jax.Array:
+def predict_actions(
+    model: MoSVLA,
+    images: jax.Array,
+    tokens: jax.Array,
+    token_mask: jax.Array,
+    action_tokenizer: ActionTokenizer,
+    proprio: jax.Array | None = None,
+) -> jax.Array:
     """OpenVLA's `predict_action` before un-normalisation: (B, action_dim) float32 in [-1, 1].
 
     Decodes `model.action_dim` greedy tokens and maps them to bin centres with `action_tokenizer` (whose

@@ -54,8 +54,7 @@ class PatchEmbed(nnx.Module):
 
     def __init__(self, patch_size: int, width: int, *, dtype: Any, rngs: nnx.Rngs):
         self.patch_size = patch_size
-        self.proj = nnx.Linear(patch_size * patch_size * 3, width, dtype=dtype, param_dtype=jnp.float32,
-                               rngs=rngs)
+        self.proj = nnx.Linear(patch_size * patch_size * 3, width, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
 
     def __call__(self, images: jax.Array) -> jax.Array:
         """Embed images (B, H, W, 3) -> (B, (H/p)*(W/p), width); patches row-major over the grid."""
@@ -158,14 +157,12 @@ class ViT(nnx.Module):
     the final norm.
     """
 
-    def __init__(self, cfg: Any, image_size: int, *, dtype: str = "float32", remat: bool = False,
-                 rngs: nnx.Rngs):
+    def __init__(self, cfg: Any, image_size: int, *, dtype: str = "float32", remat: bool = False, rngs: nnx.Rngs):
         p = int(cfg.patch_size)
         if image_size % p:
             raise ValueError(f"image_size {image_size} is not a multiple of the ViT patch_size {p}")
         if cfg.depth < 2:
-            raise ValueError(
-                f"a featurizer needs depth >= 2 (features come from block depth-2), got {cfg.depth}")
+            raise ValueError(f"a featurizer needs depth >= 2 (features come from block depth-2), got {cfg.depth}")
         if len(cfg.mean) != 3 or len(cfg.std) != 3:
             raise ValueError("ViT mean and std need 3 entries (RGB)")
         self.dtype = compute_dtype(dtype)
@@ -181,8 +178,9 @@ class ViT(nnx.Module):
         self.patch_embed = PatchEmbed(p, self.width, dtype=self.dtype, rngs=rngs)
         init = nnx.initializers.normal(0.02)
         self.cls_token = nnx.Param(init(rngs.params(), (1, 1, self.width))) if cfg.class_token else None
-        self.reg_token = (nnx.Param(init(rngs.params(), (1, self.num_registers, self.width)))
-                          if self.num_registers else None)
+        self.reg_token = (
+            nnx.Param(init(rngs.params(), (1, self.num_registers, self.width))) if self.num_registers else None
+        )
         self.embed_class = bool(cfg.class_token) and not self.num_registers
         num_pos = self.num_patches + int(self.embed_class)
         pos_init = nnx.initializers.normal(float(cfg.get("pos_embed_init_std", 0.02)))
@@ -190,7 +188,7 @@ class ViT(nnx.Module):
         kind = str(cfg.get("pos_embed_init", "normal"))
         if kind == "sincos":  # patches start from a 2-D sine-cosine code; a class token row keeps its draw
             grid = sincos_2d_position_code(image_size // p, self.width)
-            pos = pos.at[0, num_pos - self.num_patches:].set(float(cfg.get("pos_embed_init_std", 1.0)) * grid)
+            pos = pos.at[0, num_pos - self.num_patches :].set(float(cfg.get("pos_embed_init_std", 1.0)) * grid)
         elif kind != "normal":
             raise ValueError(f"pos_embed_init={kind!r} is not an initialisation; choose 'normal' or 'sincos'")
         self.pos_embed = nnx.Param(pos)
@@ -211,7 +209,8 @@ class ViT(nnx.Module):
         if images.ndim != 4 or images.shape[1:] != (self.image_size, self.image_size, 3):
             raise InvalidInputError(
                 f"ViT expects images of shape (B, {self.image_size}, {self.image_size}, 3), got "
-                f"{tuple(images.shape)}; resize them to config.model.image_size first")
+                f"{tuple(images.shape)}; resize them to config.model.image_size first"
+            )
         B = images.shape[0]
         x = (images.astype(jnp.float32) - jnp.asarray(self.mean)) / jnp.asarray(self.std)
         x = self.patch_embed(x.astype(self.dtype))
@@ -220,13 +219,14 @@ class ViT(nnx.Module):
         if self.cls_token is not None:
             prefix.append(jnp.broadcast_to(self.cls_token[...].astype(x.dtype), (B, 1, self.width)))
         if self.embed_class:  # original ViT: the class token is part of the position-embedded sequence
-            x = jnp.concatenate(prefix + [x], axis=1) + pos
+            x = jnp.concatenate([*prefix, x], axis=1) + pos
         else:
             x = x + pos
             if self.reg_token is not None:
-                prefix.append(jnp.broadcast_to(self.reg_token[...].astype(x.dtype),
-                                               (B, self.num_registers, self.width)))
-            x = jnp.concatenate(prefix + [x], axis=1)
+                prefix.append(
+                    jnp.broadcast_to(self.reg_token[...].astype(x.dtype), (B, self.num_registers, self.width))
+                )
+            x = jnp.concatenate([*prefix, x], axis=1)
         num_prefix = x.shape[1] - self.num_patches
 
         # run blocks 0 .. depth-2 only: slice the stacked parameters instead of running the last block

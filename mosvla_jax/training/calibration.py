@@ -12,22 +12,24 @@ from mosvla_jax.data.frames import FrameSet
 from mosvla_jax.skills import solve_coefficients
 
 
-def evaluate_basis(basis_fn: Callable[[dict], jax.Array], frames: FrameSet, indices: np.ndarray,
-                   batch_size: int) -> np.ndarray:
+def evaluate_basis(
+    basis_fn: Callable[[dict], jax.Array], frames: FrameSet, indices: np.ndarray, batch_size: int
+) -> np.ndarray:
     """Basis outputs (len(indices), k, d_a) float32 of `frames[indices]`, in batches of `batch_size`.
 
     The last batch is padded to `batch_size` so that only one shape is ever compiled.
     """
     outputs = []
     for start in range(0, len(indices), batch_size):
-        chunk = indices[start:start + batch_size]
+        chunk = indices[start : start + batch_size]
         padded = np.concatenate([chunk, np.full(batch_size - len(chunk), chunk[0])])
         outputs.append(np.asarray(basis_fn(frames.batch(padded)))[: len(chunk)])
     return np.concatenate(outputs)
 
 
-def weight_dimensions(basis: np.ndarray, targets: np.ndarray, dim_weights: np.ndarray | None
-                      ) -> tuple[np.ndarray, np.ndarray]:
+def weight_dimensions(
+    basis: np.ndarray, targets: np.ndarray, dim_weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray]:
     """Scale action dimension d of basis (..., k, d_a) and targets (..., d_a) by dim_weights[d] (d_a,).
 
     An L1 fit of the scaled arrays minimises sum_d w_d |y_d - sum_i a_i g_id|. Weights of 0 drop a dimension;
@@ -39,10 +41,16 @@ def weight_dimensions(basis: np.ndarray, targets: np.ndarray, dim_weights: np.nd
     return basis * weights, targets * weights
 
 
-def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[FrameSet],
-                    buffers: list[tuple[np.ndarray, np.ndarray]], *, solver: str, batch_size: int,
-                    warm_start: np.ndarray | None = None, dim_weights: np.ndarray | None = None
-                    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def calibrate_table(
+    basis_fn: Callable[[dict], jax.Array],
+    frame_sets: list[FrameSet],
+    buffers: list[tuple[np.ndarray, np.ndarray]],
+    *,
+    solver: str,
+    batch_size: int,
+    warm_start: np.ndarray | None = None,
+    dim_weights: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """Recompute the coefficient table: one least-absolute-error fit per dataset on its buffer.
 
     Args:
@@ -63,11 +71,17 @@ def calibrate_table(basis_fn: Callable[[dict], jax.Array], frame_sets: list[Fram
     return np.asarray(result.coefficients, np.float32), diagnostics
 
 
-def calibrate_table_across_processes(basis_fn: Callable[[jax.Array], jax.Array], frame_sets: list[FrameSet],
-                                     buffers: list[tuple[np.ndarray, np.ndarray]], batch_sharding: Any, *,
-                                     solver: str, batch_size: int, warm_start: np.ndarray | None = None,
-                                     dim_weights: np.ndarray | None = None
-                                     ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+def calibrate_table_across_processes(
+    basis_fn: Callable[[jax.Array], jax.Array],
+    frame_sets: list[FrameSet],
+    buffers: list[tuple[np.ndarray, np.ndarray]],
+    batch_sharding: Any,
+    *,
+    solver: str,
+    batch_size: int,
+    warm_start: np.ndarray | None = None,
+    dim_weights: np.ndarray | None = None,
+) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """`calibrate_table` split over the processes of a multi-host run, as the paper does: process p forwards
     and solves only the datasets d with d % process_count == p, then the table is gathered so that every
     process holds the same (D, k) one.
@@ -90,22 +104,32 @@ def calibrate_table_across_processes(basis_fn: Callable[[jax.Array], jax.Array],
         indices, mask = buffers[d]
         outputs = []
         for start in range(0, len(indices), rows):
-            chunk = indices[start:start + rows]
+            chunk = indices[start : start + rows]
             padded = np.concatenate([chunk, np.full(rows - len(chunk), chunk[0])])
-            batch = {k: jax.make_array_from_process_local_data(batch_sharding, v)
-                     for k, v in frame_sets[d].batch(padded).items()}
+            batch = {
+                k: jax.make_array_from_process_local_data(batch_sharding, v)
+                for k, v in frame_sets[d].batch(padded).items()
+            }
             outputs.append(local_rows(basis_fn(batch))[: len(chunk)])
         basis.append(np.concatenate(outputs))
         targets.append(frame_sets[d].actions[indices])
         masks.append(mask)
-    start_table = None if warm_start is None else np.asarray(warm_start)[[hosted[min(s, len(hosted) - 1)]
-                                                                          for s in range(slots)]]
+    start_table = (
+        None if warm_start is None else np.asarray(warm_start)[[hosted[min(s, len(hosted) - 1)] for s in range(slots)]]
+    )
     weighted_basis, weighted_targets = weight_dimensions(np.stack(basis), np.stack(targets), dim_weights)
-    result = solve_coefficients(weighted_basis, weighted_targets, np.stack(masks), solver=solver,
-                                warm_start=start_table)
-    gathered = {name: allgather(np.asarray(value)) for name, value in (
-        ("coefficients", result.coefficients), ("objective", result.objective),
-        ("relative_residual", result.relative_residual))}
+    result = solve_coefficients(
+        weighted_basis, weighted_targets, np.stack(masks), solver=solver, warm_start=start_table
+    )
+    gathered = {
+        name: allgather(np.asarray(value))
+        for name, value in (
+            ("coefficients", result.coefficients),
+            ("objective", result.objective),
+            ("relative_residual", result.relative_residual),
+        )
+    }
+
     def table(name: str) -> np.ndarray:
         return np.stack([gathered[name][d % count, d // count] for d in range(len(frame_sets))])
 

@@ -30,8 +30,9 @@ def checkpoint_dir(workdir: str | Path) -> Path:
     return (Path(workdir) / "checkpoints").absolute()
 
 
-def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool = True,
-                 asynchronous: bool = True) -> ocp.CheckpointManager:
+def make_manager(
+    workdir: str | Path, train_config: ConfigDict, *, create: bool = True, asynchronous: bool = True
+) -> ocp.CheckpointManager:
     """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints and every
     `train_config.keep_every`-th step (0: none); asynchronous saves unless `asynchronous=False`.
     `create=False` for readers.
@@ -40,28 +41,37 @@ def make_manager(workdir: str | Path, train_config: ConfigDict, *, create: bool 
       InvalidInputError if keep_checkpoints < 1 (orbax would then delete every checkpoint, a resumed run's too).
     """
     if int(train_config.keep_checkpoints) < 1:
-        raise InvalidInputError(f"config.train.keep_checkpoints={train_config.keep_checkpoints} would delete every "
-                                "checkpoint; keep at least 1")
-    options = ocp.CheckpointManagerOptions(max_to_keep=train_config.keep_checkpoints, create=create,
-                                           keep_period=train_config.keep_every or None,
-                                           enable_async_checkpointing=asynchronous)
+        raise InvalidInputError(
+            f"config.train.keep_checkpoints={train_config.keep_checkpoints} would delete every "
+            "checkpoint; keep at least 1"
+        )
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=train_config.keep_checkpoints,
+        create=create,
+        keep_period=train_config.keep_every or None,
+        enable_async_checkpointing=asynchronous,
+    )
     return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
 
 
-def save(manager: ocp.CheckpointManager, step: int, state: nnx.State, coefficients: np.ndarray,
-         meta: dict[str, Any]) -> None:
+def save(
+    manager: ocp.CheckpointManager, step: int, state: nnx.State, coefficients: np.ndarray, meta: dict[str, Any]
+) -> None:
     """Save one checkpoint (asynchronously; call `finish_saves` before exiting).
 
     meta holds JSON-serialisable facts of the run: the config, dataset names, method, step, config history.
     Raises CheckpointError (one line) if the save cannot start, or the previous asynchronous one failed.
     """
     try:
-        manager.save(step, args=ocp.args.Composite(
-            state=ocp.args.StandardSave(state),
-            coefficients=ocp.args.StandardSave({"table": np.asarray(coefficients)}),
-            meta=ocp.args.JsonSave(meta),
-        ))
-    except Exception as error:  # noqa: BLE001 - as raise_if_save_failed; the previous save may be the one failing
+        manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(state),
+                coefficients=ocp.args.StandardSave({"table": np.asarray(coefficients)}),
+                meta=ocp.args.JsonSave(meta),
+            ),
+        )
+    except Exception as error:
         raise _save_failed(manager.directory, error) from None
 
 
@@ -89,8 +99,9 @@ def read_meta(workdir: str | Path, step: int | None = None) -> dict[str, Any]:
     return json.loads((checkpoint_dir(workdir) / str(step) / "meta" / "metadata").read_text())
 
 
-def restore(manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
-            ) -> tuple[nnx.State, np.ndarray, dict[str, Any]]:
+def restore(
+    manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
+) -> tuple[nnx.State, np.ndarray, dict[str, Any]]:
     """Restore (state, coefficients (D, k), meta) of checkpoint `step` into the structure of `abstract_state`.
 
     Leaves of `abstract_state` (jax.ShapeDtypeStruct) that carry a sharding are restored with it; the others
@@ -98,14 +109,19 @@ def restore(manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
     """
     local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract_state = jax.tree.map(
-        lambda x: x if getattr(x, "sharding", None) is not None else jax.ShapeDtypeStruct(x.shape, x.dtype,
-                                                                                         sharding=local),
-        abstract_state)
-    restored = manager.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract_state),
-        coefficients=ocp.args.StandardRestore(),
-        meta=ocp.args.JsonRestore(),
-    ))
+        lambda x: (
+            x if getattr(x, "sharding", None) is not None else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local)
+        ),
+        abstract_state,
+    )
+    restored = manager.restore(
+        step,
+        args=ocp.args.Composite(
+            state=ocp.args.StandardRestore(abstract_state),
+            coefficients=ocp.args.StandardRestore(),
+            meta=ocp.args.JsonRestore(),
+        ),
+    )
     return restored["state"], np.asarray(restored["coefficients"]["table"]), restored["meta"]
 
 
@@ -130,13 +146,21 @@ def _reason(error: BaseException) -> str:
 
 def warn_skipped(workdir: str | Path, step: int, reason: str) -> None:
     """Print that checkpoint `step` of `workdir` was skipped, and why, on stderr."""
-    print(f"warning: checkpoint step {step} in {str(checkpoint_dir(workdir))!r} does not restore, using an older "
-          f"one ({reason})", file=sys.stderr)
+    print(
+        f"warning: checkpoint step {step} in {str(checkpoint_dir(workdir))!r} does not restore, using an older "
+        f"one ({reason})",
+        file=sys.stderr,
+    )
 
 
-def restore_newest_intact(workdir: str | Path, train_config: ConfigDict, abstract_state: nnx.State, *,
-                          check_meta: Callable[[dict[str, Any], int], None] | None = None,
-                          on_skip: Callable[[int, str], None] | None = None) -> Restored | None:
+def restore_newest_intact(
+    workdir: str | Path,
+    train_config: ConfigDict,
+    abstract_state: nnx.State,
+    *,
+    check_meta: Callable[[dict[str, Any], int], None] | None = None,
+    on_skip: Callable[[int, str], None] | None = None,
+) -> Restored | None:
     """Restore the newest checkpoint of `workdir` that restores, newest first.
 
     Args:
@@ -173,16 +197,18 @@ def restore_newest_intact(workdir: str | Path, train_config: ConfigDict, abstrac
                 except Exception:
                     held.discard()
                     raise
-        except Exception as error:  # noqa: BLE001 - damaged files surface as any exception type of TensorStore
+        except Exception as error:
             skipped[step] = _reason(error)
             on_skip(step, skipped[step])
             continue
         manager.close()
         return Restored(step, state, coefficients, meta, skipped)
     manager.close()
-    raise CheckpointError(f"no checkpoint in {str(checkpoint_dir(workdir))!r} restores: "
-                          + "; ".join(f"step {s}: {r}" for s, r in skipped.items())
-                          + ". Move the folder aside to train from scratch")
+    raise CheckpointError(
+        f"no checkpoint in {str(checkpoint_dir(workdir))!r} restores: "
+        + "; ".join(f"step {s}: {r}" for s, r in skipped.items())
+        + ". Move the folder aside to train from scratch"
+    )
 
 
 class _native_stderr_held:  # noqa: N801 - used as a context manager, like contextlib's lower-case ones
@@ -254,7 +280,7 @@ def raise_if_save_failed(manager: ocp.CheckpointManager, workdir: str | Path) ->
             return False
         manager.wait_until_finished()  # returns at once; re-raises what a finished background commit hit
         return True
-    except Exception as error:  # noqa: BLE001 - orbax re-raises whatever its background thread hit
+    except Exception as error:
         raise _save_failed(checkpoint_dir(workdir), error) from None
 
 
@@ -263,13 +289,15 @@ def finish_saves(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
     try:
         manager.wait_until_finished()
         manager.check_for_errors()
-    except Exception as error:  # noqa: BLE001 - as raise_if_save_failed
+    except Exception as error:
         raise _save_failed(checkpoint_dir(workdir), error) from None
 
 
 def _save_failed(folder: str | Path, error: BaseException) -> CheckpointError:
-    return CheckpointError(f"saving a checkpoint to {str(folder)!r} failed ({_reason(error)}); training stopped. "
-                           "Free disk space or fix the folder, then rerun to resume from the last checkpoint")
+    return CheckpointError(
+        f"saving a checkpoint to {str(folder)!r} failed ({_reason(error)}); training stopped. "
+        "Free disk space or fix the folder, then rerun to resume from the last checkpoint"
+    )
 
 
 def config_from_meta(meta: dict[str, Any]) -> ConfigDict:
@@ -280,6 +308,8 @@ def config_from_meta(meta: dict[str, Any]) -> ConfigDict:
 def _require_step(workdir: str | Path, step: int | None) -> int:
     newest = latest_step(workdir)
     if newest is None:
-        raise CheckpointNotFoundError(f"no checkpoint in {str(checkpoint_dir(workdir))!r}; train first "
-                                      "(python train.py --config ... ) or pass the --workdir of a trained run")
+        raise CheckpointNotFoundError(
+            f"no checkpoint in {str(checkpoint_dir(workdir))!r}; train first "
+            "(python train.py --config ... ) or pass the --workdir of a trained run"
+        )
     return newest if step is None else step

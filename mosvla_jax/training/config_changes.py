@@ -19,11 +19,26 @@ from mosvla_jax.errors import ConfigMismatchError
 IGNORED = ("workdir", "distributed.", "train.allow_config_change")
 # accepted with train.allow_config_change=True
 COMPATIBLE = (
-    "train.steps", "train.learning_rate", "train.warmup_steps", "train.lr_decay_steps", "train.log_every",
-    "train.checkpoint_every", "train.keep_checkpoints", "train.keep_every", "train.max_bad_steps_in_a_row",
-    "calibration.every", "calibration.solver", "calibration.forward_batch", "calibration.on_device",
-    "calibration.on_restore", "data.data_dir", "data.statistics_cache", "data.num_parallel_reads", "model.remat",
-    "mesh.", "eval.",
+    "train.steps",
+    "train.learning_rate",
+    "train.warmup_steps",
+    "train.lr_decay_steps",
+    "train.log_every",
+    "train.checkpoint_every",
+    "train.keep_checkpoints",
+    "train.keep_every",
+    "train.max_bad_steps_in_a_row",
+    "calibration.every",
+    "calibration.solver",
+    "calibration.forward_batch",
+    "calibration.on_device",
+    "calibration.on_restore",
+    "data.data_dir",
+    "data.statistics_cache",
+    "data.num_parallel_reads",
+    "model.remat",
+    "mesh.",
+    "eval.",
 )
 ABSENT = "(absent)"
 
@@ -50,8 +65,11 @@ def config_differences(stored_json: str, config: ConfigDict) -> dict[str, tuple[
     """
     stored, current = flatten(json.loads(stored_json)), flatten(json.loads(config.to_json()))
     fields = sorted(set(stored) | set(current))
-    return {f: (stored.get(f, ABSENT), current.get(f, ABSENT)) for f in fields
-            if not _matches(f, IGNORED) and stored.get(f, ABSENT) != current.get(f, ABSENT)}
+    return {
+        f: (stored.get(f, ABSENT), current.get(f, ABSENT))
+        for f in fields
+        if not _matches(f, IGNORED) and stored.get(f, ABSENT) != current.get(f, ABSENT)
+    }
 
 
 def _listing(changes: dict[str, tuple[Any, Any]]) -> str:
@@ -78,10 +96,12 @@ def check_resume_config(meta: dict[str, Any], config: ConfigDict, step: int) -> 
     if incompatible:
         raise ConfigMismatchError(
             f"the checkpoint at step {step} was trained with another config, and these fields cannot change on "
-            f"resume: {_listing(incompatible)}. Use the original values, or a new --config.workdir for a new run")
+            f"resume: {_listing(incompatible)}. Use the original values, or a new --config.workdir for a new run"
+        )
     if not bool(config.train.get("allow_config_change", False)):
         raise ConfigMismatchError(
             f"the checkpoint at step {step} was trained with another config: {_listing(changes)}. To resume with "
             "these changes, add --config.train.allow_config_change=True (they are then recorded in the "
-            "checkpoint's config_history); otherwise use the original values")
-    return history + [{"step": step, "changes": {f: [old, new] for f, (old, new) in changes.items()}}]
+            "checkpoint's config_history); otherwise use the original values"
+        )
+    return [*history, {"step": step, "changes": {f: [old, new] for f, (old, new) in changes.items()}}]

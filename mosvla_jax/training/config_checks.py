@@ -58,8 +58,10 @@ def _lookup(config: ConfigDict, field: str) -> Any:
     node: Any = config
     for part in field.split("."):
         if not isinstance(node, ConfigDict) or part not in node:
-            raise InvalidInputError(f"config.{field} is missing; start from a config in configs/ (e.g. "
-                                    "configs/tiny.py), which defines every field")
+            raise InvalidInputError(
+                f"config.{field} is missing; start from a config in configs/ (e.g. "
+                "configs/tiny.py), which defines every field"
+            )
         node = node[part]
     return node
 
@@ -104,12 +106,21 @@ def _text(config: ConfigDict, field: str, *, non_empty: bool = False) -> str:
     return value
 
 
-def _numbers(config: ConfigDict, field: str, length: int, minimum: float, *, strictly_above: bool = False
-             ) -> tuple[float, ...]:
+def _numbers(
+    config: ConfigDict, field: str, length: int, minimum: float, *, strictly_above: bool = False
+) -> tuple[float, ...]:
     value = _lookup(config, field)
-    ok = isinstance(value, list | tuple) and len(value) == length and all(
-        isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
-        and (v > minimum if strictly_above else v >= minimum) for v in value)
+    ok = (
+        isinstance(value, list | tuple)
+        and len(value) == length
+        and all(
+            isinstance(v, int | float)
+            and not isinstance(v, bool)
+            and math.isfinite(v)
+            and (v > minimum if strictly_above else v >= minimum)
+            for v in value
+        )
+    )
     if not ok:
         _fail(field, value, f"{length} finite numbers {'>' if strictly_above else '>='} {minimum}")
     return tuple(value)
@@ -117,8 +128,9 @@ def _numbers(config: ConfigDict, field: str, length: int, minimum: float, *, str
 
 def _counts(config: ConfigDict, field: str) -> tuple[int, ...]:
     value = _lookup(config, field)
-    if not isinstance(value, list | tuple) or not all(isinstance(n, int) and not isinstance(n, bool) and n >= 1
-                                                      for n in value):
+    if not isinstance(value, list | tuple) or not all(
+        isinstance(n, int) and not isinstance(n, bool) and n >= 1 for n in value
+    ):
         _fail(field, value, "a tuple of integers >= 1")
     return tuple(value)
 
@@ -154,8 +166,9 @@ def _check_data(config: ConfigDict) -> None:
         _fail("data.labs", labs, "a non-empty mapping of dataset name to its settings")
     training = [name for name, lab in labs.items() if not bool(lab.get("held_out", False))]
     if not training:
-        raise InvalidInputError("config.data.labs has no training dataset (every one is held_out); mark at least "
-                                "one with held_out=False")
+        raise InvalidInputError(
+            "config.data.labs has no training dataset (every one is held_out); mark at least one with held_out=False"
+        )
     for name in training:
         weight = labs[name].get("weight", None)
         if not isinstance(weight, int | float) or isinstance(weight, bool) or not math.isfinite(weight) or weight <= 0:
@@ -208,8 +221,11 @@ def validate_model_config(config: ConfigDict) -> None:
     _number(config, "model.llm.rope_theta", 0.0, strictly_above=True)
     _number(config, "model.llm.norm_eps", 0.0, strictly_above=True)
     if "tokenizer_vocab_size" in config.data and config.data.tokenizer_vocab_size > vocab:
-        _fail("data.tokenizer_vocab_size", config.data.tokenizer_vocab_size,
-              f"at most model.llm.vocab_size={vocab} (the model embeds that many ids)")
+        _fail(
+            "data.tokenizer_vocab_size",
+            config.data.tokenizer_vocab_size,
+            f"at most model.llm.vocab_size={vocab} (the model embeds that many ids)",
+        )
     _integer(config, "model.lora.rank", 0)
     _number(config, "model.lora.alpha", 0.0, strictly_above=True)
     _choice(config, "model.lora.frozen_dtype", DTYPES)
@@ -222,8 +238,14 @@ def _check_train(config: ConfigDict) -> None:
     _integer(config, "train.steps", 1)
     _integer(config, "train.batch_size", 1)
     _number(config, "train.learning_rate", 0.0, strictly_above=True)
-    for field in ("warmup_steps", "lr_decay_steps", "l2_warmup_steps", "l2_blend_steps", "keep_every",
-                  "max_bad_steps_in_a_row"):
+    for field in (
+        "warmup_steps",
+        "lr_decay_steps",
+        "l2_warmup_steps",
+        "l2_blend_steps",
+        "keep_every",
+        "max_bad_steps_in_a_row",
+    ):
         _integer(config, f"train.{field}", 0)
     _number(config, "train.gram_weight", 0.0)
     for field in ("log_every", "checkpoint_every"):
@@ -258,16 +280,21 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
     _flag(config, "calibration.on_restore")
     on_device = _flag(config, "calibration.on_device")
     if on_device and solver != "irls":
-        raise InvalidInputError(f"config.calibration.on_device needs calibration.solver='irls' (the on-device "
-                                f"solver), not {solver!r}")
+        raise InvalidInputError(
+            f"config.calibration.on_device needs calibration.solver='irls' (the on-device solver), not {solver!r}"
+        )
     if on_device and weighted:
-        raise InvalidInputError("config.calibration.warmup_dim_weights_steps is not supported with "
-                                "calibration.on_device; set one of them off")
+        raise InvalidInputError(
+            "config.calibration.warmup_dim_weights_steps is not supported with "
+            "calibration.on_device; set one of them off"
+        )
     training = sum(not bool(lab.get("held_out", False)) for lab in config.data.labs.values())
     if method == "mos_vla" and one_hot and config.model.head.num_basis < training:
-        raise InvalidInputError(f"config.calibration.one_hot_warmup_steps needs one basis function per training "
-                                f"dataset: model.head.num_basis={config.model.head.num_basis} < {training} "
-                                "datasets; raise num_basis or set one_hot_warmup_steps=0")
+        raise InvalidInputError(
+            f"config.calibration.one_hot_warmup_steps needs one basis function per training "
+            f"dataset: model.head.num_basis={config.model.head.num_basis} < {training} "
+            "datasets; raise num_basis or set one_hot_warmup_steps=0"
+        )
 
 
 def validate_generator_config(config: ConfigDict) -> None:
@@ -281,8 +308,13 @@ def validate_generator_config(config: ConfigDict) -> None:
     _text(config, "data.data_dir", non_empty=True)
     _integer(config, "data.image_size", 8)
     _integer(config, "data.tokenizer_vocab_size", 64)
-    for field, minimum in (("seed", 0), ("train_episodes", 1), ("val_episodes", 1), ("max_episode_steps", 2),
-                           ("max_camera_shift", 0)):
+    for field, minimum in (
+        ("seed", 0),
+        ("train_episodes", 1),
+        ("val_episodes", 1),
+        ("max_episode_steps", 2),
+        ("max_camera_shift", 0),
+    ):
         _integer(config, f"data.generator.{field}", minimum)
     _choice(config, "data.generator.camera", ("top_down", "gripper"))
     distractors = _integer(config, "data.generator.distractors", 0)
@@ -292,9 +324,16 @@ def validate_generator_config(config: ConfigDict) -> None:
     _number(config, "data.generator.execution_noise", 0.0)
     _number(config, "data.generator.camera_height", 0.0)
     tints = _lookup(config, "data.generator.tints")
-    if not isinstance(tints, list | tuple) or not tints or not all(
-            isinstance(t, list | tuple) and len(t) == 3 and all(isinstance(v, int | float) and math.isfinite(v)
-                                                                  and v >= 0 for v in t) for t in tints):
+    if (
+        not isinstance(tints, list | tuple)
+        or not tints
+        or not all(
+            isinstance(t, list | tuple)
+            and len(t) == 3
+            and all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in t)
+            for t in tints
+        )
+    ):
         _fail("data.generator.tints", tints, "a non-empty tuple of RGB multipliers (3 finite numbers >= 0 each)")
     labs = _lookup(config, "data.labs")
     if not isinstance(labs, ConfigDict) or not labs:
@@ -308,8 +347,11 @@ def validate_generator_config(config: ConfigDict) -> None:
             _flag(config, f"{prefix}.{field}")
         _numbers(config, f"{prefix}.tint", 3, 0.0)
         shift = _lookup(config, f"{prefix}.camera_shift")
-        if not isinstance(shift, list | tuple) or len(shift) != 2 or not all(
-                isinstance(v, int) and not isinstance(v, bool) for v in shift):
+        if (
+            not isinstance(shift, list | tuple)
+            or len(shift) != 2
+            or not all(isinstance(v, int) and not isinstance(v, bool) for v in shift)
+        ):
             _fail(f"{prefix}.camera_shift", shift, "two integers (pixels in x and y)")
 
 
@@ -323,8 +365,15 @@ def validate_eval_config(config: ConfigDict) -> None:
 
     for field in ("demo_counts", "sample_counts"):
         _counts(config, f"eval.{field}")
-    for field in ("draws", "sample_draws", "one_shot_min_steps", "max_val_samples", "batch_size",
-                  "closed_loop_episodes", "closed_loop_max_steps"):
+    for field in (
+        "draws",
+        "sample_draws",
+        "one_shot_min_steps",
+        "max_val_samples",
+        "batch_size",
+        "closed_loop_episodes",
+        "closed_loop_max_steps",
+    ):
         _integer(config, f"eval.{field}", 1)
     _choice(config, "eval.fit", FITS)
     _number(config, "eval.prior_weight", 0.0)
@@ -344,7 +393,9 @@ def validate_against_devices(config: ConfigDict, device_count: int, process_coun
     mesh_shape(config.mesh, device_count)
     batch = config.train.batch_size
     if batch % device_count:
-        raise InvalidInputError(f"config.train.batch_size={batch} is not divisible by the {device_count} devices "
-                                f"of the mesh; use a multiple of {device_count}")
+        raise InvalidInputError(
+            f"config.train.batch_size={batch} is not divisible by the {device_count} devices "
+            f"of the mesh; use a multiple of {device_count}"
+        )
     if batch % process_count:
         raise InvalidInputError(f"config.train.batch_size={batch} does not split over {process_count} processes")

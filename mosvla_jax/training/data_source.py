@@ -54,10 +54,10 @@ class InMemoryData:
         self.names = names
         self.statistics = dataset_statistics_for(config, names)  # saved with checkpoints, normalised or not
         self.frame_sets = load_split(config, names, "train", self.statistics)
-        self.sampler = MixtureSampler(self.frame_sets, [config.data.labs[n].weight for n in names],
-                                      config.train.batch_size, config.seed)
-        self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed)
-                        for f in self.frame_sets]
+        self.sampler = MixtureSampler(
+            self.frame_sets, [config.data.labs[n].weight for n in names], config.train.batch_size, config.seed
+        )
+        self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in self.frame_sets]
         self.augment = bool(config.data.get("augment", False))
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
@@ -66,7 +66,8 @@ class InMemoryData:
         batch = self.sampler.batch(step)
         if self.augment:
             seeds = np.random.default_rng([self.sampler.seed, step, _AUGMENT_STREAM]).integers(
-                0, 2**62, size=(len(batch["images"]), 2))
+                0, 2**62, size=(len(batch["images"]), 2)
+            )
             batch["images"] = augment_images(batch["images"], seeds)
         return batch
 
@@ -85,8 +86,15 @@ class StreamData:
 
     process_local = True  # batch(step) holds this process's rows of the global batch
 
-    def __init__(self, config: ConfigDict, names: list[str], process_index: int = 0, process_count: int = 1,
-                 hosted: list[int] | None = None, start_step: int = 0):
+    def __init__(
+        self,
+        config: ConfigDict,
+        names: list[str],
+        process_index: int = 0,
+        process_count: int = 1,
+        hosted: list[int] | None = None,
+        start_step: int = 0,
+    ):
         from mosvla_jax.data.stream.batches import BatchIterator, build_mixture
         from mosvla_jax.data.stream.buffers import calibration_buffer
         from mosvla_jax.training.distributed import hosted_datasets
@@ -101,13 +109,21 @@ class StreamData:
         statistics = self.mixture.statistics if data.get("normalize_actions", False) else {}
         if hosted is None:
             everywhere = process_count == 1 or config.calibration.get("on_device", False)
-            hosted = list(range(len(names))) if everywhere else hosted_datasets(len(names), process_index,
-                                                                                process_count)
+            hosted = (
+                list(range(len(names))) if everywhere else hosted_datasets(len(names), process_index, process_count)
+            )
         whole = dataclasses.replace(stream_cfg, process_index=0, process_count=1)  # a buffer samples all of it
         self.frame_sets, self.buffers = [None] * len(names), [None] * len(names)
         for d in hosted:
-            batch, mask = calibration_buffer(whole, names[d], config.calibration.buffer_size, config.seed,
-                                             tokenizer, data.max_prompt_tokens, statistics.get(names[d]))
+            batch, mask = calibration_buffer(
+                whole,
+                names[d],
+                config.calibration.buffer_size,
+                config.seed,
+                tokenizer,
+                data.max_prompt_tokens,
+                statistics.get(names[d]),
+            )
             self.frame_sets[d] = _as_frame_set(names[d], batch)
             self.buffers[d] = (np.arange(len(mask)), mask)
         self._next_step = start_step
@@ -132,27 +148,43 @@ def stream_config(config: ConfigDict, names: list[str], process_index: int = 0, 
 
     data = config.data
     if config.train.batch_size % process_count:
-        raise InvalidInputError(f"config.train.batch_size={config.train.batch_size} does not split over "
-                                f"{process_count} processes")
+        raise InvalidInputError(
+            f"config.train.batch_size={config.train.batch_size} does not split over {process_count} processes"
+        )
     return StreamConfig(
-        data_dir=str(data.data_dir), datasets=tuple((n, float(data.labs[n].weight)) for n in names),
-        image_size=int(config.model.image_size), batch_size=config.train.batch_size // process_count,
-        shuffle_buffer=int(data.get("shuffle_buffer", 10_000)), augment=bool(data.get("augment", False)),
-        on_bad_data=str(data.get("on_bad_data", "error")), seed=int(config.seed), process_index=process_index,
-        process_count=process_count, num_parallel_reads=int(data.get("num_parallel_reads", 4)),
-        statistics_cache=str(data.get("statistics_cache", "")))
+        data_dir=str(data.data_dir),
+        datasets=tuple((n, float(data.labs[n].weight)) for n in names),
+        image_size=int(config.model.image_size),
+        batch_size=config.train.batch_size // process_count,
+        shuffle_buffer=int(data.get("shuffle_buffer", 10_000)),
+        augment=bool(data.get("augment", False)),
+        on_bad_data=str(data.get("on_bad_data", "error")),
+        seed=int(config.seed),
+        process_index=process_index,
+        process_count=process_count,
+        num_parallel_reads=int(data.get("num_parallel_reads", 4)),
+        statistics_cache=str(data.get("statistics_cache", "")),
+    )
 
 
 def _as_frame_set(name: str, batch: dict[str, np.ndarray]) -> FrameSet:
     """A calibration buffer batch as a FrameSet whose row i is sample i (one prompt row per sample)."""
     n = len(batch["actions"])
-    return FrameSet(name=name, images=batch["images"], actions=batch["actions"], prompt_ids=np.arange(n),
-                    episode_ids=np.zeros(n, np.int32), tokens=batch["tokens"], token_mask=batch["token_mask"],
-                    instructions=[])
+    return FrameSet(
+        name=name,
+        images=batch["images"],
+        actions=batch["actions"],
+        prompt_ids=np.arange(n),
+        episode_ids=np.zeros(n, np.int32),
+        tokens=batch["tokens"],
+        token_mask=batch["token_mask"],
+        instructions=[],
+    )
 
 
-def make_training_data(config: ConfigDict, process_index: int = 0, process_count: int = 1, start_step: int = 0
-                       ) -> InMemoryData | StreamData:
+def make_training_data(
+    config: ConfigDict, process_index: int = 0, process_count: int = 1, start_step: int = 0
+) -> InMemoryData | StreamData:
     """The training data of a run, from `config.data.source` ("memory" or "stream"), whose first batch asked
     will be that of `start_step` (a resumed run's step; the memory source can start anywhere)."""
     source = config.data.get("source", "memory")
@@ -162,4 +194,3 @@ def make_training_data(config: ConfigDict, process_index: int = 0, process_count
     if source == "memory":
         return InMemoryData(config, names)
     return StreamData(config, names, process_index, process_count, start_step=start_step)
-

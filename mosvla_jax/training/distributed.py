@@ -32,9 +32,11 @@ def resolve_distributed(config: ConfigDict) -> tuple[int, str, int]:
     """(num_processes, coordinator_address, process_id) of a run: each config.distributed field, or while it
     holds its unset value (0, "", -2) the environment's MOSVLA_NUM_PROCESSES, MOSVLA_COORDINATOR_ADDRESS,
     MOSVLA_PROCESS_ID. Unset everywhere: (0, "", -2), one process."""
-    return (int(_setting(config, "num_processes", "MOSVLA_NUM_PROCESSES", 0)),
-            str(_setting(config, "coordinator_address", "MOSVLA_COORDINATOR_ADDRESS", "")),
-            int(_setting(config, "process_id", "MOSVLA_PROCESS_ID", -2)))
+    return (
+        int(_setting(config, "num_processes", "MOSVLA_NUM_PROCESSES", 0)),
+        str(_setting(config, "coordinator_address", "MOSVLA_COORDINATOR_ADDRESS", "")),
+        int(_setting(config, "process_id", "MOSVLA_PROCESS_ID", -2)),
+    )
 
 
 def initialize(config: ConfigDict) -> tuple[int, int]:
@@ -50,10 +52,12 @@ def initialize(config: ConfigDict) -> tuple[int, int]:
         jax.distributed.initialize()
     else:
         if not address or not 0 <= process_id < count:
-            raise InvalidInputError(f"distributed run of {count} processes needs config.distributed."
-                                    f"coordinator_address (host:port, got {address!r}) and process_id in "
-                                    f"[0, {count}) (got {process_id}); or set MOSVLA_COORDINATOR_ADDRESS and "
-                                    "MOSVLA_PROCESS_ID")
+            raise InvalidInputError(
+                f"distributed run of {count} processes needs config.distributed."
+                f"coordinator_address (host:port, got {address!r}) and process_id in "
+                f"[0, {count}) (got {process_id}); or set MOSVLA_COORDINATOR_ADDRESS and "
+                "MOSVLA_PROCESS_ID"
+            )
         jax.distributed.initialize(coordinator_address=address, num_processes=count, process_id=process_id)
     return jax.process_index(), jax.process_count()
 

@@ -29,12 +29,16 @@ def load_tokenizer(config: ConfigDict) -> Tokenizer:
     """The prompt tokenizer of `config.data` (default: the generator's `<data_dir>/tokenizer.model`)."""
     path = Path(config.data.tokenizer or Path(config.data.data_dir) / TOKENIZER_FILE)
     if not path.is_file():
-        raise DataNotFoundError(f"no tokenizer model at {str(path)!r}; {GENERATE_HINT}, or set "
-                                "config.data.tokenizer to a sentencepiece model file")
+        raise DataNotFoundError(
+            f"no tokenizer model at {str(path)!r}; {GENERATE_HINT}, or set "
+            "config.data.tokenizer to a sentencepiece model file"
+        )
     tokenizer = Tokenizer(path)
     if tokenizer.vocab_size > config.model.llm.vocab_size:
-        raise InvalidInputError(f"the tokenizer at {str(path)!r} has {tokenizer.vocab_size} ids but the model "
-                                f"embeds only model.llm.vocab_size={config.model.llm.vocab_size}; raise it")
+        raise InvalidInputError(
+            f"the tokenizer at {str(path)!r} has {tokenizer.vocab_size} ids but the model "
+            f"embeds only model.llm.vocab_size={config.model.llm.vocab_size}; raise it"
+        )
     return tokenizer
 
 
@@ -44,14 +48,19 @@ def dataset_statistics_for(config: ConfigDict, names: list[str]) -> dict[str, di
     checkpoint either way, so a run's policy can be un-normalised for deployment."""
     from mosvla_jax.data.stream.pipeline import StreamConfig, dataset_statistics
 
-    cfg = StreamConfig(data_dir=str(config.data.data_dir), datasets=tuple((n, 1.0) for n in names),
-                       image_size=config.model.image_size, batch_size=1,
-                       statistics_cache=config.data.get("statistics_cache", ""))
+    cfg = StreamConfig(
+        data_dir=str(config.data.data_dir),
+        datasets=tuple((n, 1.0) for n in names),
+        image_size=config.model.image_size,
+        batch_size=1,
+        statistics_cache=config.data.get("statistics_cache", ""),
+    )
     return {name: dataset_statistics(cfg, name) for name in names}
 
 
-def load_split(config: ConfigDict, names: list[str], split: str,
-               statistics: dict[str, dict] | None = None) -> list[FrameSet]:
+def load_split(
+    config: ConfigDict, names: list[str], split: str, statistics: dict[str, dict] | None = None
+) -> list[FrameSet]:
     """Load `split` of each dataset in `names` at the model's image size and prompt length (actions normalised
     with each dataset's statistics when `config.data.normalize_actions` is on; pass `statistics` when they are
     already at hand)."""
@@ -62,7 +71,17 @@ def load_split(config: ConfigDict, names: list[str], split: str,
         statistics = {}
     elif statistics is None:
         statistics = dataset_statistics_for(config, names)
-    return [load_frames(config.data.data_dir, name, split, image_size=config.model.image_size,
-                        max_tokens=config.data.max_prompt_tokens, tokenizer=tokenizer,
-                        statistics=statistics.get(name), on_bad_data=config.data.on_bad_data,
-                        num_parallel_reads=config.data.num_parallel_reads) for name in names]
+    return [
+        load_frames(
+            config.data.data_dir,
+            name,
+            split,
+            image_size=config.model.image_size,
+            max_tokens=config.data.max_prompt_tokens,
+            tokenizer=tokenizer,
+            statistics=statistics.get(name),
+            on_bad_data=config.data.on_bad_data,
+            num_parallel_reads=config.data.num_parallel_reads,
+        )
+        for name in names
+    ]

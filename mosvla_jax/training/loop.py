@@ -32,8 +32,11 @@ def uses_coefficients(config: ConfigDict) -> bool:
     return config.method == "mos_vla"
 
 
-def train(config: ConfigDict, data: TrainingData | None = None,
-          log_callback: Callable[[int, dict[str, float]], None] | None = None) -> dict[str, Any]:
+def train(
+    config: ConfigDict,
+    data: TrainingData | None = None,
+    log_callback: Callable[[int, dict[str, float]], None] | None = None,
+) -> dict[str, Any]:
     """Train `config.method` on the config's training labs; resume from `config.workdir` if it has a checkpoint.
 
     `log_callback(step, metrics)`, when given, receives every logged metrics line (benchmarks record curves).
@@ -59,20 +62,30 @@ def train(config: ConfigDict, data: TrainingData | None = None,
         workdir.mkdir(parents=True, exist_ok=True)
         lock = WorkdirLock(workdir, process_index).acquire()
     except OSError as error:
-        raise InvalidInputError(f"config.workdir={str(workdir)!r} cannot be written ({error.strerror or error}); "
-                                "choose a writable directory") from None
+        raise InvalidInputError(
+            f"config.workdir={str(workdir)!r} cannot be written ({error.strerror or error}); "
+            "choose a writable directory"
+        ) from None
     try:
         if lock.previous_holder and process_index == 0:
-            tqdm.write(f"took over the workdir lock of a run that stopped without releasing it "
-                       f"(pid {lock.previous_holder.get('pid')}, started {lock.previous_holder.get('started')})")
+            tqdm.write(
+                f"took over the workdir lock of a run that stopped without releasing it "
+                f"(pid {lock.previous_holder.get('pid')}, started {lock.previous_holder.get('started')})"
+            )
         return _train_in_workdir(config, workdir, process_index, process_count, start_time, data, log_callback)
     finally:
         lock.release()
 
 
-def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, process_count: int, start_time: float,
-                      data: TrainingData | None, log_callback: Callable[[int, dict[str, float]], None] | None
-                      ) -> dict[str, Any]:
+def _train_in_workdir(
+    config: ConfigDict,
+    workdir: Path,
+    process_index: int,
+    process_count: int,
+    start_time: float,
+    data: TrainingData | None,
+    log_callback: Callable[[int, dict[str, float]], None] | None,
+) -> dict[str, Any]:
     """train() once the config is checked and the workdir locked."""
     lead = process_index == 0  # the process that prints, logs and shows the progress bar
 
@@ -91,12 +104,20 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     restored = checkpoints.restore_newest_intact(workdir, config.train, targets, check_meta=check_stored_config)
     if restored is not None and restored.step >= config.train.steps:
         if lead:
-            tqdm.write(f"the run in {str(workdir)!r} is already complete: its checkpoint is at step {restored.step} "
-                       f"and config.train.steps={config.train.steps}; nothing to train")
-        return {"workdir": str(workdir), "step": restored.step, "final_metrics": {}, "already_complete": True,
-                "resumed_from": restored.step,
-                "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)), "calibration_seconds": 0.0,
-                "total_seconds": time.time() - start_time}
+            tqdm.write(
+                f"the run in {str(workdir)!r} is already complete: its checkpoint is at step {restored.step} "
+                f"and config.train.steps={config.train.steps}; nothing to train"
+            )
+        return {
+            "workdir": str(workdir),
+            "step": restored.step,
+            "final_metrics": {},
+            "already_complete": True,
+            "resumed_from": restored.step,
+            "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
+            "calibration_seconds": 0.0,
+            "total_seconds": time.time() - start_time,
+        }
     if restored is not None and restored.skipped:
         if lead:
             moved = checkpoints.set_aside(workdir, sorted(restored.skipped))
@@ -115,21 +136,34 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     step = 0
     coefficients = np.ones((len(names), config.model.head.num_basis), np.float32)
     if restored is not None:  # no initialisation: the checkpoint filled the arrays
-        train_state, step, coefficients = TrainState(abstract.graphdef, restored.state), restored.step, \
-            restored.coefficients
+        train_state, step, coefficients = (
+            TrainState(abstract.graphdef, restored.state),
+            restored.step,
+            restored.coefficients,
+        )
         if lead:
             tqdm.write(f"resumed from {checkpoints.checkpoint_dir(workdir)} at step {step}")
     else:  # one jitted init whose outputs land in their shardings (each process fills its own devices)
         train_state = create_train_state(config, shardings)
     calibrated = restored_step is not None  # the table holds a real fit (usable as a warm start)
-    meta = {"config": config.to_json(), "datasets": names, "method": config.method,
-            "dataset_statistics": data.statistics, "config_history": config_history}
+    meta = {
+        "config": config.to_json(),
+        "datasets": names,
+        "method": config.method,
+        "dataset_statistics": data.statistics,
+        "config_history": config_history,
+    }
 
-    train_step = make_train_step(train_state.graphdef, config.train.gram_weight,
-                                 learning_rate_schedule(config.train),
-                                 l2_warmup_steps=int(config.train.get("l2_warmup_steps", 0)),
-                                 l2_blend_steps=int(config.train.get("l2_blend_steps", 0)), state_shardings=shardings,
-                                 batch_sharding=batch_sharding(mesh), replicated=replicated(mesh))
+    train_step = make_train_step(
+        train_state.graphdef,
+        config.train.gram_weight,
+        learning_rate_schedule(config.train),
+        l2_warmup_steps=int(config.train.get("l2_warmup_steps", 0)),
+        l2_blend_steps=int(config.train.get("l2_blend_steps", 0)),
+        state_shardings=shardings,
+        batch_sharding=batch_sharding(mesh),
+        replicated=replicated(mesh),
+    )
     # one process: calibration batches (calibration.forward_batch) need not divide the device count, so they are
     # replicated; several: each process forwards its own datasets' rows, split over the mesh
     calibration_sharding = replicated(mesh) if process_count == 1 else batch_sharding(mesh)
@@ -141,29 +175,44 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     warmup_weights = np.asarray(config.calibration.get("warmup_dim_weights", ()), np.float32)
     on_device = bool(config.calibration.get("on_device", False))
     if on_device:
-        device_calibration, device_buffers = _device_calibration(config, train_state.graphdef, shardings, mesh,
-                                                                 frame_sets, buffers)
+        device_calibration, device_buffers = _device_calibration(
+            config, train_state.graphdef, shardings, mesh, frame_sets, buffers
+        )
 
     def recalibrate() -> dict[str, np.ndarray]:
         nonlocal coefficients, calibrated
         if on_device:  # forward + solve as one computation on the mesh, all datasets at once
-            result = device_calibration(train_state.state, *device_buffers,
-                                        np.asarray(coefficients) if calibrated else None)
+            result = device_calibration(
+                train_state.state, *device_buffers, np.asarray(coefficients) if calibrated else None
+            )
             coefficients = distributed.local_rows(result.coefficients).astype(np.float32)
             calibrated = True
-            return {"objective": distributed.local_rows(result.objective),
-                    "relative_residual": distributed.local_rows(result.relative_residual)}
+            return {
+                "objective": distributed.local_rows(result.objective),
+                "relative_residual": distributed.local_rows(result.relative_residual),
+            }
         weights = warmup_weights if step < weighted_steps else None
         if process_count == 1:
             coefficients, diagnostics = calibrate_table(
-                lambda batch: basis_fn(train_state.state, batch), frame_sets, buffers,
-                solver=config.calibration.solver, batch_size=config.calibration.forward_batch,
-                warm_start=coefficients if calibrated else None, dim_weights=weights)
+                lambda batch: basis_fn(train_state.state, batch),
+                frame_sets,
+                buffers,
+                solver=config.calibration.solver,
+                batch_size=config.calibration.forward_batch,
+                warm_start=coefficients if calibrated else None,
+                dim_weights=weights,
+            )
         else:
             coefficients, diagnostics = calibrate_table_across_processes(
-                lambda batch: basis_fn(train_state.state, batch), frame_sets, buffers, calibration_sharding,
-                solver=config.calibration.solver, batch_size=config.calibration.forward_batch // process_count,
-                warm_start=coefficients if calibrated else None, dim_weights=weights)
+                lambda batch: basis_fn(train_state.state, batch),
+                frame_sets,
+                buffers,
+                calibration_sharding,
+                solver=config.calibration.solver,
+                batch_size=config.calibration.forward_batch // process_count,
+                warm_start=coefficients if calibrated else None,
+                dim_weights=weights,
+            )
         calibrated = True
         return diagnostics
 
@@ -173,16 +222,23 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
     # at step 0, and after a restore only if asked: the saved table is the one in use, so resuming is exact
     needs_calibration = uses_coefficients(config) and (step == 0 or config.calibration.on_restore)
     bad_in_a_row, skipped_total, save_pending = 0, 0, False
-    bar = tqdm(total=config.train.steps, initial=step, desc=f"train {config.method}", unit="step", disable=not lead,
-               dynamic_ncols=True)
+    bar = tqdm(
+        total=config.train.steps,
+        initial=step,
+        desc=f"train {config.method}",
+        unit="step",
+        disable=not lead,
+        dynamic_ncols=True,
+    )
     try:  # the bar ends its line before any error is printed
         while step < config.train.steps:
             one_hot = step < one_hot_steps
             if uses_coefficients(config) and one_hot:
                 coefficients = np.eye(len(names), config.model.head.num_basis, dtype=np.float32)
                 needs_calibration = True
-            elif uses_coefficients(config) and (needs_calibration or step % config.calibration.every == 0
-                                                or step == weighted_steps):
+            elif uses_coefficients(config) and (
+                needs_calibration or step % config.calibration.every == 0 or step == weighted_steps
+            ):
                 t0 = time.time()
                 diagnostics = recalibrate()
                 calibration_seconds += time.time() - t0
@@ -203,7 +259,8 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
                     raise TrainingDivergedError(
                         f"{bad_in_a_row} steps in a row had a NaN/inf loss or gradient (at step {step}); stopped. "
                         f"The last good checkpoint is intact in {checkpoints.checkpoint_dir(workdir)} (step "
-                        f"{manager.latest_step()}); lower train.learning_rate or check the data, then rerun to resume")
+                        f"{manager.latest_step()}); lower train.learning_rate or check the data, then rerun to resume"
+                    )
             step += 1
             bar.update(1)
             if step % config.train.log_every == 0 or step == config.train.steps:
@@ -232,14 +289,21 @@ def _train_in_workdir(config: ConfigDict, workdir: Path, process_index: int, pro
         bar.close()
     checkpoints.finish_saves(manager, workdir)
     writer.flush()
-    return {"workdir": str(workdir), "step": step, "final_metrics": logged, "already_complete": False,
-            "resumed_from": restored_step,
-            "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
-            "calibration_seconds": calibration_seconds, "total_seconds": time.time() - start_time}
+    return {
+        "workdir": str(workdir),
+        "step": step,
+        "final_metrics": logged,
+        "already_complete": False,
+        "resumed_from": restored_step,
+        "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
+        "calibration_seconds": calibration_seconds,
+        "total_seconds": time.time() - start_time,
+    }
 
 
-def _device_calibration(config: ConfigDict, graphdef: Any, shardings: Any, mesh: Any, frame_sets: list,
-                        buffers: list) -> tuple[Any, tuple]:
+def _device_calibration(
+    config: ConfigDict, graphdef: Any, shardings: Any, mesh: Any, frame_sets: list, buffers: list
+) -> tuple[Any, tuple]:
     """The jitted on-device recalibration and its device-resident inputs (buffers, targets, mask)."""
     size = len(buffers[0][0])
     chunk = math.gcd(size, int(config.calibration.forward_batch))

@@ -41,7 +41,8 @@ def mesh_shape(mesh_config: ConfigDict, device_count: int) -> tuple[int, int]:
     if data * fsdp != device_count or data < 1 or fsdp < 1:
         raise InvalidInputError(
             f"config.mesh.data={mesh_config.data} x config.mesh.fsdp={mesh_config.fsdp} does not match the "
-            f"{device_count} devices jax sees; choose sizes whose product is {device_count} (or -1 on one axis)")
+            f"{device_count} devices jax sees; choose sizes whose product is {device_count} (or -1 on one axis)"
+        )
     return data, fsdp
 
 
@@ -105,7 +106,8 @@ def shard_batch(batch: dict[str, Any], mesh: Mesh, *, process_local: bool = Fals
         if (np.shape(value)[0] * share) % mesh.size:
             raise InvalidInputError(
                 f"batch {name!r} has {np.shape(value)[0] * share} samples, not divisible by the {mesh.size} "
-                f"devices of the mesh; make config.train.batch_size a multiple of {mesh.size}")
+                f"devices of the mesh; make config.train.batch_size a multiple of {mesh.size}"
+            )
     if process_local and jax.process_count() > 1:
         return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
     return {k: global_array(v, sharding) for k, v in batch.items()}

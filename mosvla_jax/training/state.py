@@ -26,12 +26,18 @@ def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
     rate, warmup = train_config.learning_rate, max(train_config.warmup_steps, 1)
     decay = int(train_config.get("lr_decay_steps", 0))
     if decay <= 0:
-        return optax.join_schedules([optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate)],
-                                    boundaries=[warmup])
+        return optax.join_schedules(
+            [optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate)], boundaries=[warmup]
+        )
     start = max(int(train_config.steps) - decay, warmup)
-    return optax.join_schedules([optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate),
-                                 optax.linear_schedule(rate, 0.0, max(int(train_config.steps) - start, 1))],
-                                boundaries=[warmup, start])
+    return optax.join_schedules(
+        [
+            optax.linear_schedule(0.0, rate, warmup),
+            optax.constant_schedule(rate),
+            optax.linear_schedule(rate, 0.0, max(int(train_config.steps) - start, 1)),
+        ],
+        boundaries=[warmup, start],
+    )
 
 
 def make_optimizer(model: MoSVLA, config: ConfigDict) -> nnx.Optimizer:
@@ -71,8 +77,9 @@ def create_train_state(config: ConfigDict, shardings: Any = None) -> TrainState:
             return distributed.global_array(array, placements[key])
 
     # the model is entry 0 of the (model, optimizer) pair
-    graphdef, state = initialise(lambda: _model_and_optimizer(config), pretrained or None, model_path=(0,),
-                                 shardings=shardings, place=place)
+    graphdef, state = initialise(
+        lambda: _model_and_optimizer(config), pretrained or None, model_path=(0,), shardings=shardings, place=place
+    )
     return TrainState(graphdef, state)
 
 

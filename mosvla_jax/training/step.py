@@ -20,8 +20,13 @@ def model_inputs(batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array, jax
     return batch["images"].astype(jnp.float32) / 255.0, batch["tokens"], batch["token_mask"]
 
 
-def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Array, gram_weight: float,
-               squared_weight: jax.Array | float = 0.0) -> tuple[jax.Array, dict[str, jax.Array]]:
+def loss_terms(
+    model: MoSVLA,
+    batch: dict[str, jax.Array],
+    coefficients: jax.Array,
+    gram_weight: float,
+    squared_weight: jax.Array | float = 0.0,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
     """Loss for one batch.
 
     Args:
@@ -43,10 +48,17 @@ def loss_terms(model: MoSVLA, batch: dict[str, jax.Array], coefficients: jax.Arr
     return loss, {"loss": loss, "l1": l1, "gram": gram}
 
 
-def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.Schedule, *,
-                    l2_warmup_steps: int = 0, l2_blend_steps: int = 0, state_shardings: Any = None,
-                    batch_sharding: Any = None, replicated: Any = None
-                    ) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
+def make_train_step(
+    graphdef: nnx.GraphDef,
+    gram_weight: float,
+    schedule: optax.Schedule,
+    *,
+    l2_warmup_steps: int = 0,
+    l2_blend_steps: int = 0,
+    state_shardings: Any = None,
+    batch_sharding: Any = None,
+    replicated: Any = None,
+) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
     """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
 
     For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error; over the next
@@ -85,12 +97,17 @@ def make_train_step(graphdef: nnx.GraphDef, gram_weight: float, schedule: optax.
 
     if state_shardings is None:
         return jax.jit(step, donate_argnums=0)
-    return jax.jit(step, donate_argnums=0, in_shardings=(state_shardings, batch_sharding, replicated),
-                   out_shardings=(state_shardings, replicated))
+    return jax.jit(
+        step,
+        donate_argnums=0,
+        in_shardings=(state_shardings, batch_sharding, replicated),
+        out_shardings=(state_shardings, replicated),
+    )
 
 
-def make_basis_fn(graphdef: nnx.GraphDef, *, state_shardings: Any = None, batch_sharding: Any = None
-                  ) -> Callable[[nnx.State, dict], jax.Array]:
+def make_basis_fn(
+    graphdef: nnx.GraphDef, *, state_shardings: Any = None, batch_sharding: Any = None
+) -> Callable[[nnx.State, dict], jax.Array]:
     """Return jit(basis)(state, batch) -> basis outputs (B, k, d_a) of the model inside a TrainState.
 
     state_shardings / batch_sharding (both or neither) pin where the state and the batch live; the output
@@ -106,8 +123,15 @@ def make_basis_fn(graphdef: nnx.GraphDef, *, state_shardings: Any = None, batch_
     return jax.jit(basis, in_shardings=(state_shardings, batch_sharding), out_shardings=batch_sharding)
 
 
-def make_device_calibration(graphdef: nnx.GraphDef, chunk: int, *, iterations: int = 5, pivots: int = 48,
-                            state_shardings: Any = None, replicated: Any = None) -> Callable[..., Any]:
+def make_device_calibration(
+    graphdef: nnx.GraphDef,
+    chunk: int,
+    *,
+    iterations: int = 5,
+    pivots: int = 48,
+    state_shardings: Any = None,
+    replicated: Any = None,
+) -> Callable[..., Any]:
     """Return calibrate(state, buffers, targets, mask, warm_start=None) -> SolveResult, jitted: the whole
     recalibration as one computation on the mesh: the basis forward over every dataset's buffer (in chunks of
     `chunk` samples, a lax.map) and the on-device "irls" solver, with no round trip through the host.
@@ -118,32 +142,52 @@ def make_device_calibration(graphdef: nnx.GraphDef, chunk: int, *, iterations: i
     """
     from mosvla_jax.skills import solve_coefficients
 
-    def calibrate(state: nnx.State, buffers: dict[str, jax.Array], targets: jax.Array, mask: jax.Array,
-                  warm_start: jax.Array | None) -> Any:
+    def calibrate(
+        state: nnx.State,
+        buffers: dict[str, jax.Array],
+        targets: jax.Array,
+        mask: jax.Array,
+        warm_start: jax.Array | None,
+    ) -> Any:
         D, m = mask.shape
-        chunks = {k: v.reshape((D * m // chunk, chunk) + v.shape[2:]) for k, v in buffers.items()}
+        chunks = {k: v.reshape((D * m // chunk, chunk, *v.shape[2:])) for k, v in buffers.items()}
 
         def forward(carried: nnx.State, batch: dict[str, jax.Array]) -> tuple[nnx.State, jax.Array]:
             model, _ = nnx.merge(graphdef, carried)  # the state is carried so its modules live in the loop body
             return carried, model(*model_inputs(batch))
 
         _, basis = jax.lax.scan(forward, state, chunks)  # (D*m/chunk, chunk, k, d_a)
-        basis = basis.reshape((D, m) + basis.shape[2:])
-        return solve_coefficients(basis, targets, mask, solver="irls", warm_start=warm_start,
-                                  iterations=iterations, pivots=pivots, check=False)
+        basis = basis.reshape((D, m, *basis.shape[2:]))
+        return solve_coefficients(
+            basis,
+            targets,
+            mask,
+            solver="irls",
+            warm_start=warm_start,
+            iterations=iterations,
+            pivots=pivots,
+            check=False,
+        )
 
     if state_shardings is None:
         cold = jax.jit(lambda s, b, t, m: calibrate(s, b, t, m, None))
         warm = jax.jit(calibrate)
     else:
-        cold = jax.jit(lambda s, b, t, m: calibrate(s, b, t, m, None),
-                       in_shardings=(state_shardings,) + (replicated,) * 3, out_shardings=replicated)
+        cold = jax.jit(
+            lambda s, b, t, m: calibrate(s, b, t, m, None),
+            in_shardings=(state_shardings,) + (replicated,) * 3,
+            out_shardings=replicated,
+        )
         warm = jax.jit(calibrate, in_shardings=(state_shardings,) + (replicated,) * 4, out_shardings=replicated)
 
-    def run(state: nnx.State, buffers: dict[str, jax.Array], targets: jax.Array, mask: jax.Array,
-            warm_start: Any = None) -> Any:
+    def run(
+        state: nnx.State, buffers: dict[str, jax.Array], targets: jax.Array, mask: jax.Array, warm_start: Any = None
+    ) -> Any:
         """Recalibrate; `warm_start` (D, k) is the previous table, or None for the first fit."""
-        return cold(state, buffers, targets, mask) if warm_start is None else warm(state, buffers, targets, mask,
-                                                                                   warm_start)
+        return (
+            cold(state, buffers, targets, mask)
+            if warm_start is None
+            else warm(state, buffers, targets, mask, warm_start)
+        )
 
     return run

@@ -38,8 +38,11 @@ class WorkdirLock:
         except BlockingIOError:
             holder = _read_holder(handle)
             handle.close()
-            who = (f"pid {holder.get('pid')} on {holder.get('host')}, started {holder.get('started')}"
-                   if holder else "another process")
+            who = (
+                f"pid {holder.get('pid')} on {holder.get('host')}, started {holder.get('started')}"
+                if holder
+                else "another process"
+            )
             raise WorkdirLockedError(
                 f"{str(self.path.parent)!r} is in use by a training run ({who}); two runs in one workdir would "
                 "overwrite each other's checkpoints. Wait for it, stop it, or choose another --config.workdir"
@@ -47,8 +50,11 @@ class WorkdirLock:
         self.previous_holder = _read_holder(handle)
         handle.seek(0)
         handle.truncate()
-        handle.write(json.dumps({"pid": os.getpid(), "host": socket.gethostname(),
-                                 "started": time.strftime("%Y-%m-%d %H:%M:%S")}))
+        handle.write(
+            json.dumps(
+                {"pid": os.getpid(), "host": socket.gethostname(), "started": time.strftime("%Y-%m-%d %H:%M:%S")}
+            )
+        )
         handle.flush()
         self._file = handle
         return self

@@ -18,20 +18,26 @@ DTYPES = [np.float32, ml_dtypes.bfloat16, np.float16, np.int64, np.int8, np.bool
 
 
 @settings(max_examples=15, deadline=None)
-@given(st.lists(st.tuples(st.integers(0, len(DTYPES) - 1), st.lists(st.integers(1, 4), max_size=3)),
-                min_size=1, max_size=6), st.integers(40, 400))
+@given(
+    st.lists(
+        st.tuples(st.integers(0, len(DTYPES) - 1), st.lists(st.integers(1, 4), max_size=3)), min_size=1, max_size=6
+    ),
+    st.integers(40, 400),
+)
 def test_reader_agrees_with_the_safetensors_library(tmp_path_factory, specs, shard_bytes):
     root = tmp_path_factory.mktemp("ckpt")
     rng = np.random.default_rng(0)
     tensors = {f"t{i}.weight": rng.standard_normal(shape).astype(DTYPES[d]) for i, (d, shape) in enumerate(specs)}
     shards = write_sharded(root, tensors.items(), max_shard_bytes=shard_bytes)
     index = json.loads((root / INDEX_NAME).read_text())["weight_map"]
-    assert set(index) == set(tensors) and {root / f for f in index.values()} == set(shards)
+    assert set(index) == set(tensors)
+    assert {root / f for f in index.values()} == set(shards)
     shapes = tensor_shapes(root)
     for name, array in iter_tensors(root, sorted(tensors, reverse=True)):
         with safe_open(root / index[name], framework="numpy") as f:
             reference = f.get_tensor(name)
-        assert array.dtype == reference.dtype and array.shape == reference.shape == shapes[name][0]
+        assert array.dtype == reference.dtype
+        assert array.shape == reference.shape == shapes[name][0]
         np.testing.assert_array_equal(array, tensors[name])
 
 

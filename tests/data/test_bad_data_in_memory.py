@@ -28,15 +28,22 @@ def tokenizer(data_dir: Path) -> Tokenizer:
 def _nan_lab(root: Path) -> None:
     nan = GOOD.copy()
     nan[2, 1] = np.nan
-    write_dataset(root, "lab_nan", {"train": [episode(GOOD, "pick", seed=0), episode(nan, "pick", seed=1),
-                                              episode(GOOD * 2, "pick", seed=2)]})
+    write_dataset(
+        root,
+        "lab_nan",
+        {"train": [episode(GOOD, "pick", seed=0), episode(nan, "pick", seed=1), episode(GOOD * 2, "pick", seed=2)]},
+    )
 
 
 def _mis_sized_lab(root: Path) -> None:
     # features.json declares 8 x 8, one episode stores 6 x 6 images (the 48-over-64 case of the issue)
-    write_dataset(root, "lab_sizes", {"train": [episode(GOOD, "pick", image_side=6, seed=3),
-                                                episode(GOOD * 3, "pick", image_side=8, seed=4)]},
-                  image_shape=(None, None, 3), declare_image_shape=(8, 8, 3))
+    write_dataset(
+        root,
+        "lab_sizes",
+        {"train": [episode(GOOD, "pick", image_side=6, seed=3), episode(GOOD * 3, "pick", image_side=8, seed=4)]},
+        image_shape=(None, None, 3),
+        declare_image_shape=(8, 8, 3),
+    )
 
 
 def test_non_finite_episode_fails_or_is_skipped(tmp_path: Path, tokenizer: Tokenizer) -> None:
@@ -73,9 +80,11 @@ def test_load_split_passes_on_bad_data_from_the_config(data_dir: Path, tmp_path:
 def test_truncated_file_is_found_and_named(tmp_path: Path, tokenizer: Tokenizer) -> None:
     write_dataset(tmp_path, "lab_cut", {"train": [episode(GOOD, "pick", seed=s) for s in range(4)]})
     files = tfrecord_files(tmp_path, "lab_cut")
-    assert files and not any(is_truncated(f) for f in files)
+    assert files
+    assert not any(is_truncated(f) for f in files)
     damaged = files[0]
     damaged.write_bytes(damaged.read_bytes()[:-7])
-    assert is_truncated(damaged) and not any(is_truncated(f) for f in files[1:])
+    assert is_truncated(damaged)
+    assert not any(is_truncated(f) for f in files[1:])
     with pytest.raises(InvalidInputError, match=rf"truncated data file.*dataset 'lab_cut': '{damaged}'"):
         load_frames(tmp_path, "lab_cut", "train", image_size=8, max_tokens=32, tokenizer=tokenizer)

@@ -19,8 +19,10 @@ from mosvla_jax.training.lab_data import load_tokenizer
 from tests.conftest import SHARED_DATA, small_config
 
 BRIDGE = SHARED_DATA / "rlds"
-needs_bridge = pytest.mark.skipif(not (BRIDGE / "bridge_dataset").is_dir(),
-                                  reason="shared/data/rlds/bridge_dataset (real BridgeData V2 sample) is absent")
+needs_bridge = pytest.mark.skipif(
+    not (BRIDGE / "bridge_dataset").is_dir(),
+    reason="shared/data/rlds/bridge_dataset (real BridgeData V2 sample) is absent",
+)
 
 
 @needs_bridge
@@ -28,15 +30,20 @@ def test_real_bridge_episodes_standardise():
     raw = read_episodes(open_builder(BRIDGE, "bridge_dataset"), "train")
     assert len(raw) == 25
     cfg = StreamConfig(data_dir=str(BRIDGE), datasets=(("bridge_dataset", 1.0),), image_size=32, batch_size=1)
-    episode = next(standardized_trajectories(cfg, "bridge_dataset", "train", shuffle_files=False,
-                                             counter=SkipCounter()).as_numpy_iterator())
+    episode = next(
+        standardized_trajectories(
+            cfg, "bridge_dataset", "train", shuffle_files=False, counter=SkipCounter()
+        ).as_numpy_iterator()
+    )
     T = len(raw[0]["action"])
-    assert episode["action"].shape == (T - 2, 7) and episode["image"].shape == (T - 2,)
+    assert episode["action"].shape == (T - 2, 7)
+    assert episode["image"].shape == (T - 2,)
     state = raw[0]["observation"]["state"]
     np.testing.assert_allclose(episode["action"][0, :6], state[2, :6] - state[1, :6], rtol=1e-6)
     assert set(np.unique(episode["action"][:, 6])) <= {0.0, 1.0}
     instruction = episode["instruction"][0].decode()
-    assert instruction == instruction.lower() and instruction
+    assert instruction == instruction.lower()
+    assert instruction
 
 
 @needs_bridge
@@ -46,19 +53,48 @@ def test_real_bridge_frames_and_statistics(tmp_path):
 
     write_tokenizer(tmp_path, config.data.tokenizer_vocab_size)
     config.data.data_dir = str(tmp_path)
-    frames = load_frames(BRIDGE, "bridge_dataset", "train", image_size=32, max_tokens=160,
-                         tokenizer=load_tokenizer(config))
-    assert len(frames) == 25 * 8 and frames.num_episodes == 25 and frames.images.shape == (200, 32, 32, 3)
-    cfg = StreamConfig(data_dir=str(BRIDGE), datasets=(("bridge_dataset", 1.0),), image_size=32, batch_size=1,
-                       statistics_cache=str(tmp_path / "cache"))  # never write into shared/data
+    frames = load_frames(
+        BRIDGE, "bridge_dataset", "train", image_size=32, max_tokens=160, tokenizer=load_tokenizer(config)
+    )
+    assert len(frames) == 25 * 8
+    assert frames.num_episodes == 25
+    assert frames.images.shape == (200, 32, 32, 3)
+    cfg = StreamConfig(
+        data_dir=str(BRIDGE),
+        datasets=(("bridge_dataset", 1.0),),
+        image_size=32,
+        batch_size=1,
+        statistics_cache=str(tmp_path / "cache"),
+    )  # never write into shared/data
     stats = dataset_statistics(cfg, "bridge_dataset", progress=False)
-    assert stats["num_trajectories"] == 50 and stats["num_transitions"] == 50 * 8  # train + val
-    np.testing.assert_allclose(stats["action"]["q99"], np.quantile(
-        np.concatenate([frames.actions, load_frames(BRIDGE, "bridge_dataset", "val", image_size=32,
-                                                    max_tokens=160, tokenizer=load_tokenizer(config)).actions]),
-        0.99, axis=0), rtol=1e-5, atol=1e-7)
-    normalized = load_frames(BRIDGE, "bridge_dataset", "train", image_size=32, max_tokens=160,
-                             tokenizer=load_tokenizer(config), statistics=stats)
+    assert stats["num_trajectories"] == 50
+    assert stats["num_transitions"] == 50 * 8
+    np.testing.assert_allclose(
+        stats["action"]["q99"],
+        np.quantile(
+            np.concatenate(
+                [
+                    frames.actions,
+                    load_frames(
+                        BRIDGE, "bridge_dataset", "val", image_size=32, max_tokens=160, tokenizer=load_tokenizer(config)
+                    ).actions,
+                ]
+            ),
+            0.99,
+            axis=0,
+        ),
+        rtol=1e-5,
+        atol=1e-7,
+    )
+    normalized = load_frames(
+        BRIDGE,
+        "bridge_dataset",
+        "train",
+        image_size=32,
+        max_tokens=160,
+        tokenizer=load_tokenizer(config),
+        statistics=stats,
+    )
     assert np.abs(normalized.actions[:, :6]).max() <= 1.0
     np.testing.assert_array_equal(normalized.actions[:, 6], frames.actions[:, 6])  # gripper untouched
 
@@ -83,8 +119,12 @@ def test_constant_dims_normalise_to_zero():
 
 
 # q01 / q99 written out: dim 0 spans [-1, 3], dim 1 [0, 10] (constant min = max on dim 2), gripper [0, 1]
-HAND_STATS = {"q01": [-1.0, 0.0, 0.5] + [0.0] * 3 + [0.0], "q99": [3.0, 10.0, 0.5] + [1.0] * 3 + [1.0],
-              "min": [-2.0, 0.0, 0.5] + [0.0] * 3 + [0.0], "max": [4.0, 12.0, 0.5] + [1.0] * 3 + [1.0]}
+HAND_STATS = {
+    "q01": [-1.0, 0.0, 0.5] + [0.0] * 3 + [0.0],
+    "q99": [3.0, 10.0, 0.5] + [1.0] * 3 + [1.0],
+    "min": [-2.0, 0.0, 0.5] + [0.0] * 3 + [0.0],
+    "max": [4.0, 12.0, 0.5] + [1.0] * 3 + [1.0],
+}
 
 
 def test_bounds_q99_forward_by_hand():

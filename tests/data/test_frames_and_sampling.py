@@ -30,7 +30,9 @@ def test_prompt_matches_openvla_and_round_trips(config):
     unseen = tokenizer.encode("open the drawer; ünïcode")  # byte fallback: never unknown
     assert tokenizer.decode(unseen) == "open the drawer; ünïcode"
     tokens, mask = tokenize_prompts(["touch the blue block"], tokenizer, config.data.max_prompt_tokens)
-    assert tokens.shape == mask.shape == (1, config.data.max_prompt_tokens) and mask[0, 0] and not mask[0, -1]
+    assert tokens.shape == mask.shape == (1, config.data.max_prompt_tokens)
+    assert mask[0, 0]
+    assert not mask[0, -1]
     with pytest.raises(ValueError, match="max_prompt_tokens"):
         tokenize_prompts(["a very long instruction " * 10], tokenizer, config.data.max_prompt_tokens)
 
@@ -39,9 +41,11 @@ def test_frame_batch_structure(frame_sets, config):
     frames = frame_sets[0]
     batch = frames.batch(np.array([0, 5, 7]), dataset_id=3)
     S = config.model.image_size
-    assert batch["images"].shape == (3, S, S, 3) and batch["images"].dtype == np.uint8
+    assert batch["images"].shape == (3, S, S, 3)
+    assert batch["images"].dtype == np.uint8
     assert batch["tokens"].shape == (3, config.data.max_prompt_tokens)
-    assert batch["actions"].shape == (3, 7) and (batch["dataset_id"] == 3).all()
+    assert batch["actions"].shape == (3, 7)
+    assert (batch["dataset_id"] == 3).all()
     assert np.isin(batch["actions"][:, 6], [0.0, 1.0]).all()  # gripper is binary in the default labs
 
 
@@ -66,9 +70,11 @@ def test_calibration_buffers_are_fixed_and_distinct(frame_sets):
     indices, mask = calibration_indices(frames, 64, seed=0)
     again, _ = calibration_indices(frames, 64, seed=0)
     np.testing.assert_array_equal(indices, again)
-    assert mask.all() and len(np.unique(indices)) == 64
+    assert mask.all()
+    assert len(np.unique(indices)) == 64
     big, big_mask = calibration_indices(frames, len(frames) + 10, seed=0)
-    assert big_mask.sum() == len(frames) and not big_mask[-10:].any()
+    assert big_mask.sum() == len(frames)
+    assert not big_mask[-10:].any()
 
 
 def test_one_shot_is_one_whole_episode(frame_sets):

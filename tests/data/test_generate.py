@@ -28,7 +28,8 @@ def test_generation_is_deterministic(tmp_path):
         for split in ("train", "val"):
             files_a = sorted(dataset_path(tmp_path / "a", name).glob(f"*-{split}.tfrecord*"))
             files_b = sorted(dataset_path(tmp_path / "b", name).glob(f"*-{split}.tfrecord*"))
-            assert files_a and [f.read_bytes() for f in files_a] == [f.read_bytes() for f in files_b]
+            assert files_a
+            assert [f.read_bytes() for f in files_a] == [f.read_bytes() for f in files_b]
 
 
 def test_round_trip_through_rlds_reader(tmp_path):
@@ -37,15 +38,18 @@ def test_round_trip_through_rlds_reader(tmp_path):
     builder = open_builder(tmp_path, "heldout_mirror")
     info = json.loads((dataset_path(tmp_path, "heldout_mirror") / "dataset_info.json").read_text())
     assert {s["name"] for s in info["splits"]} == {"train", "val"}
-    expected = lab_episodes("heldout_mirror", config.data.labs.heldout_mirror, config.data.generator,
-                            config.data.image_size, "val")
+    expected = lab_episodes(
+        "heldout_mirror", config.data.labs.heldout_mirror, config.data.generator, config.data.image_size, "val"
+    )
     episodes = read_episodes(builder, "val")
     assert len(episodes) == len(expected) == 2
     for got, want in zip(episodes, expected, strict=True):
         np.testing.assert_array_equal(got["observation"]["image"], want.images)  # PNG is lossless
         np.testing.assert_allclose(got["action"], want.actions)
         assert got["language_instruction"][0].decode() == want.instruction
-        assert got["is_first"][0] and got["is_last"][-1] and not got["is_last"][:-1].any()
+        assert got["is_first"][0]
+        assert got["is_last"][-1]
+        assert not got["is_last"][:-1].any()
 
 
 def test_regenerates_only_changed_labs(tmp_path):

@@ -30,9 +30,21 @@ def llama_like(tmp_path_factory) -> Tokenizer:
     """Llama-2's id layout: unk 0, bos 1, eos 2, no pad."""
     model = io.BytesIO()
     spm.SentencePieceTrainer.train(
-        sentence_iterator=iter([build_prompt(i) for i in INSTRUCTIONS] * 16), model_writer=model, vocab_size=300,
-        model_type="bpe", byte_fallback=True, hard_vocab_limit=False, character_coverage=1.0,
-        normalization_rule_name="identity", unk_id=0, bos_id=1, eos_id=2, pad_id=-1, num_threads=1, minloglevel=2)
+        sentence_iterator=iter([build_prompt(i) for i in INSTRUCTIONS] * 16),
+        model_writer=model,
+        vocab_size=300,
+        model_type="bpe",
+        byte_fallback=True,
+        hard_vocab_limit=False,
+        character_coverage=1.0,
+        normalization_rule_name="identity",
+        unk_id=0,
+        bos_id=1,
+        eos_id=2,
+        pad_id=-1,
+        num_threads=1,
+        minloglevel=2,
+    )
     path = tmp_path_factory.mktemp("llama") / "tokenizer.model"
     path.write_bytes(model.getvalue())
     return Tokenizer(path, pad_id=300)  # one past the vocabulary, as OpenVLA pads with 32000
@@ -41,17 +53,20 @@ def llama_like(tmp_path_factory) -> Tokenizer:
 def test_generated_tokenizer_ids_are_unchanged(generated):
     assert (generated.pad_id, generated.bos_id, generated.eos_id) == (0, 1, 2)
     ids = generated.encode(build_prompt(INSTRUCTIONS[0]))
-    assert ids[0] == 1 and generated.decode(ids) == build_prompt(INSTRUCTIONS[0])
+    assert ids[0] == 1
+    assert generated.decode(ids) == build_prompt(INSTRUCTIONS[0])
     tokens, mask = tokenize_prompts(INSTRUCTIONS[:2], generated, 64)
-    assert (tokens[~mask] == 0).all() and list(tokens[0, : len(ids)]) == ids
+    assert (tokens[~mask] == 0).all()
+    assert list(tokens[0, : len(ids)]) == ids
 
 
 def test_ids_come_from_the_model_and_pad_falls_back(llama_like):
     assert (llama_like.bos_id, llama_like.eos_id, llama_like.pad_id) == (1, 2, 300)
     tokens, mask = tokenize_prompts(INSTRUCTIONS[:2], llama_like, 64)
-    assert (tokens[~mask] == 300).all() and (tokens[:, 0] == 1).all()
+    assert (tokens[~mask] == 300).all()
+    assert (tokens[:, 0] == 1).all()
     ids = llama_like.encode(build_prompt(INSTRUCTIONS[1]))
-    assert llama_like.decode(ids + [300, 2, 0]) == build_prompt(INSTRUCTIONS[1])  # specials dropped
+    assert llama_like.decode([*ids, 300, 2, 0]) == build_prompt(INSTRUCTIONS[1])  # specials dropped
 
 
 def test_openvla_inference_rule(llama_like):
@@ -61,8 +76,9 @@ def test_openvla_inference_rule(llama_like):
     openvla_inference_tokens(ids)
     assert ids == [1, 5]  # a new list; the input is kept
     empty = llama_like.empty_piece_id
-    assert empty is not None and llama_like._sp.id_to_piece(empty) == EMPTY_PIECE
+    assert empty is not None
+    assert llama_like._sp.id_to_piece(empty) == EMPTY_PIECE
     prompt = build_prompt(INSTRUCTIONS[0])
     ids = llama_like.encode_for_inference(prompt)
-    assert ids == llama_like.encode(prompt) + [empty]
+    assert ids == [*llama_like.encode(prompt), empty]
     assert openvla_inference_tokens(ids, empty) == ids  # already ends with it: unchanged

@@ -41,15 +41,18 @@ def test_pick_up_lifts_the_block():
         if world.task == 0:
             break
     from mosvla_jax.data.scene import apply_action
+
     for _ in range(60):
         action, done = expert_action(world)
         if done:
             break
         apply_action(world, action)
-    assert done and world.held == world.target and world.blocks[world.target, 2] > 0.4
+    assert done
+    assert world.held == world.target
+    assert world.blocks[world.target, 2] > 0.4
 
 
-@pytest.mark.parametrize("rotation, expected", [(90, [0.0, 1.0]), (180, [-1.0, 0.0]), (270, [0.0, -1.0])])
+@pytest.mark.parametrize(("rotation", "expected"), [(90, [0.0, 1.0]), (180, [-1.0, 0.0]), (270, [0.0, -1.0])])
 def test_rotation_convention(rotation, expected):
     canonical = np.array([1.0, 0, 0, 0, 0, 0, 1.0])
     out = report_action(canonical, lab(rotation_deg=rotation, action_noise=0.0), np.random.default_rng(0))
@@ -58,8 +61,9 @@ def test_rotation_convention(rotation, expected):
 
 def test_gripper_mirror_and_gain_conventions():
     canonical = np.array([0.5, 0.25, -1.0, 0, 0, 0, 1.0])
-    out = report_action(canonical, lab(mirror_x=True, gain=0.5, gripper_inverted=True, action_noise=0.0),
-                        np.random.default_rng(0))
+    out = report_action(
+        canonical, lab(mirror_x=True, gain=0.5, gripper_inverted=True, action_noise=0.0), np.random.default_rng(0)
+    )
     np.testing.assert_allclose(out, [-0.25, 0.125, -0.5, 0, 0, 0, 0.0], atol=1e-6)
 
 
@@ -130,7 +134,8 @@ def test_gripper_camera_shift_moves_the_picture_and_the_lens_saturates():
     plain, shifted = render(world, 64, _gripper_view()), render(world, 64, _gripper_view((2, -1)))
     np.testing.assert_allclose(_block_centre(shifted, "red") - _block_centre(plain, "red"), [-1, 2])
     row, col = _block_centre(plain, "red")
-    assert row < 16 and col > 47  # in the top-right corner of the picture ...
+    assert row < 16
+    assert col > 47
     assert np.all(plain == np.asarray(COLORS["red"], np.uint8), axis=-1).sum() == 49  # ... and not cut off
 
 
@@ -143,8 +148,14 @@ def test_perspective_gripper_camera_magnifies_the_table_as_it_descends():
     def picture(z, camera_height, block):
         gripper = np.array([0.0 if block == 0 else -0.5, 0.0, z, 1.0])
         world = WorldState(gripper=gripper, blocks=blocks.copy(), held=-1, target=block, task=1)
-        view = View(tint=np.ones(3, np.float32), camera_shift=np.zeros(2), camera="gripper", distractors=0,
-                    block_size=4.0, camera_height=camera_height)
+        view = View(
+            tint=np.ones(3, np.float32),
+            camera_shift=np.zeros(2),
+            camera="gripper",
+            distractors=0,
+            block_size=4.0,
+            camera_height=camera_height,
+        )
         return render(world, 64, view)
 
     def red_side(image):
@@ -180,7 +191,8 @@ def test_corrective_expert_steers_back_while_it_descends():
     action, done = corrective_expert_action(world)
     # the descent (one MAX_STEP) plus the whole xy offset back onto the block, in the same step
     np.testing.assert_allclose(action[:3], [-0.1, 0.1, -1.0], atol=1e-9)
-    assert not done and action[6] == 1.0
+    assert not done
+    assert action[6] == 1.0
     world.gripper[:2] = [0.36, -0.2]  # beyond the waypoint tolerance: approach again at constant height
     action, done = corrective_expert_action(world)
     np.testing.assert_allclose(action[:3], [-0.6, 0.0, 0.0], atol=1e-9)
@@ -202,11 +214,17 @@ def test_execution_noise_labels_the_corrective_action_in_the_states_reached():
         if scene.task == 0:  # pick up: which block is held is not in the states
             continue
         for state, label in zip(episode.states, episode.actions, strict=True):
-            world = WorldState(gripper=state[[0, 1, 2, 6]].astype(np.float64), blocks=scene.blocks, held=-1,
-                               target=scene.target, task=scene.task)
+            world = WorldState(
+                gripper=state[[0, 1, 2, 6]].astype(np.float64),
+                blocks=scene.blocks,
+                held=-1,
+                target=scene.target,
+                task=scene.task,
+            )
             np.testing.assert_allclose(label, corrective_expert_action(world)[0], atol=1e-5)
             checked += 1
             descending = state[2] < TRAVEL_Z - MAX_STEP / 2
             off_path += bool(descending and np.linalg.norm(state[:2] - scene.blocks[scene.target, :2]) > 1e-3)
         assert len(episode.actions) < generator.max_episode_steps  # the corrective expert still finishes
-    assert checked > 200 and off_path > 20  # the descent is off the block's xy, where noise-free data never is
+    assert checked > 200
+    assert off_path > 20

@@ -15,26 +15,29 @@ EPISODE_IDS = np.repeat(np.arange(len(LENGTHS)), LENGTHS)
 def test_a_demonstration_is_whole_long_episodes_of_the_drawn_task_and_draws_cycle():
     seen = []
     for draw in range(6):
-        indices, mask, task = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(demos=1), draw, seed=0,
-                                               min_steps=10)
+        indices, mask, task = draw_calibration(
+            "lab_a", EPISODE_IDS, TASKS, CalibrationSet(demos=1), draw, seed=0, min_steps=10
+        )
         (episode,) = np.unique(EPISODE_IDS[indices])
-        np.testing.assert_array_equal(indices, np.flatnonzero(EPISODE_IDS == episode))  # the whole episode
-        assert mask.all() and TASKS[episode] == task and LENGTHS[episode] >= 10
+        np.testing.assert_array_equal(indices, np.flatnonzero(episode == EPISODE_IDS))  # the whole episode
+        assert mask.all()
+        assert TASKS[episode] == task
+        assert LENGTHS[episode] >= 10
         seen.append(task)
     assert seen == ["move", "pick", "touch"] * 2  # sorted tasks, draw d shows task d mod 3
 
 
 def test_two_demonstrations_are_two_episodes_of_one_task():
-    indices, _, task = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(demos=2), 2, seed=0,
-                                        min_steps=10)
+    indices, _, task = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(demos=2), 2, seed=0, min_steps=10)
     episodes = np.unique(EPISODE_IDS[indices])
-    assert task == "touch" and set(episodes) == {1, 6}  # the touch episodes of at least 10 steps
+    assert task == "touch"
+    assert set(episodes) == {1, 6}
 
 
 def test_short_tasks_fall_back_to_every_episode_of_the_task():
-    indices, _, task = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(demos=1), 0, seed=0,
-                                        min_steps=50)
-    assert task == "move" and set(EPISODE_IDS[indices]) == {5}
+    indices, _, task = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(demos=1), 0, seed=0, min_steps=50)
+    assert task == "move"
+    assert set(EPISODE_IDS[indices]) == {5}
 
 
 def test_sample_sets_are_seeded_picks_of_every_task():
@@ -42,9 +45,13 @@ def test_sample_sets_are_seeded_picks_of_every_task():
     b, _, _ = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(samples=32), 1, seed=0)
     c, _, _ = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(samples=32), 2, seed=0)
     np.testing.assert_array_equal(a, b)
-    assert task is None and mask.all() and len(np.unique(a)) == 32 and not np.array_equal(a, c)
+    assert task is None
+    assert mask.all()
+    assert len(np.unique(a)) == 32
+    assert not np.array_equal(a, c)
     big, big_mask, _ = draw_calibration("lab_a", EPISODE_IDS, TASKS, CalibrationSet(samples=100), 0, seed=0)
-    assert big_mask.sum() == len(EPISODE_IDS) and len(big) == 100
+    assert big_mask.sum() == len(EPISODE_IDS)
+    assert len(big) == 100
 
 
 def test_closed_loop_with_a_draw_per_episode_gives_every_episode_its_own_demonstration():

@@ -65,6 +65,7 @@ def _world(gripper, held=-1, task=0, target=0, lifted=0.0):
 
 # --- scene additions ---------------------------------------------------------------------------------------------
 
+
 def _rollout_hash() -> str:
     digest = hashlib.sha256()
     for name in ("lab_rot000_g10", "heldout_rot135_inverted"):
@@ -107,9 +108,17 @@ def test_sample_world_draws_as_before_and_fixes_task_and_target():
     assert old.random() == new.random() == fixed.random()  # the same number of draws
 
 
-@pytest.mark.parametrize("cfg", [lab(rotation_deg=90), lab(rotation_deg=135), lab(mirror_x=True),
-                                 lab(gain=0.6), lab(gripper_inverted=True),
-                                 lab(rotation_deg=135, mirror_x=True, gain=0.6, gripper_inverted=True)])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        lab(rotation_deg=90),
+        lab(rotation_deg=135),
+        lab(mirror_x=True),
+        lab(gain=0.6),
+        lab(gripper_inverted=True),
+        lab(rotation_deg=135, mirror_x=True, gain=0.6, gripper_inverted=True),
+    ],
+)
 def test_report_then_execute_is_the_canonical_action(cfg):
     cfg = _noiseless(cfg)
     rng = np.random.default_rng(0)
@@ -152,10 +161,20 @@ def test_task_success_tolerances():
 
 # --- closed loop -------------------------------------------------------------------------------------------------
 
+
 def _expert_rate(name, task, noise=True, episodes=20):
     cfg = LABS[name] if noise else _noiseless(LABS[name])
-    rollouts = run_episodes(expert_policy(cfg, np.random.default_rng(1)), cfg, GENERATOR, 64, task, episodes,
-                            seed=0, max_steps=40, lab_name=name)
+    rollouts = run_episodes(
+        expert_policy(cfg, np.random.default_rng(1)),
+        cfg,
+        GENERATOR,
+        64,
+        task,
+        episodes,
+        seed=0,
+        max_steps=40,
+        lab_name=name,
+    )
     return rollouts.success.mean()
 
 
@@ -218,15 +237,26 @@ def test_success_at_the_start_ends_the_episode_before_any_action():
     worlds = [_world([0.01, 0.0, TRAVEL_Z, 1.0], task=2)]
     views = sample_scenes(LABS[TRAIN_LAB], GENERATOR, 2, 1, seed=0)[1]
     rollouts = rollout_lockstep(must_not_be_called, worlds, views, LABS[TRAIN_LAB], 32, 10, record=True)
-    assert rollouts.success[0] and rollouts.steps_to_success[0] == 0 and rollouts.frames.shape[1] == 11
+    assert rollouts.success[0]
+    assert rollouts.steps_to_success[0] == 0
+    assert rollouts.frames.shape[1] == 11
 
 
 @pytest.mark.parametrize("name", ["lab_rot090_g06", "lab_rot180_g06"])
 def test_expert_of_the_wrong_convention_fails(name):
     true_lab = LABS[name]
     wrong = lab(**{**true_lab.to_dict(), "rotation_deg": 0.0})
-    rollouts = run_episodes(expert_policy(wrong, np.random.default_rng(1)), true_lab, GENERATOR, 64, 1, 20,
-                            seed=0, max_steps=40, lab_name=name)
+    rollouts = run_episodes(
+        expert_policy(wrong, np.random.default_rng(1)),
+        true_lab,
+        GENERATOR,
+        64,
+        1,
+        20,
+        seed=0,
+        max_steps=40,
+        lab_name=name,
+    )
     assert rollouts.success.mean() < 0.3
     assert _expert_rate(name, 1) >= 0.9  # the same scenes are solvable with the right convention
 
@@ -237,17 +267,23 @@ def test_lockstep_batch_equals_one_episode_at_a_time():
     batch_sizes = []
 
     def counting_expert(images, instructions, worlds_):
-        assert images.shape == (len(instructions), 32, 32, 3) and images.dtype == np.uint8
+        assert images.shape == (len(instructions), 32, 32, 3)
+        assert images.dtype == np.uint8
         batch_sizes.append(len(instructions))
         return expert_policy(cfg, np.random.default_rng(0))(images, instructions, worlds_)
 
     batch = rollout_lockstep(counting_expert, copy.deepcopy(worlds), views, cfg, 32, 30, record=True)
-    singles = [rollout_lockstep(expert_policy(cfg, np.random.default_rng(0)), [copy.deepcopy(w)], [v], cfg, 32, 30,
-                                record=True) for w, v in zip(worlds, views, strict=True)]
+    singles = [
+        rollout_lockstep(
+            expert_policy(cfg, np.random.default_rng(0)), [copy.deepcopy(w)], [v], cfg, 32, 30, record=True
+        )
+        for w, v in zip(worlds, views, strict=True)
+    ]
     np.testing.assert_array_equal(batch.success, [s.success[0] for s in singles])
     np.testing.assert_array_equal(batch.steps_to_success, [s.steps_to_success[0] for s in singles])
     np.testing.assert_array_equal(batch.frames, np.concatenate([s.frames for s in singles]))
-    assert batch.success.all() and batch.frames.shape == (12, 31, 32, 32, 3)
+    assert batch.success.all()
+    assert batch.frames.shape == (12, 31, 32, 32, 3)
 
     steps = batch.steps_to_success  # one policy call per step, over the episodes still running before it
     assert batch_sizes == [int(((steps == -1) | (steps >= t)).sum()) for t in range(1, steps.max() + 1)]
@@ -270,6 +306,7 @@ def test_scenes_are_seeded_per_lab_and_task():
 
 # --- reports -----------------------------------------------------------------------------------------------------
 
+
 def _rows():
     rows = []
     for name, held in (("lab_a", False), ("lab_b", True)):
@@ -287,14 +324,22 @@ def test_csv_and_markdown(tmp_path):
         records = list(csv.DictReader(handle))
     assert list(records[0]) == ["dataset", "held_out", "task", "method", "calibration", "episodes", "success_rate"]
     assert len(records) == len(rows)
-    assert records[2] == {"dataset": "lab_a", "held_out": "false", "task": "touch", "method": "mos_vla",
-                          "calibration": "one_shot", "episodes": "20", "success_rate": "0.2500"}
+    assert records[2] == {
+        "dataset": "lab_a",
+        "held_out": "false",
+        "task": "touch",
+        "method": "mos_vla",
+        "calibration": "one_shot",
+        "episodes": "20",
+        "success_rate": "0.2500",
+    }
 
     table = closed_loop_markdown(rows)
     assert "| mos_vla (one_shot) | baseline |" in table.splitlines()[0]
     assert "| lab_b | yes | move above | 50% | 90% |" in table
     assert "| lab_a | no | pick up | 0% | 90% |" in table
-    assert task_name(0) == "pick up" and task_name(2) == "move above"
+    assert task_name(0) == "pick up"
+    assert task_name(2) == "move above"
 
 
 def test_filmstrip_png(tmp_path):
@@ -302,8 +347,10 @@ def test_filmstrip_png(tmp_path):
     good = run_episodes(expert_policy(cfg, np.random.default_rng(0)), cfg, GENERATOR, 64, 0, 1, 0, 40, record=True)
     bad = run_episodes(_zeros, cfg, GENERATOR, 64, 0, 1, 0, 40, record=True)
     path = tmp_path / "strip.png"
-    assert good.episode(0)[1] and len(good.episode(0)[0]) == good.steps_to_success[0] + 1
-    assert not bad.episode(0)[1] and len(bad.episode(0)[0]) == 41
+    assert good.episode(0)[1]
+    assert len(good.episode(0)[0]) == good.steps_to_success[0] + 1
+    assert not bad.episode(0)[1]
+    assert len(bad.episode(0)[0]) == 41
     filmstrip({"expert": good.episode(0), "zeros": bad.episode(0)}, path, title="pick up", frames=6)
     image = matplotlib.image.imread(path)
     assert image.shape[:2] == (160 * 2 + 60, 160 * 6 + 160)

@@ -25,8 +25,10 @@ def test_mos_vla_beats_baseline_on_in_span_held_out_labs(trained_runs, tmp_path)
     # per lab: (2 demo sets + 2 sample sets) x fits for MoS-VLA, one baseline row
     assert len(records) == (4 * fits + 1) * len(labs)
     assert {r["calibration"] for r in records} == {"one_shot", "demos2", "samples16", "samples128", "none"}
-    assert paths["plot"].stat().st_size > 10_000 and paths["calibration_plot"].stat().st_size > 10_000
-    assert "| dataset |" in paths["markdown"].read_text() and "Fit ablation" in paths["markdown"].read_text()
+    assert paths["plot"].stat().st_size > 10_000
+    assert paths["calibration_plot"].stat().st_size > 10_000
+    assert "| dataset |" in paths["markdown"].read_text()
+    assert "Fit ablation" in paths["markdown"].read_text()
 
     main = {(r["dataset"], r["calibration"]): r for r in records if r["fit"] in (result.fit, "none")}
     for name in ("heldout_rot45", "heldout_rot135_inverted"):
@@ -64,9 +66,13 @@ def test_closed_loop_rows_and_filmstrip(trained_runs, tmp_path):
 
     # benchmarks/closed_loop_fits.py acts as eval.py does: the same draws, scenes and success for the run's own fit
     fit = trained_runs["mos_vla"]["config"].eval.fit
-    by_fit = closed_loop_by_fit(workdirs[0], ["heldout_rot45"], [(fit, CalibrationSet(demos=1)),
-                                                                  (fit, CalibrationSet(samples=128))])
+    by_fit = closed_loop_by_fit(
+        workdirs[0], ["heldout_rot45"], [(fit, CalibrationSet(demos=1)), (fit, CalibrationSet(samples=128))]
+    )
     for calibration in ("one_shot", "samples128"):
-        expected = {r["task"]: float(r["success_rate"]) for r in records
-                    if r["dataset"] == "heldout_rot45" and (r["method"], r["calibration"]) == ("mos_vla", calibration)}
+        expected = {
+            r["task"]: float(r["success_rate"])
+            for r in records
+            if r["dataset"] == "heldout_rot45" and (r["method"], r["calibration"]) == ("mos_vla", calibration)
+        }
         assert by_fit["heldout_rot45"][f"{fit}/{calibration}"]["success"] == pytest.approx(expected)

@@ -25,5 +25,8 @@ def test_padded_lstsq_fit_equals_the_plain_one(n):
 def test_pad_rows_shapes():
     """Rows are padded with masked zeros up to the next power of two, at least 16."""
     basis, targets, mask = _pad_rows(np.ones((17, 2, 3)), np.ones((17, 3)), np.ones(17, bool))
-    assert basis.shape == (32, 2, 3) and targets.shape == (32, 3) and mask.sum() == 17 and not mask[17:].any()
+    assert basis.shape == (32, 2, 3)
+    assert targets.shape == (32, 3)
+    assert mask.sum() == 17
+    assert not mask[17:].any()
     assert _pad_rows(np.ones((3, 2, 3)), np.ones((3, 3)), np.ones(3, bool))[2].shape == (16,)

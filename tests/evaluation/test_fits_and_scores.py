@@ -54,13 +54,26 @@ def test_masked_rows_do_not_count():
 
 
 def test_val_l1_by_hand_and_per_task():
-    frames = FrameSet(name="lab_a", images=np.zeros((0, 1, 1, 3), np.uint8), actions=np.zeros((0, 2), np.float32),
-                      prompt_ids=np.zeros(0, np.int32), episode_ids=np.zeros(0, np.int32),
-                      tokens=np.zeros((0, 1), np.int32), token_mask=np.zeros((0, 1), bool), instructions=[])
+    frames = FrameSet(
+        name="lab_a",
+        images=np.zeros((0, 1, 1, 3), np.uint8),
+        actions=np.zeros((0, 2), np.float32),
+        prompt_ids=np.zeros(0, np.int32),
+        episode_ids=np.zeros(0, np.int32),
+        tokens=np.zeros((0, 1), np.int32),
+        token_mask=np.zeros((0, 1), bool),
+        instructions=[],
+    )
     val_basis = np.array([[[1.0, 0.0], [0.0, 1.0]], [[2.0, 2.0], [0.0, 0.0]], [[0.0, 1.0], [1.0, 0.0]]])
     val_actions = np.array([[1.0, 1.0], [0.0, 0.0], [3.0, 0.0]])
-    lab = LabBasis(train=frames, train_basis=np.zeros((0, 2, 2)), train_tasks=[], val_basis=val_basis,
-                   val_actions=val_actions, val_tasks=np.array(["pick", "touch", "pick"]))
+    lab = LabBasis(
+        train=frames,
+        train_basis=np.zeros((0, 2, 2)),
+        train_tasks=[],
+        val_basis=val_basis,
+        val_actions=val_actions,
+        val_tasks=np.array(["pick", "touch", "pick"]),
+    )
     alpha = np.array([1.0, 2.0])
     # predictions (1, 2), (2, 2), (2, 1); errors |0|+|1|, |2|+|2|, |1|+|1| -> mean 7 / 6
     assert lab.val_l1(alpha) == pytest.approx(7 / 6)
@@ -70,13 +83,18 @@ def test_val_l1_by_hand_and_per_task():
 
 def test_the_mean_rows_average_training_and_held_out_labs_apart():
     def row(name, held_out, method, calibration, l1, fit):
-        return ResultRow(dataset=name, held_out=held_out, method=method, calibration=calibration, num_calib=1,
-                         l1=l1, fit=fit)
+        return ResultRow(
+            dataset=name, held_out=held_out, method=method, calibration=calibration, num_calib=1, l1=l1, fit=fit
+        )
 
-    rows = [row("lab_a", False, "mos_vla", "one_shot", 0.1, "lad"), row("lab_b", False, "mos_vla", "one_shot", 0.3,
-                                                                          "lad"),
-            row("held", True, "mos_vla", "one_shot", 0.5, "lad"), row("lab_a", False, "baseline", "none", 0.4, "none"),
-            row("lab_b", False, "baseline", "none", 0.6, "none"), row("held", True, "baseline", "none", 0.9, "none")]
+    rows = [
+        row("lab_a", False, "mos_vla", "one_shot", 0.1, "lad"),
+        row("lab_b", False, "mos_vla", "one_shot", 0.3, "lad"),
+        row("held", True, "mos_vla", "one_shot", 0.5, "lad"),
+        row("lab_a", False, "baseline", "none", 0.4, "none"),
+        row("lab_b", False, "baseline", "none", 0.6, "none"),
+        row("held", True, "baseline", "none", 0.9, "none"),
+    ]
     lines = markdown_table(rows).splitlines()
     assert lines[0].startswith("| dataset | held out | mos_vla (one_shot) | baseline |")
     assert "| **mean (training labs)** | | 0.2000 | 0.5000 |" in lines[-2]
@@ -90,13 +108,26 @@ def test_the_baseline_row_scores_its_own_head_by_hand():
 
     from mosvla_jax.evaluation.l1_table import baseline_row
 
-    frames = FrameSet(name="lab_a", images=np.zeros((0, 1, 1, 3), np.uint8), actions=np.zeros((0, 2), np.float32),
-                      prompt_ids=np.zeros(0, np.int32), episode_ids=np.zeros(0, np.int32),
-                      tokens=np.zeros((0, 1), np.int32), token_mask=np.zeros((0, 1), bool), instructions=[])
+    frames = FrameSet(
+        name="lab_a",
+        images=np.zeros((0, 1, 1, 3), np.uint8),
+        actions=np.zeros((0, 2), np.float32),
+        prompt_ids=np.zeros(0, np.int32),
+        episode_ids=np.zeros(0, np.int32),
+        tokens=np.zeros((0, 1), np.int32),
+        token_mask=np.zeros((0, 1), bool),
+        instructions=[],
+    )
     head = np.array([[[0.5, 1.0]], [[2.0, -1.0]]])  # (V = 2, k = 1, d_a = 2)
     actions = np.array([[0.0, 1.0], [1.0, 1.0]])
-    lab = LabBasis(train=frames, train_basis=np.zeros((0, 1, 2)), train_tasks=[], val_basis=head,
-                   val_actions=actions, val_tasks=np.array(["pick", "pick"]))
+    lab = LabBasis(
+        train=frames,
+        train_basis=np.zeros((0, 1, 2)),
+        train_tasks=[],
+        val_basis=head,
+        val_actions=actions,
+        val_tasks=np.array(["pick", "pick"]),
+    )
     run = SimpleNamespace(coefficients=np.ones((8, 1), np.float32), method="baseline")
     row = baseline_row(run, "lab_a", False, lab)
     assert row.l1 == pytest.approx((0.5 + 0.0 + 1.0 + 2.0) / 4)  # errors |0.5|, |0|, |1|, |-2|
@@ -110,6 +141,7 @@ def test_span_prior_fit_stays_in_the_span_and_is_pulled_to_its_centre():
     span, _ = fit_alpha(BASIS, TARGETS, mask, "lad_span", TABLE, 0.0, "highs")
     for weight in (1e-4, 1e4):
         alpha, _ = fit_alpha(BASIS, TARGETS, mask, "lad_span_prior", TABLE, weight, "highs")
-        assert alpha[2] == pytest.approx(0.0, abs=1e-6) and alpha[0] + alpha[1] == pytest.approx(1.0, abs=1e-5)
+        assert alpha[2] == pytest.approx(0.0, abs=1e-6)
+        assert alpha[0] + alpha[1] == pytest.approx(1.0, abs=1e-5)
         np.testing.assert_allclose(alpha, span if weight < 1 else [0.5, 0.5, 0.0], atol=1e-3)
     assert np.abs(span - [0.5, 0.5, 0.0]).max() > 0.1  # the pull moved it

@@ -15,8 +15,7 @@ jax.config.update("jax_default_matmul_precision", "highest")
 
 
 def _llm_cfg(**overrides) -> ConfigDict:
-    cfg = dict(vocab_size=50, width=16, depth=2, heads=4, kv_heads=2, mlp_dim=24, rope_theta=10000.0,
-               norm_eps=1e-6)
+    cfg = dict(vocab_size=50, width=16, depth=2, heads=4, kv_heads=2, mlp_dim=24, rope_theta=10000.0, norm_eps=1e-6)
     cfg.update(overrides)
     return ConfigDict(cfg)
 
@@ -27,7 +26,7 @@ def _np_rope(x: np.ndarray, positions: np.ndarray, theta: float) -> np.ndarray:
     inv = 1.0 / theta ** (np.arange(0, d, 2) / d)
     ang = positions[..., None] * inv
     ang = np.concatenate([ang, ang], -1)[:, :, None, :]
-    half = np.concatenate([-x[..., d // 2:], x[..., : d // 2]], -1)
+    half = np.concatenate([-x[..., d // 2 :], x[..., : d // 2]], -1)
     return x * np.cos(ang) + half * np.sin(ang)
 
 
@@ -67,8 +66,7 @@ def test_gqa_attention_matches_numpy():
     cos, sin = rope_cos_sin(jnp.asarray(positions), width // heads, 10000.0)
     out = attn(jnp.asarray(x), cos, sin, jnp.asarray(mask))
 
-    W = {n: np.asarray(getattr(attn, n).kernel[...], np.float64)
-         for n in ("q_proj", "k_proj", "v_proj", "o_proj")}
+    W = {n: np.asarray(getattr(attn, n).kernel[...], np.float64) for n in ("q_proj", "k_proj", "v_proj", "o_proj")}
     hd = width // heads
     q = _np_rope((x @ W["q_proj"]).reshape(B, S, heads, hd), positions, 10000.0)
     k = _np_rope((x @ W["k_proj"]).reshape(B, S, kv_heads, hd), positions, 10000.0)

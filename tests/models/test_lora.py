@@ -33,7 +33,8 @@ def test_fresh_lora_model_equals_base_and_merge_preserves_outputs():
     adapted = create_model(config.model, seed=0)
     np.testing.assert_allclose(adapted(*inputs), base(*inputs), atol=1e-6)
     layers = [m for _, m in nnx.iter_modules(adapted) if isinstance(m, LoRALinear)]
-    assert len(layers) == 20 and not any(isinstance(m, LoRALinear) for _, m in nnx.iter_modules(adapted.head))
+    assert len(layers) == 20
+    assert not any(isinstance(m, LoRALinear) for _, m in nnx.iter_modules(adapted.head))
     for i, layer in enumerate(layers):
         layer.lora_b[...] = 0.05 * jax.random.normal(jax.random.key(i), layer.lora_b.shape)
     before = adapted(*inputs)
@@ -47,8 +48,10 @@ def test_training_moves_only_lora_factors_and_the_head():
     inputs = _inputs(config)
     model = create_model(config.model, seed=0)
     optimizer = make_optimizer(model, config)
-    frozen = {jax.tree_util.keystr(p): np.asarray(v) for p, v in
-              jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Not(nnx.LoRAParam)))}
+    frozen = {
+        jax.tree_util.keystr(p): np.asarray(v)
+        for p, v in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Not(nnx.LoRAParam)))
+    }
 
     def loss(m):
         return jnp.mean(m(*inputs) ** 2)
@@ -56,8 +59,10 @@ def test_training_moves_only_lora_factors_and_the_head():
     for _ in range(2):  # the warm-up's learning rate is 0 at step 0
         grads = nnx.grad(loss, argnums=nnx.DiffState(0, optimizer.wrt))(model)
         optimizer.update(model, grads)
-    after = {jax.tree_util.keystr(p): np.asarray(v) for p, v in
-             jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Not(nnx.LoRAParam)))}
+    after = {
+        jax.tree_util.keystr(p): np.asarray(v)
+        for p, v in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Not(nnx.LoRAParam)))
+    }
     changed = {k for k in frozen if not np.array_equal(frozen[k], after[k])}
     assert changed and all(k.startswith("['head']") for k in changed), sorted(changed)[:5]
     lora_b = [np.asarray(m.lora_b[...]) for _, m in nnx.iter_modules(model) if isinstance(m, LoRALinear)]
@@ -83,7 +88,8 @@ def test_frozen_base_stored_in_bf16_keeps_the_trained_parameters_float32():
     # merging keeps the stored dtype
     merge_lora(model)
     assert {x.dtype for x in jax.tree.leaves(nnx.state(model, nnx.All(nnx.Param, nnx.Not(trainable))))} == {
-        jnp.dtype("bfloat16")}
+        jnp.dtype("bfloat16")
+    }
 
 
 def test_lora_layer_is_the_base_plus_alpha_over_rank_times_the_factors():

@@ -46,8 +46,7 @@ def test_output_shapes(cfg, model, forward):
     images, tokens, mask = _batch()
     assert forward(images, tokens, mask).shape == (B, 16, 7)
     graphdef, state = nnx.split(model)
-    hidden = jax.eval_shape(lambda s: nnx.merge(graphdef, s).action_hidden_states(images, tokens, mask),
-                            state)
+    hidden = jax.eval_shape(lambda s: nnx.merge(graphdef, s).action_hidden_states(images, tokens, mask), state)
     assert hidden.shape == (B, 7, 64)
     assert model.num_image_tokens == 16
     assert model.llm.lm_head.kernel.shape == (64, cfg.llm.vocab_size)
@@ -72,7 +71,8 @@ def test_bfloat16_remat_traces_with_float32_params_and_output(cfg):
 
     basis = jax.eval_shape(lambda s: nnx.merge(graphdef, s)(images, tokens, mask), state)
     grads = jax.eval_shape(jax.grad(loss), state)
-    assert basis.shape == (B, 16, 7) and basis.dtype == jnp.float32
+    assert basis.shape == (B, 16, 7)
+    assert basis.dtype == jnp.float32
     assert {a.dtype for a in jax.tree.leaves(grads)} == {jnp.dtype(jnp.float32)}
 
 
@@ -137,8 +137,9 @@ def test_featurizers_concatenate_dino_first(cfg, model):
     assert featurizer_names(cfg.vision) == ("dino", "siglip") == model.names
     images = _batch()[0]
     fused = jnp.concatenate([model.vision["dino"](images), model.vision["siglip"](images)], axis=-1)
-    np.testing.assert_allclose(np.asarray(model.image_tokens(images)), np.asarray(model.projector(fused)),
-                               rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(model.image_tokens(images)), np.asarray(model.projector(fused)), rtol=1e-5, atol=1e-5
+    )
     assert model.projector.fc1.kernel.shape == (64, 128)
 
 
@@ -151,7 +152,7 @@ def test_prefix_hidden_states_ignore_placeholders(model):
     y = jnp.where(is_action[..., None], jax.random.normal(jax.random.key(1), x.shape), x)
     a, b = np.asarray(model.llm(x, positions, mask)), np.asarray(model.llm(y, positions, mask))
     np.testing.assert_allclose(a[:, : S - 7], b[:, : S - 7], rtol=1e-5, atol=1e-5)
-    assert not np.allclose(a[:, S - 7:], b[:, S - 7:], atol=1e-4)
+    assert not np.allclose(a[:, S - 7 :], b[:, S - 7 :], atol=1e-4)
 
 
 def test_create_model_is_seeded(cfg, model):

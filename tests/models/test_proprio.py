@@ -48,8 +48,12 @@ def test_off_adds_no_parameters():
     assert not any("proprio" in p for p in off)
     on = _paths(_cfg(P))
     extra = {p: s for p, s in on.items() if p not in off}
-    assert extra == {"proprio_projector/fc1/kernel": (P, 64), "proprio_projector/fc1/bias": (64,),
-                     "proprio_projector/fc2/kernel": (64, 64), "proprio_projector/fc2/bias": (64,)}
+    assert extra == {
+        "proprio_projector/fc1/kernel": (P, 64),
+        "proprio_projector/fc1/bias": (64,),
+        "proprio_projector/fc2/kernel": (64, 64),
+        "proprio_projector/fc2/bias": (64,),
+    }
     assert {p: on[p] for p in off} == off
 
 
@@ -67,7 +71,8 @@ def test_off_output_is_the_placeholder_layout(batch):
 
     fn = jax.jit(lambda s, *a: (nnx.merge(graphdef, s)(*a), by_hand(nnx.merge(graphdef, s), *a)))
     out, ref = fn(state, *batch)
-    assert out.shape == (B, 16, 7) and model.num_prefix_tokens == model.num_image_tokens
+    assert out.shape == (B, 16, 7)
+    assert model.num_prefix_tokens == model.num_image_tokens
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), rtol=1e-6, atol=1e-6)
 
 
@@ -79,8 +84,11 @@ def test_on_uses_the_proprio_token(batch):
 
     def run(s, images, tokens, mask, proprio):
         m = nnx.merge(graphdef, s)
-        return m(images, tokens, mask, proprio), m.prefix_embeddings(images, tokens, mask, proprio), \
-            m.proprio_projector(proprio)
+        return (
+            m(images, tokens, mask, proprio),
+            m.prefix_embeddings(images, tokens, mask, proprio),
+            m.proprio_projector(proprio),
+        )
 
     fn = jax.jit(run)
     proprio = jnp.asarray(np.random.default_rng(1).normal(size=(B, P)), jnp.float32)

@@ -30,12 +30,15 @@ HALF_BIN = 1.0 / 255  # bins are 2 / 255 apart
 
 
 def test_bins_and_edge_ids():
-    assert TOK.bins.shape == (256,) and TOK.bin_centers.shape == (255,)
-    assert TOK.bins[0] == -1.0 and TOK.bins[-1] == 1.0
+    assert TOK.bins.shape == (256,)
+    assert TOK.bin_centers.shape == (255,)
+    assert TOK.bins[0] == -1.0
+    assert TOK.bins[-1] == 1.0
     ids = TOK.encode(np.array([-1.0, 1.0, 0.0, -7.0, 7.0]))
     # digitize(-1) = 1 -> the last id; digitize(1) = 256 -> the first action id; out of range clips
     np.testing.assert_array_equal(ids, [VOCAB - 1, VOCAB - 256, VOCAB - 128, VOCAB - 1, VOCAB - 256])
-    assert ids.dtype == np.int32 and TOK.first_action_id == VOCAB - 256
+    assert ids.dtype == np.int32
+    assert TOK.first_action_id == VOCAB - 256
     # decode clips d - 1 into [0, 254]: id vocab - 256 decodes like vocab - 255, and ids past the end to 0
     decoded = np.asarray(TOK.decode(np.array([VOCAB - 1, VOCAB - 255, VOCAB - 256, VOCAB, 5])))
     np.testing.assert_allclose(decoded, TOK.bin_centers[[0, 254, 254, 0, 254]], rtol=0, atol=1e-7)
@@ -79,8 +82,9 @@ def test_bad_tokenizer_settings_are_refused():
 def test_llama_cache_in_chunks_equals_the_full_causal_forward():
     """Prefill 4 columns, then 1, then 2 (grouped-query heads, a padded column): same hidden states as one
     causal-and-valid forward, and the cache ends full with the validity it was fed."""
-    cfg = ConfigDict(dict(vocab_size=50, width=16, depth=2, heads=4, kv_heads=2, mlp_dim=24,
-                          rope_theta=10000.0, norm_eps=1e-6))
+    cfg = ConfigDict(
+        dict(vocab_size=50, width=16, depth=2, heads=4, kv_heads=2, mlp_dim=24, rope_theta=10000.0, norm_eps=1e-6)
+    )
     llm = random_model(None, build=lambda: Llama(cfg, rngs=nnx.Rngs(0)))
     S = 7
     x = jnp.asarray(np.random.default_rng(0).normal(size=(2, S, 16)), jnp.float32)
@@ -96,7 +100,8 @@ def test_llama_cache_in_chunks_equals_the_full_causal_forward():
     got = np.asarray(jnp.concatenate(outs, axis=1))
     keep = np.asarray(valid)
     np.testing.assert_allclose(got[keep], np.asarray(full)[keep], rtol=1e-5, atol=1e-5)
-    assert int(cache.index) == S and cache.k.shape == (2, 2, S, 2, 4)
+    assert int(cache.index) == S
+    assert cache.k.shape == (2, 2, S, 2, 4)
     np.testing.assert_array_equal(np.asarray(cache.valid), keep)
 
 
@@ -157,7 +162,8 @@ def _reference(model, logits_fn, images, tokens, mask, steps):
 
 def test_cached_greedy_equals_recomputed_reference(model, logits_fn, generate, batch):
     ids, logits = generate(*batch)
-    assert ids.shape == (B, A) and ids.dtype == jnp.int32
+    assert ids.shape == (B, A)
+    assert ids.dtype == jnp.int32
     assert logits.shape == (B, A, 384)
     ref_ids, ref_logits = _reference(model, logits_fn, *batch, steps=A)
     np.testing.assert_array_equal(np.asarray(ids), ref_ids)
@@ -194,8 +200,10 @@ def test_padding_and_row_order_do_not_matter(model, logits_fn, generate, batch):
 def test_predict_wrappers_trace_to_the_right_shapes(model, batch):
     graphdef, state = nnx.split(model)
     ids = jax.eval_shape(lambda s: predict_action_tokens(nnx.merge(graphdef, s), *batch, num_actions=5), state)
-    assert ids.shape == (B, 5) and ids.dtype == jnp.int32
+    assert ids.shape == (B, 5)
+    assert ids.dtype == jnp.int32
     out = jax.eval_shape(lambda s: predict_actions(nnx.merge(graphdef, s), *batch, ActionTokenizer(384)), state)
-    assert out.shape == (B, model.action_dim) and out.dtype == jnp.float32
+    assert out.shape == (B, model.action_dim)
+    assert out.dtype == jnp.float32
     with pytest.raises(ValueError, match="num_actions"):
         generate_action_tokens(model, *batch, num_actions=0)

@@ -32,12 +32,15 @@ def test_shapes_and_token_layout(cfg, dino):
     assert dino(_images()).shape == (2, 16, 32)
     # DINOv2-reg (timm no_embed_class): position embeddings for the patches only
     assert dino.pos_embed.shape == (1, 16, 32)
-    assert dino.cls_token.shape == (1, 1, 32) and dino.reg_token.shape == (1, 4, 32)
+    assert dino.cls_token.shape == (1, 1, 32)
+    assert dino.reg_token.shape == (1, 4, 32)
     assert dino.blocks.attn.qkv.kernel.shape == (2, 32, 96)
     assert dino.blocks.ls1.scale_factor.shape == (2, 32)
 
     siglip = ViT(cfg.vision.siglip, cfg.image_size, rngs=nnx.Rngs(1))
-    assert siglip.cls_token is None and siglip.reg_token is None and siglip.blocks.ls1 is None
+    assert siglip.cls_token is None
+    assert siglip.reg_token is None
+    assert siglip.blocks.ls1 is None
     assert siglip(_images()).shape == (2, 16, 32)
 
     plain = cfg.vision.dino.copy_and_resolve_references()
@@ -51,8 +54,7 @@ def test_patch_embed_is_a_strided_conv(dino):
     """The documented converter mapping: torch (out, 3, p, p) -> (p, p, 3, out) -> (p*p*3, out)."""
     x = _images()
     kernel = dino.patch_embed.proj.kernel[...].reshape(8, 8, 3, 32)
-    conv = jax.lax.conv_general_dilated(x, kernel, (8, 8), "VALID",
-                                        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+    conv = jax.lax.conv_general_dilated(x, kernel, (8, 8), "VALID", dimension_numbers=("NHWC", "HWIO", "NHWC"))
     ref = conv.reshape(2, 16, 32) + dino.patch_embed.proj.bias[...]
     np.testing.assert_allclose(np.asarray(dino.patch_embed(x)), np.asarray(ref), rtol=1e-5, atol=1e-5)
 
@@ -81,8 +83,9 @@ def test_normalisation_uses_featurizer_statistics(cfg, dino):
     vit = ViT(moved, cfg.image_size, rngs=nnx.Rngs(9))
     nnx.update(vit, nnx.state(dino))
     x = _images()
-    np.testing.assert_allclose(np.asarray(vit(x + jnp.asarray(cfg.vision.dino.std))), np.asarray(dino(x)),
-                               rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(
+        np.asarray(vit(x + jnp.asarray(cfg.vision.dino.std))), np.asarray(dino(x)), rtol=1e-4, atol=1e-5
+    )
 
 
 def test_block_matches_numpy(cfg):
@@ -126,7 +129,8 @@ def test_sincos_position_code_separates_rows_and_columns():
     """The 2-D sine-cosine code: values in [-1, 1], one distinct row per patch, and the x quarter of the channels
     depends only on the column, the y quarter only on the row (grid rows first)."""
     code = np.asarray(sincos_2d_position_code(4, 32))
-    assert code.shape == (16, 32) and np.abs(code).max() <= 1.0
+    assert code.shape == (16, 32)
+    assert np.abs(code).max() <= 1.0
     assert len(np.unique(code.round(6), axis=0)) == 16
     grid = code.reshape(4, 4, 32)
     np.testing.assert_allclose(grid[:, :, :16], np.broadcast_to(grid[:1, :, :16], grid[:, :, :16].shape), atol=1e-6)
@@ -143,8 +147,9 @@ def test_sincos_init_fills_the_patch_rows(cfg):
     vit = ViT(vit_cfg, cfg.image_size, rngs=nnx.Rngs(0))
     side = cfg.image_size // vit_cfg.patch_size
     pos = np.asarray(vit.pos_embed[...])[0]
-    np.testing.assert_allclose(pos[-side * side:], 0.5 * np.asarray(sincos_2d_position_code(side, vit_cfg.width)),
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        pos[-side * side :], 0.5 * np.asarray(sincos_2d_position_code(side, vit_cfg.width)), atol=1e-6
+    )
     vit_cfg.pos_embed_init = "zeros"
     with pytest.raises(ValueError, match="sincos"):
         ViT(vit_cfg, cfg.image_size, rngs=nnx.Rngs(0))

@@ -15,8 +15,12 @@ from mosvla_jax.models.mosvla import MoSVLA
 from mosvla_jax.models.pretrained import PretrainedInfo, load_pretrained
 from tests.parity import reference
 
-INSTRUCTIONS = ["pick up the red block", "touch the blue block", "hover above the green block",
-                "put the spoon in the pot"]
+INSTRUCTIONS = [
+    "pick up the red block",
+    "touch the blue block",
+    "hover above the green block",
+    "put the spoon in the pot",
+]
 VISION_HEADS = (reference.DINO["num_heads"], reference.SIGLIP["num_heads"])
 
 
@@ -41,18 +45,17 @@ def tokenizer_model() -> bytes:
 
 
 @pytest.fixture(scope="session")
-def openvla_checkpoint(tmp_path_factory: pytest.TempPathFactory, tokenizer_model: bytes
-                       ) -> tuple[reference.TorchOpenVLA, Path]:
+def openvla_checkpoint(
+    tmp_path_factory: pytest.TempPathFactory, tokenizer_model: bytes
+) -> tuple[reference.TorchOpenVLA, Path]:
     """(torch reference, its OpenVLA HF checkpoint directory)."""
     torch_model = reference.build_reference(seed=0)
-    source = reference.write_checkpoint(torch_model, tmp_path_factory.mktemp("hf") / "openvla-tiny",
-                                        tokenizer_model)
+    source = reference.write_checkpoint(torch_model, tmp_path_factory.mktemp("hf") / "openvla-tiny", tokenizer_model)
     return torch_model, source
 
 
 @pytest.fixture(scope="session")
-def parity(openvla_checkpoint: tuple[reference.TorchOpenVLA, Path],
-           tmp_path_factory: pytest.TempPathFactory) -> Parity:
+def parity(openvla_checkpoint: tuple[reference.TorchOpenVLA, Path], tmp_path_factory: pytest.TempPathFactory) -> Parity:
     """The reference, the converted checkpoint, our model loaded from it, and a right-padded batch."""
     torch_model, source = openvla_checkpoint
     converted = tmp_path_factory.mktemp("converted") / "openvla-tiny"
@@ -62,5 +65,6 @@ def parity(openvla_checkpoint: tuple[reference.TorchOpenVLA, Path],
     tokens, token_mask = tokenize_prompts(INSTRUCTIONS[:3], tokenizer, max_tokens=40)
     rng = np.random.default_rng(0)
     images = rng.uniform(0.0, 1.0, (3, reference.IMAGE_SIZE, reference.IMAGE_SIZE, 3)).astype(np.float32)
-    return Parity(torch_model, source, converted, model, info, images, np.asarray(tokens, np.int32),
-                  np.asarray(token_mask, bool))
+    return Parity(
+        torch_model, source, converted, model, info, images, np.asarray(tokens, np.int32), np.asarray(token_mask, bool)
+    )

@@ -78,8 +78,9 @@ class TorchOpenVLA:
         mask = torch.cat([mask[:, :1], torch.ones(mask.shape[0], num_patches, dtype=mask.dtype), mask[:, 1:]], 1)
         return self.llm(inputs_embeds=x, attention_mask=mask).logits
 
-    def placeholder_hidden(self, images: np.ndarray, tokens: np.ndarray, token_mask: np.ndarray,
-                           num_actions: int = 7) -> torch.Tensor:
+    def placeholder_hidden(
+        self, images: np.ndarray, tokens: np.ndarray, token_mask: np.ndarray, num_actions: int = 7
+    ) -> torch.Tensor:
         """OpenVLA-OFT parallel decoding: append `num_actions` zero embeddings that attend bidirectionally.
 
         Mask written element by element: query i sees key j iff j is valid and (j <= i or i is a placeholder);
@@ -102,16 +103,20 @@ class TorchOpenVLA:
                 for j in range(S):
                     if not (valid[j] and (j <= i or i >= S0)):
                         mask[b, 0, i, j] = torch.finfo(torch.float32).min
-        out = self.llm.model(inputs_embeds=x, attention_mask=torch.from_numpy(mask),
-                             position_ids=torch.from_numpy(positions))
+        out = self.llm.model(
+            inputs_embeds=x, attention_mask=torch.from_numpy(mask), position_ids=torch.from_numpy(positions)
+        )
         return out.last_hidden_state[:, S0:]
 
     def state_dict(self) -> dict[str, np.ndarray]:
         """All tensors under OpenVLA's checkpoint names (LayerScale `gamma` renamed `scale_factor`)."""
         out = {}
-        for prefix, module in (("vision_backbone.featurizer.", self.dino),
-                               ("vision_backbone.fused_featurizer.", self.siglip),
-                               ("projector.", self.projector), ("language_model.", self.llm)):
+        for prefix, module in (
+            ("vision_backbone.featurizer.", self.dino),
+            ("vision_backbone.fused_featurizer.", self.siglip),
+            ("projector.", self.projector),
+            ("language_model.", self.llm),
+        ):
             for name, tensor in module.state_dict().items():
                 name = name.replace("ls1.gamma", "ls1.scale_factor").replace("ls2.gamma", "ls2.scale_factor")
                 out[prefix + name] = tensor.detach().numpy().copy()
@@ -126,7 +131,7 @@ def _reinit(module: torch.nn.Module, generator: torch.Generator) -> None:
             if p.ndim >= 2 and not any(k in name for k in ("embed_tokens", "pos_embed", "_token", "latent")):
                 fan_in = math.prod(p.shape[1:])
                 p.copy_(torch.randn(p.shape, generator=generator) / math.sqrt(fan_in))
-            elif "norm" in name and name.endswith("weight") or "gamma" in name:
+            elif ("norm" in name and name.endswith("weight")) or "gamma" in name:
                 p.copy_(1.0 + 0.3 * torch.randn(p.shape, generator=generator))
             elif name.endswith("bias"):
                 p.copy_(0.5 * torch.randn(p.shape, generator=generator))
@@ -149,8 +154,9 @@ def build_reference(seed: int = 0) -> TorchOpenVLA:
     return TorchOpenVLA(dino, siglip, projector, llm, vocab)
 
 
-def write_checkpoint(reference: TorchOpenVLA, directory: Path, tokenizer_model: bytes,
-                     max_shard_bytes: int = 200_000) -> Path:
+def write_checkpoint(
+    reference: TorchOpenVLA, directory: Path, tokenizer_model: bytes, max_shard_bytes: int = 200_000
+) -> Path:
     """Write `reference` as an OpenVLA HF checkpoint: sharded safetensors + index, config.json (as OpenVLA's,
     with a text_config that names the head counts), tokenizer.model and dataset_statistics.json."""
     from mosvla_jax.convert.safetensors_io import write_sharded
@@ -158,24 +164,45 @@ def write_checkpoint(reference: TorchOpenVLA, directory: Path, tokenizer_model: 
     directory.mkdir(parents=True, exist_ok=True)
     write_sharded(directory, reference.state_dict().items(), max_shard_bytes=max_shard_bytes)
     config = {
-        "architectures": ["OpenVLAForActionPrediction"], "model_type": "openvla",
-        "vision_backbone_id": "dinosiglip-vit-so-224px", "llm_backbone_id": "llama2-7b-pure",
-        "arch_specifier": "no-align+fused-gelu-mlp", "use_fused_vision_backbone": True,
-        "image_resize_strategy": "resize-naive", "image_sizes": [IMAGE_SIZE, IMAGE_SIZE],
-        "timm_model_ids": [DINO_ID, SIGLIP_ID], "timm_override_act_layers": [None, None],
-        "pad_token_id": TOKENIZER_VOCAB, "pad_to_multiple_of": PAD_MULTIPLE, "n_action_bins": 256,
-        "text_config": {"model_type": "llama", "pad_token_id": TOKENIZER_VOCAB, "vocab_size": reference.vocab_size,
-                        "num_attention_heads": LLM["num_attention_heads"],
-                        "num_key_value_heads": LLM["num_key_value_heads"]},
+        "architectures": ["OpenVLAForActionPrediction"],
+        "model_type": "openvla",
+        "vision_backbone_id": "dinosiglip-vit-so-224px",
+        "llm_backbone_id": "llama2-7b-pure",
+        "arch_specifier": "no-align+fused-gelu-mlp",
+        "use_fused_vision_backbone": True,
+        "image_resize_strategy": "resize-naive",
+        "image_sizes": [IMAGE_SIZE, IMAGE_SIZE],
+        "timm_model_ids": [DINO_ID, SIGLIP_ID],
+        "timm_override_act_layers": [None, None],
+        "pad_token_id": TOKENIZER_VOCAB,
+        "pad_to_multiple_of": PAD_MULTIPLE,
+        "n_action_bins": 256,
+        "text_config": {
+            "model_type": "llama",
+            "pad_token_id": TOKENIZER_VOCAB,
+            "vocab_size": reference.vocab_size,
+            "num_attention_heads": LLM["num_attention_heads"],
+            "num_key_value_heads": LLM["num_key_value_heads"],
+        },
         "torch_dtype": "float32",
     }
     (directory / "config.json").write_text(json.dumps(config, indent=2))
     (directory / "tokenizer.model").write_bytes(tokenizer_model)
-    stats = {"tiny_lab": {
-        "action": {"mean": [0.0] * 7, "std": [1.0] * 7, "max": [1.0] * 7, "min": [-1.0] * 7,
-                   "q01": [-0.5, -0.4, -0.3, -0.2, -0.1, -0.05, 0.0], "q99": [0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 1.0],
-                   "mask": [True] * 6 + [False]},
-        "proprio": {k: [0.0] * 7 for k in ("mean", "std", "max", "min", "q01", "q99")},
-        "num_transitions": 100, "num_trajectories": 4}}
+    stats = {
+        "tiny_lab": {
+            "action": {
+                "mean": [0.0] * 7,
+                "std": [1.0] * 7,
+                "max": [1.0] * 7,
+                "min": [-1.0] * 7,
+                "q01": [-0.5, -0.4, -0.3, -0.2, -0.1, -0.05, 0.0],
+                "q99": [0.5, 0.4, 0.3, 0.2, 0.1, 0.05, 1.0],
+                "mask": [True] * 6 + [False],
+            },
+            "proprio": {k: [0.0] * 7 for k in ("mean", "std", "max", "min", "q01", "q99")},
+            "num_transitions": 100,
+            "num_trajectories": 4,
+        }
+    }
     (directory / "dataset_statistics.json").write_text(json.dumps(stats))
     return directory

@@ -41,7 +41,8 @@ def test_vit_features_match_timm(parity: Parity) -> None:
     dino, siglip = parity.torch_model.features(parity.images)
     ours_dino = parity.model.vision["dino"](jnp.asarray(parity.images))
     ours_siglip = parity.model.vision["siglip"](jnp.asarray(parity.images))
-    assert float(torch.abs(dino).mean()) > 0.1 and float(torch.abs(siglip).mean()) > 0.1  # O(1), not washed out
+    assert float(torch.abs(dino).mean()) > 0.1
+    assert float(torch.abs(siglip).mean()) > 0.1
     assert _max_error(ours_dino, dino) < MODULE_TOL
     assert _max_error(ours_siglip, siglip) < MODULE_TOL
 
@@ -69,8 +70,9 @@ def test_decoder_hidden_states_and_logits_match(parity: Parity) -> None:
 def test_placeholder_hidden_states_match_end_to_end(parity: Parity) -> None:
     """The MoS-VLA path: images + right-padded prompts + 7 bidirectional zero placeholders."""
     theirs = parity.torch_model.placeholder_hidden(parity.images, parity.tokens, parity.token_mask)
-    ours = parity.model.action_hidden_states(jnp.asarray(parity.images), jnp.asarray(parity.tokens),
-                                             jnp.asarray(parity.token_mask))
+    ours = parity.model.action_hidden_states(
+        jnp.asarray(parity.images), jnp.asarray(parity.tokens), jnp.asarray(parity.token_mask)
+    )
     assert float(torch.abs(theirs).mean()) > 0.1
     assert _max_error(ours, theirs) < MODEL_TOL
 
@@ -80,11 +82,15 @@ def test_causal_logits_match_end_to_end(parity: Parity) -> None:
     from mosvla_jax.models.token_actions import causal_logits
 
     theirs = parity.torch_model.causal_logits(parity.images, parity.tokens, parity.token_mask).numpy()
-    ours = np.asarray(causal_logits(parity.model, jnp.asarray(parity.images), jnp.asarray(parity.tokens),
-                                    jnp.asarray(parity.token_mask)))
+    ours = np.asarray(
+        causal_logits(
+            parity.model, jnp.asarray(parity.images), jnp.asarray(parity.tokens), jnp.asarray(parity.token_mask)
+        )
+    )
     num_patches = theirs.shape[1] - parity.tokens.shape[1]
-    valid = np.concatenate([parity.token_mask[:, :1], np.ones((len(parity.tokens), num_patches), bool),
-                            parity.token_mask[:, 1:]], axis=1)
+    valid = np.concatenate(
+        [parity.token_mask[:, :1], np.ones((len(parity.tokens), num_patches), bool), parity.token_mask[:, 1:]], axis=1
+    )
     assert ours.shape == theirs.shape
     scale = max(1.0, float(np.std(theirs[valid])))
     assert float(np.max(np.abs(ours - theirs)[valid])) / scale < MODEL_TOL
@@ -136,15 +142,27 @@ def test_greedy_action_tokens_match_hf_generate(parity: Parity) -> None:
     `generate` run on each row alone, unpadded."""
     from mosvla_jax.models.token_actions import generate_action_tokens
 
-    ids, logits = generate_action_tokens(parity.model, jnp.asarray(parity.images), jnp.asarray(parity.tokens),
-                                         jnp.asarray(parity.token_mask), num_actions=7)
+    ids, logits = generate_action_tokens(
+        parity.model,
+        jnp.asarray(parity.images),
+        jnp.asarray(parity.tokens),
+        jnp.asarray(parity.token_mask),
+        num_actions=7,
+    )
     for row in range(len(parity.tokens)):
         length = int(parity.token_mask[row].sum())
-        embeddings = parity.torch_model.multimodal_embeddings(parity.images[row:row + 1],
-                                                              parity.tokens[row:row + 1, :length])
-        out = parity.torch_model.llm.generate(inputs_embeds=embeddings, max_new_tokens=7, do_sample=False,
-                                              output_logits=True, return_dict_in_generate=True,
-                                              pad_token_id=0, eos_token_id=None)
+        embeddings = parity.torch_model.multimodal_embeddings(
+            parity.images[row : row + 1], parity.tokens[row : row + 1, :length]
+        )
+        out = parity.torch_model.llm.generate(
+            inputs_embeds=embeddings,
+            max_new_tokens=7,
+            do_sample=False,
+            output_logits=True,
+            return_dict_in_generate=True,
+            pad_token_id=0,
+            eos_token_id=None,
+        )
         np.testing.assert_array_equal(np.asarray(ids[row]), out.sequences[0, -7:].numpy())
         theirs = torch.stack(out.logits, dim=1)[0]
         assert _max_error(logits[row], theirs) < MODEL_TOL

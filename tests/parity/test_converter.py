@@ -48,7 +48,8 @@ def test_unused_tensors_are_named_and_skipped(parity: Parity) -> None:
     assert meta["openvla"]["action_vocab_size"] == parity.torch_model.vocab_size - 64
     assert (parity.converted / "tokenizer.model").read_bytes() == (parity.source / "tokenizer.model").read_bytes()
     assert json.loads((parity.converted / "dataset_statistics.json").read_text()) == json.loads(
-        (parity.source / "dataset_statistics.json").read_text())
+        (parity.source / "dataset_statistics.json").read_text()
+    )
 
 
 def test_missing_tensor_is_named(parity: Parity, tmp_path: Path) -> None:
@@ -92,6 +93,7 @@ def test_unknown_head_count_asks_for_the_flag(parity: Parity, tmp_path: Path) ->
 
 def test_bf16_checkpoint_keeps_bf16_and_loads_exactly(parity: Parity, tmp_path: Path) -> None:
     """OpenVLA ships bf16 weights: they are stored as bf16 and loaded into float32 without further rounding."""
+
     def to_bf16(tensors: dict) -> dict:
         return {k: v.astype(ml_dtypes.bfloat16) for k, v in tensors.items()}
 
@@ -102,25 +104,46 @@ def test_bf16_checkpoint_keeps_bf16_and_loads_exactly(parity: Parity, tmp_path: 
     model, _ = load_pretrained(tmp_path / "dst")
     qkv = np.asarray(model.vision["dino"].blocks.attn.qkv.kernel[...])
     source = dict(iter_tensors(src, ["vision_backbone.featurizer.blocks.1.attn.qkv.weight"]))
-    np.testing.assert_array_equal(qkv[1], source["vision_backbone.featurizer.blocks.1.attn.qkv.weight"]
-                                  .astype(np.float32).T)
+    np.testing.assert_array_equal(
+        qkv[1], source["vision_backbone.featurizer.blocks.1.attn.qkv.weight"].astype(np.float32).T
+    )
 
 
 def test_command_line(parity: Parity, tmp_path: Path) -> None:
     """The README's command, with a destination relative to the working directory (orbax wants absolute)."""
-    ok = subprocess.run([sys.executable, "-m", "mosvla_jax.convert.openvla", str(parity.source), "o",
-                         "--vision_heads", ",".join(map(str, VISION_HEADS)), "--quiet"],
-                        cwd=tmp_path, capture_output=True, text=True, timeout=300)
+    ok = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mosvla_jax.convert.openvla",
+            str(parity.source),
+            "o",
+            "--vision_heads",
+            ",".join(map(str, VISION_HEADS)),
+            "--quiet",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert ok.returncode == 0, ok.stderr
-    assert "converted" in ok.stdout and (tmp_path / "o" / "params").is_dir()
+    assert "converted" in ok.stdout
+    assert (tmp_path / "o" / "params").is_dir()
     garbled = Path(shutil.copytree(parity.source, tmp_path / "garbled"))
     (garbled / "config.json").write_text('{"arch_specifier": "no-align+fused-gelu-mlp", ')
     for source, needle in ((tmp_path / "missing", "is not a directory"), (garbled, "config.json is not valid JSON")):
-        bad = subprocess.run([sys.executable, "-m", "mosvla_jax.convert.openvla", str(source), str(tmp_path / "p")],
-                             cwd=REPO, capture_output=True, text=True, timeout=300)
+        bad = subprocess.run(
+            [sys.executable, "-m", "mosvla_jax.convert.openvla", str(source), str(tmp_path / "p")],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert bad.returncode == 2
         assert bad.stderr.strip().startswith("error:") and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
-        assert needle in bad.stderr and not (tmp_path / "p").exists()
+        assert needle in bad.stderr
+        assert not (tmp_path / "p").exists()
 
 
 def test_training_starts_from_the_converted_backbone(parity: Parity) -> None:
@@ -140,15 +163,16 @@ def test_training_starts_from_the_converted_backbone(parity: Parity) -> None:
     state = create_train_state(config)
     model, _ = nnx.merge(state.graphdef, state.state)
     stored = read_backbone_params(parity.converted)
-    np.testing.assert_array_equal(np.asarray(model.llm.layers.mlp.down_proj.kernel[...]),
-                                  stored[("llm", "layers", "mlp", "down_proj", "kernel")])
-    np.testing.assert_array_equal(np.asarray(model.vision["siglip"].pos_embed[...]),
-                                  stored[("vision", "siglip", "pos_embed")])
+    np.testing.assert_array_equal(
+        np.asarray(model.llm.layers.mlp.down_proj.kernel[...]), stored[("llm", "layers", "mlp", "down_proj", "kernel")]
+    )
+    np.testing.assert_array_equal(
+        np.asarray(model.vision["siglip"].pos_embed[...]), stored[("vision", "siglip", "pos_embed")]
+    )
     # placed straight onto a mesh (as the training loop does): the same values, in the requested shardings
     specs = state_shardings(abstract_train_state(config).state, make_mesh(config), config.mesh.min_shard_size)
     placed = create_train_state(config, specs).state
-    for a, b, spec in zip(jax.tree.leaves(state.state), jax.tree.leaves(placed), jax.tree.leaves(specs),
-                          strict=True):
+    for a, b, spec in zip(jax.tree.leaves(state.state), jax.tree.leaves(placed), jax.tree.leaves(specs), strict=True):
         assert b.sharding == spec
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     config.model.llm.rope_theta = 500000.0

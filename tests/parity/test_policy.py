@@ -23,8 +23,7 @@ def _camera_images() -> np.ndarray:
     return np.random.default_rng(5).integers(0, 256, (2, 72, 96, 3), dtype=np.uint8)
 
 
-def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarray, instruction: str
-                      ) -> np.ndarray:
+def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarray, instruction: str) -> np.ndarray:
     """OpenVLA's predict_action, step by step: PIL bicubic resize, prompt + empty piece, greedy generate,
     ActionTokenizer decode, BOUNDS_Q99 un-normalisation."""
     size = parity.info.model_config.image_size
@@ -33,11 +32,12 @@ def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarra
     ids = policy.tokenizer.encode(prompt)
     empty = policy.tokenizer.empty_piece_id
     if empty is not None and ids[-1] != empty:
-        ids = ids + [empty]
+        ids = [*ids, empty]
     with torch.no_grad():
         embeddings = parity.torch_model.multimodal_embeddings(pixels, np.asarray([ids]))
-        out = parity.torch_model.llm.generate(inputs_embeds=embeddings, max_new_tokens=7, do_sample=False,
-                                              pad_token_id=0, eos_token_id=None)
+        out = parity.torch_model.llm.generate(
+            inputs_embeds=embeddings, max_new_tokens=7, do_sample=False, pad_token_id=0, eos_token_id=None
+        )
     tokens = out[0, -7:].numpy()
     vocab = parity.info.openvla["action_vocab_size"]
     bins = np.linspace(-1, 1, 256)
@@ -51,10 +51,12 @@ def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarra
 def test_predict_action_matches_openvla_reference(parity: Parity, policy: PretrainedPolicy) -> None:
     images = _camera_images()
     actions = policy.predict_action(images, INSTRUCTIONS)
-    assert actions.shape == (2, 7) and actions.dtype == np.float32
+    assert actions.shape == (2, 7)
+    assert actions.dtype == np.float32
     for row in range(2):
-        np.testing.assert_allclose(actions[row], _reference_action(parity, policy, images[row], INSTRUCTIONS[row]),
-                                   atol=1e-6)
+        np.testing.assert_allclose(
+            actions[row], _reference_action(parity, policy, images[row], INSTRUCTIONS[row]), atol=1e-6
+        )
 
 
 def test_action_hidden_states_match_reference(parity: Parity, policy: PretrainedPolicy) -> None:
@@ -63,8 +65,9 @@ def test_action_hidden_states_match_reference(parity: Parity, policy: Pretrained
     assert hidden.shape == (2, 7, parity.info.model_config.llm.width)
     tokens, mask = policy.prompt_tokens(INSTRUCTIONS)
     size = parity.info.model_config.image_size
-    pixels = np.stack([np.asarray(Image.fromarray(im).resize((size, size), Image.BICUBIC), np.float32) / 255.0
-                       for im in images])
+    pixels = np.stack(
+        [np.asarray(Image.fromarray(im).resize((size, size), Image.BICUBIC), np.float32) / 255.0 for im in images]
+    )
     with torch.no_grad():
         theirs = parity.torch_model.placeholder_hidden(pixels, tokens, mask).numpy()
     assert np.max(np.abs(hidden - theirs)) / max(1.0, float(np.std(theirs))) < 1e-4

@@ -62,7 +62,7 @@ def off_span(alpha: np.ndarray, mean: np.ndarray, directions: np.ndarray) -> np.
 # --- the prior penalty ---------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("solver", ("highs", "irls"))
+@pytest.mark.parametrize("solver", ["highs", "irls"])
 def test_zero_prior_weight_is_exactly_the_plain_fit(solver):
     basis, targets, prior = make_problem(0)
     plain = solve_coefficients(basis, targets, solver=solver)
@@ -77,9 +77,16 @@ def scalar_problem() -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("solver", L1_SOLVERS)
-@pytest.mark.parametrize("prior,weight,alpha,data_objective", [
-    # min_a 3 |1 - a| + w |a - prior|: a weighted median of 1 (weight 3) and the prior (weight w).
-    (0.0, 2.0, 1.0, 0.0), (0.0, 4.0, 0.0, 3.0), (5.0, 4.0, 5.0, 12.0), (-1.0, 2.5, 1.0, 0.0)])
+@pytest.mark.parametrize(
+    ("prior", "weight", "alpha", "data_objective"),
+    [
+        # min_a 3 |1 - a| + w |a - prior|: a weighted median of 1 (weight 3) and the prior (weight w).
+        (0.0, 2.0, 1.0, 0.0),
+        (0.0, 4.0, 0.0, 3.0),
+        (5.0, 4.0, 5.0, 12.0),
+        (-1.0, 2.5, 1.0, 0.0),
+    ],
+)
 def test_hand_solved_penalised_scalar_fit(solver, prior, weight, alpha, data_objective):
     basis, targets = scalar_problem()
     result = solve_coefficients(basis, targets, solver=solver, prior=np.array([prior]), prior_weight=weight)
@@ -93,8 +100,9 @@ def test_least_squares_with_a_prior_is_a_squared_pull(weight):
     # The penalty sample joins the sample mean (2 samples): a = (3/2 + w^2 p/2) / ((3 + w^2)/2 + ridge).
     basis, targets = scalar_problem()
     prior, ridge = 5.0, 1e-3
-    result = solve_coefficients(basis, targets, solver="lstsq", prior=np.array([prior]), prior_weight=weight,
-                                ridge=ridge)
+    result = solve_coefficients(
+        basis, targets, solver="lstsq", prior=np.array([prior]), prior_weight=weight, ridge=ridge
+    )
     expected = (1.5 + weight**2 * prior / 2) / ((3 + weight**2) / 2 + ridge)
     np.testing.assert_allclose(coefficients_of(result), [[expected]], rtol=1e-6)
 
@@ -132,14 +140,24 @@ def test_solvers_agree_on_the_regularised_objective(seed, weight, with_span):
     assert np.all(rel_gap(best["irls"], best["highs"]) >= -1e-6)  # nothing beats the exact optimum
 
 
-@pytest.mark.xfail(strict=True, reason="known: irls (5 iterations, then pivots on the smallest residuals) stops "
-                   "6.5e-4 above the optimum of this heavy-prior problem in a span; a fix makes this pass")
+@pytest.mark.xfail(
+    strict=True,
+    reason="known: irls (5 iterations, then pivots on the smallest residuals) stops "
+    "6.5e-4 above the optimum of this heavy-prior problem in a span; a fix makes this pass",
+)
 def test_known_irls_gap_on_a_heavy_prior_in_a_span():
     basis, targets, prior = make_problem(220)
     span, weight = make_span(), 18.0
-    best = {solver: regularised_objective(solve_coefficients(basis, targets, solver=solver, prior=prior,
-                                                             prior_weight=weight, span=span),
-                                          basis, targets, prior, weight) for solver in ("highs", "irls")}
+    best = {
+        solver: regularised_objective(
+            solve_coefficients(basis, targets, solver=solver, prior=prior, prior_weight=weight, span=span),
+            basis,
+            targets,
+            prior,
+            weight,
+        )
+        for solver in ("highs", "irls")
+    }
     assert np.all(rel_gap(best["irls"], best["highs"]) <= 1e-4)
 
 
@@ -150,8 +168,9 @@ def test_diagnostics_count_the_data_rows_only(solver):
         result = solve_coefficients(basis, targets, solver=solver, prior=prior, prior_weight=1.0, span=span)
         data = l1_objective(coefficients_of(result), basis, targets)
         np.testing.assert_allclose(np.asarray(result.objective), data, rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(result.relative_residual), data / np.abs(targets).sum(axis=(1, 2)),
-                                   rtol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(result.relative_residual), data / np.abs(targets).sum(axis=(1, 2)), rtol=1e-5
+        )
         penalty = np.abs(coefficients_of(result) - prior).sum(axis=1)
         assert np.all(penalty > 1e-2 * data)  # the penalty rows would have changed the objective
 
@@ -177,8 +196,9 @@ def test_span_recovers_alpha_from_targets_in_the_span(solver):
 def test_span_fits_lie_in_the_span_and_are_optimal_there(solver):
     basis, targets, prior = make_problem(5)
     mean, directions = make_span()
-    result = solve_coefficients(basis, targets, solver=solver, prior=prior, prior_weight=0.5,
-                                span=(np.tile(mean, (SHAPE[0], 1)), directions))
+    result = solve_coefficients(
+        basis, targets, solver=solver, prior=prior, prior_weight=0.5, span=(np.tile(mean, (SHAPE[0], 1)), directions)
+    )
     alpha = coefficients_of(result)
     assert np.all(off_span(alpha, mean, directions) <= 1e-5)
     assert np.all(off_span(prior, mean, directions) > 0.1)  # the prior alone would pull alpha off the span
@@ -186,12 +206,13 @@ def test_span_fits_lie_in_the_span_and_are_optimal_there(solver):
         return
     # Every point of the span costs at least as much: the optimum at b = 0 (the mean) and on a grid of b.
     fitted = regularised_objective(result, basis, targets, prior, 0.5)
-    for b in np.random.default_rng(5).normal(scale=0.3, size=(20, SHAPE[0], 2)) + [[[0.0, 0.0]]]:
+    for b in [*np.random.default_rng(5).normal(scale=0.3, size=(20, SHAPE[0], 2)), [[0.0, 0.0]]]:
         other = mean + b @ directions.T
         cost = l1_objective(other, basis, targets) + 0.5 * np.abs(other - prior).sum(axis=1)
         assert np.all(rel_gap(fitted, cost) <= (1e-5 if solver == "irls" else 1e-9))
-    plain = regularised_objective(solve_coefficients(basis, targets, solver="highs", prior=prior, prior_weight=0.5),
-                                  basis, targets, prior, 0.5)
+    plain = regularised_objective(
+        solve_coefficients(basis, targets, solver="highs", prior=prior, prior_weight=0.5), basis, targets, prior, 0.5
+    )
     assert np.all(fitted >= plain * (1 - 1e-6))  # a restriction cannot beat the unrestricted fit
 
 
@@ -240,21 +261,24 @@ BAD_OPTIONS = [
 ]
 
 
-@pytest.mark.parametrize("options,message", BAD_OPTIONS)
-@pytest.mark.parametrize("solver", ("highs", "lstsq"))
+@pytest.mark.parametrize(("options", "message"), BAD_OPTIONS)
+@pytest.mark.parametrize("solver", ["highs", "lstsq"])
 def test_bad_regularisation_names_the_argument(solver, options, message):
     basis, targets, _ = make_problem(8)
     with pytest.raises(InvalidInputError, match=message):
         solve_coefficients(basis, targets, solver=solver, **options)
 
 
-@pytest.mark.parametrize("table,options,message", [
-    (np.zeros(4), {}, r"affine_span's table must be a real array of shape \(D, k\)"),
-    (np.zeros((0, 4)), {}, r"affine_span's table must be"),
-    (np.full((3, 4), np.nan), {}, r"affine_span's table contains NaN"),
-    (np.zeros((3, 4)), {"rank": -1}, r"affine_span's rank must be None or an int >= 0"),
-    (np.zeros((3, 4)), {"tol": np.nan}, r"affine_span's tol must be"),
-])
+@pytest.mark.parametrize(
+    ("table", "options", "message"),
+    [
+        (np.zeros(4), {}, r"affine_span's table must be a real array of shape \(D, k\)"),
+        (np.zeros((0, 4)), {}, r"affine_span's table must be"),
+        (np.full((3, 4), np.nan), {}, r"affine_span's table contains NaN"),
+        (np.zeros((3, 4)), {"rank": -1}, r"affine_span's rank must be None or an int >= 0"),
+        (np.zeros((3, 4)), {"tol": np.nan}, r"affine_span's tol must be"),
+    ],
+)
 def test_bad_affine_span_input(table, options, message):
     with pytest.raises(InvalidInputError, match=message):
         affine_span(table, **options)
@@ -263,20 +287,20 @@ def test_bad_affine_span_input(table, options, message):
 # --- on device, inside jit -----------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("solver", ("irls", "lstsq"))
+@pytest.mark.parametrize("solver", ["irls", "lstsq"])
 def test_regularised_device_fits_run_inside_jit(solver):
     basis, targets, prior = make_problem(9)
     mean, directions = make_span()
     mask = np.ones(SHAPE[:2], bool)
 
     def fit(basis, targets, mask, prior, mean, directions):
-        return solve_coefficients(basis, targets, mask, solver=solver, prior=prior, prior_weight=0.5,
-                                  span=(mean, directions))
+        return solve_coefficients(
+            basis, targets, mask, solver=solver, prior=prior, prior_weight=0.5, span=(mean, directions)
+        )
 
     eager = fit(basis, targets, mask, prior, mean, directions)
     jitted = jax.jit(fit)(*(jnp.asarray(a) for a in (basis, targets, mask, prior, mean, directions)))
-    np.testing.assert_allclose(np.asarray(jitted.coefficients), np.asarray(eager.coefficients), rtol=1e-5,
-                               atol=1e-6)
+    np.testing.assert_allclose(np.asarray(jitted.coefficients), np.asarray(eager.coefficients), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(np.asarray(jitted.objective), np.asarray(eager.objective), rtol=1e-5)
     with pytest.raises(InvalidInputError, match="prior_weight must be a concrete number"):
         jax.jit(lambda w: solve_coefficients(basis, targets, solver=solver, prior=prior, prior_weight=w))(1.0)
@@ -290,6 +314,7 @@ def test_irls_with_a_span_starts_from_a_warm_start():
     options = {"prior": prior, "prior_weight": 0.5, "span": span}
     exact = solve_coefficients(basis, targets, solver="highs", **options)
     best = regularised_objective(exact, basis, targets, prior, 0.5)
-    warm = solve_coefficients(basis, targets, solver="irls", warm_start=exact.coefficients, iterations=1,
-                              pivots=0, **options)
+    warm = solve_coefficients(
+        basis, targets, solver="irls", warm_start=exact.coefficients, iterations=1, pivots=0, **options
+    )
     assert np.all(rel_gap(regularised_objective(warm, basis, targets, prior, 0.5), best) <= 1e-5)

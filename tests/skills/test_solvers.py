@@ -24,8 +24,9 @@ def f32(x: np.ndarray) -> np.ndarray:
     return np.asarray(x, np.float32).astype(np.float64)
 
 
-def make_problem(seed: int, shape: tuple = SHAPE, noise: float = 0.5, outliers: float = 0.05,
-                 outlier_scale: float = 20.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def make_problem(
+    seed: int, shape: tuple = SHAPE, noise: float = 0.5, outliers: float = 0.05, outlier_scale: float = 20.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """basis (D, m, k, d_a), targets (D, m, d_a) = basis . alpha + Laplace noise + gross outliers, alpha."""
     rng = np.random.default_rng(seed)
     datasets, m, k, d_a = shape
@@ -49,8 +50,12 @@ def rel_gap(value: np.ndarray, best: np.ndarray) -> np.ndarray:
 
 
 @FEW
-@given(seed=st.integers(0, 2**32 - 1), noise=st.floats(0.3, 1.0), outliers=st.floats(0.0, 0.1),
-       outlier_scale=st.floats(5.0, 50.0))
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    noise=st.floats(0.3, 1.0),
+    outliers=st.floats(0.0, 0.1),
+    outlier_scale=st.floats(5.0, 50.0),
+)
 def test_solvers_agree_on_random_problems_with_outliers(seed, noise, outliers, outlier_scale):
     basis, targets, _ = make_problem(seed, noise=noise, outliers=outliers, outlier_scale=outlier_scale)
     highs = objective(solve_coefficients(basis, targets, solver="highs"), basis, targets)
@@ -68,8 +73,11 @@ def test_reported_diagnostics_match_the_coefficients():
         assert result.solver == solver
         assert np.asarray(result.coefficients).shape == (SHAPE[0], SHAPE[2])
         np.testing.assert_allclose(np.asarray(result.objective), objective(result, basis, targets), rtol=1e-5)
-        np.testing.assert_allclose(np.asarray(result.relative_residual),
-                                   np.asarray(result.objective) / np.abs(targets).sum(axis=(1, 2)), rtol=1e-5)
+        np.testing.assert_allclose(
+            np.asarray(result.relative_residual),
+            np.asarray(result.objective) / np.abs(targets).sum(axis=(1, 2)),
+            rtol=1e-5,
+        )
         assert np.all(np.asarray(result.iterations) >= 1)
 
 
@@ -77,9 +85,11 @@ def test_host_solvers_return_float64_numpy_and_irls_float32_jax():
     basis, targets, _ = make_problem(1)
     for solver in EXACT:
         result = solve_coefficients(jnp.asarray(basis), jnp.asarray(targets), solver=solver)
-        assert isinstance(result.coefficients, np.ndarray) and result.coefficients.dtype == np.float64
+        assert isinstance(result.coefficients, np.ndarray)
+        assert result.coefficients.dtype == np.float64
     result = solve_coefficients(basis, targets, solver="irls")
-    assert isinstance(result.coefficients, jax.Array) and result.coefficients.dtype == jnp.float32
+    assert isinstance(result.coefficients, jax.Array)
+    assert result.coefficients.dtype == jnp.float32
     assert len(jax.tree.leaves(result)) == 4  # a pytree: jit can return it
 
 
@@ -97,8 +107,9 @@ def test_row_permutation_invariance(seed):
         tol = 1e-9 if solver == "highs" else 1e-5
         assert np.all(np.abs(rel_gap(objective(permuted, basis, targets), objective(plain, basis, targets))) <= tol)
     exact = solve_coefficients(basis, targets, solver="highs").coefficients
-    np.testing.assert_allclose(solve_coefficients(basis[:, order], targets[:, order], solver="highs").coefficients,
-                               exact, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(
+        solve_coefficients(basis[:, order], targets[:, order], solver="highs").coefficients, exact, rtol=1e-7, atol=1e-9
+    )
 
 
 @FEW
@@ -106,15 +117,23 @@ def test_row_permutation_invariance(seed):
 def test_scaling_the_targets_scales_alpha(seed, scale):
     basis, targets, _ = make_problem(seed)
     exact = solve_coefficients(basis, targets, solver="highs").coefficients
-    np.testing.assert_allclose(solve_coefficients(basis, scale * targets, solver="highs").coefficients,
-                               scale * exact, rtol=1e-7, atol=1e-9 * abs(scale))
+    np.testing.assert_allclose(
+        solve_coefficients(basis, scale * targets, solver="highs").coefficients,
+        scale * exact,
+        rtol=1e-7,
+        atol=1e-9 * abs(scale),
+    )
     scaled_targets = f32(scale * targets)
     best = np.abs(scale) * objective(solve_coefficients(basis, targets, solver="highs"), basis, targets)
     irls = objective(solve_coefficients(basis, scaled_targets, solver="irls"), basis, scaled_targets)
     assert np.all(rel_gap(irls, best) <= 1e-5)
     lstsq = solve_coefficients(basis, targets, solver="lstsq").coefficients
-    np.testing.assert_allclose(solve_coefficients(basis, scaled_targets, solver="lstsq").coefficients,
-                               scale * np.asarray(lstsq), rtol=1e-4, atol=1e-5 * abs(scale))
+    np.testing.assert_allclose(
+        solve_coefficients(basis, scaled_targets, solver="lstsq").coefficients,
+        scale * np.asarray(lstsq),
+        rtol=1e-4,
+        atol=1e-5 * abs(scale),
+    )
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -124,9 +143,11 @@ def test_gross_outliers_barely_move_l1_but_move_least_squares(seed):
     corrupted = clean + (rng.random(clean.shape) < 0.05) * rng.normal(scale=100.0, size=clean.shape)
     for solver in ("highs", "irls"):
         moved = np.asarray(solve_coefficients(basis, corrupted, solver=solver).coefficients) - np.asarray(
-            solve_coefficients(basis, clean, solver=solver).coefficients)
+            solve_coefficients(basis, clean, solver=solver).coefficients
+        )
         ls_moved = np.asarray(solve_coefficients(basis, corrupted, solver="lstsq").coefficients) - np.asarray(
-            solve_coefficients(basis, clean, solver="lstsq").coefficients)
+            solve_coefficients(basis, clean, solver="lstsq").coefficients
+        )
         l1_shift = np.linalg.norm(moved, axis=1)
         ls_shift = np.linalg.norm(ls_moved, axis=1)
         assert np.all(l1_shift < 0.05 * np.linalg.norm(alpha, axis=1))
@@ -139,7 +160,7 @@ def test_a_mask_equals_dropping_the_rows(seed):
     rng = np.random.default_rng(seed)
     basis, targets, _ = make_problem(seed)
     mask = rng.random(SHAPE[:2]) < 0.6
-    mask[:, :SHAPE[2]] = True  # enough valid samples for a unique fit
+    mask[:, : SHAPE[2]] = True  # enough valid samples for a unique fit
     garbage_basis, garbage_targets = basis.copy(), targets.copy()
     garbage_basis[~mask] = np.nan  # invalid samples may hold anything
     garbage_targets[~mask] = 1e30
@@ -147,7 +168,7 @@ def test_a_mask_equals_dropping_the_rows(seed):
     irls = solve_coefficients(garbage_basis, garbage_targets, mask, solver="irls")
     lstsq = solve_coefficients(garbage_basis, garbage_targets, mask, solver="lstsq")
     for d in range(SHAPE[0]):
-        kept_basis, kept_targets = basis[d:d + 1, mask[d]], targets[d:d + 1, mask[d]]
+        kept_basis, kept_targets = basis[d : d + 1, mask[d]], targets[d : d + 1, mask[d]]
         dropped = solve_coefficients(kept_basis, kept_targets, solver="highs")
         np.testing.assert_allclose(highs.coefficients[d], dropped.coefficients[0], rtol=1e-7, atol=1e-9)
         np.testing.assert_allclose(highs.objective[d], dropped.objective[0], rtol=1e-10)
@@ -224,7 +245,8 @@ def test_duplicate_columns(solver):
     basis[:, :, 1] = basis[:, :, 0]
     result = solve_coefficients(basis, targets, solver=solver)
     coefficients = np.asarray(result.coefficients, np.float64)
-    assert np.all(np.isfinite(coefficients)) and np.all(np.abs(coefficients) < 100)
+    assert np.all(np.isfinite(coefficients))
+    assert np.all(np.abs(coefficients) < 100)
     if solver != "lstsq":
         reduced = solve_coefficients(np.delete(basis, 1, axis=2), targets, solver="highs").objective
         gap = rel_gap(objective(result, basis, targets), reduced)
@@ -292,7 +314,7 @@ def test_empty_mask_names_the_dataset(solver):
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
-@pytest.mark.parametrize("array,bad", [("basis", np.nan), ("targets", np.inf)])
+@pytest.mark.parametrize(("array", "bad"), [("basis", np.nan), ("targets", np.inf)])
 def test_non_finite_input_names_dataset_sample_and_array(solver, array, bad):
     basis, targets, _ = make_problem(9)
     (basis if array == "basis" else targets)[2, 3] = bad
@@ -321,12 +343,14 @@ def test_irls_runs_inside_jit_and_never_returns_nan():
     solve = jax.jit(partial(solve_coefficients, solver="irls"))
     eager = solve_coefficients(basis, targets, mask, solver="irls")
     jitted = solve(jnp.asarray(basis), jnp.asarray(targets), jnp.asarray(mask))
-    assert isinstance(jitted, SolveResult) and jitted.solver == "irls"
+    assert isinstance(jitted, SolveResult)
+    assert jitted.solver == "irls"
     np.testing.assert_allclose(np.asarray(jitted.coefficients), np.asarray(eager.coefficients), rtol=1e-5, atol=1e-6)
     basis[1, 4, 2, 0] = np.nan  # under jit nothing can raise: dataset 1 gets zeros and a NaN objective
     poisoned = solve(jnp.asarray(basis), jnp.asarray(targets), jnp.asarray(mask))
     coefficients = np.asarray(poisoned.coefficients)
-    assert np.all(coefficients[1] == 0) and np.isnan(np.asarray(poisoned.objective)[1])
+    assert np.all(coefficients[1] == 0)
+    assert np.isnan(np.asarray(poisoned.objective)[1])
     np.testing.assert_allclose(coefficients[[0, 2]], np.asarray(eager.coefficients)[[0, 2]], rtol=1e-5, atol=1e-6)
     with pytest.raises(InvalidInputError, match="cannot be traced"):
         jax.jit(partial(solve_coefficients, solver="highs"))(jnp.asarray(basis), jnp.asarray(targets))

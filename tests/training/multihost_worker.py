@@ -49,10 +49,12 @@ class Shares:
         self.shares = {p: StreamData(config, self.names, p, SHARES) for p in shares}
         self.process_local = len(shares) < SHARES
         self.statistics = next(iter(self.shares.values())).statistics
-        self.frame_sets = [self.shares[d % SHARES].frame_sets[d] if d % SHARES in self.shares else None
-                           for d in range(len(self.names))]
-        self.buffers = [self.shares[d % SHARES].buffers[d] if d % SHARES in self.shares else None
-                        for d in range(len(self.names))]
+        self.frame_sets = [
+            self.shares[d % SHARES].frame_sets[d] if d % SHARES in self.shares else None for d in range(len(self.names))
+        ]
+        self.buffers = [
+            self.shares[d % SHARES].buffers[d] if d % SHARES in self.shares else None for d in range(len(self.names))
+        ]
 
     def batch(self, step):
         parts = {p: share.batch(step) for p, share in self.shares.items()}

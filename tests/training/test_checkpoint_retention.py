@@ -15,7 +15,8 @@ def test_keeps_last_k_and_every_pth(tmp_path):
     assert kept == [2, 4, 5]
     state, table, meta = checkpoints.restore(manager, 4, {"w": np.zeros(3, np.float32)})
     np.testing.assert_array_equal(state["w"], [4, 4, 4])
-    assert table.shape == (2, 4) and meta["step"] == 4
+    assert table.shape == (2, 4)
+    assert meta["step"] == 4
 
 
 def test_a_restore_gives_back_exactly_what_was_saved(tmp_path):

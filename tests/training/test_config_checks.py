@@ -20,12 +20,26 @@ from mosvla_jax.training.config_checks import validate_against_devices, validate
 from mosvla_jax.training.loop import train
 
 BAD_VALUES = [
-    ("train.steps", 0), ("train.steps", -5), ("train.batch_size", 0), ("calibration.every", 0),
-    ("train.checkpoint_every", 0), ("train.log_every", -1), ("calibration.buffer_size", 0),
-    ("model.head.num_basis", 0), ("train.keep_checkpoints", 0), ("data.source", "bogus"),
-    ("calibration.solver", "simplex"), ("train.learning_rate", float("nan")), ("train.learning_rate", 0.0),
-    ("model.llm.heads", 3), ("model.vision.dino.patch_size", 5), ("eval.fit", "ridge"),
-    ("data.on_bad_data", "ignore"), ("mesh.data", 0), ("seed", -1), ("model.dtype", "float16"),
+    ("train.steps", 0),
+    ("train.steps", -5),
+    ("train.batch_size", 0),
+    ("calibration.every", 0),
+    ("train.checkpoint_every", 0),
+    ("train.log_every", -1),
+    ("calibration.buffer_size", 0),
+    ("model.head.num_basis", 0),
+    ("train.keep_checkpoints", 0),
+    ("data.source", "bogus"),
+    ("calibration.solver", "simplex"),
+    ("train.learning_rate", float("nan")),
+    ("train.learning_rate", 0.0),
+    ("model.llm.heads", 3),
+    ("model.vision.dino.patch_size", 5),
+    ("eval.fit", "ridge"),
+    ("data.on_bad_data", "ignore"),
+    ("mesh.data", 0),
+    ("seed", -1),
+    ("model.dtype", "float16"),
 ]
 
 
@@ -37,7 +51,7 @@ def _set(config: ConfigDict, field: str, value) -> None:
     node[leaf] = value
 
 
-@pytest.mark.parametrize("field,value", BAD_VALUES)
+@pytest.mark.parametrize(("field", "value"), BAD_VALUES)
 def test_a_bad_value_is_named(field, value):
     config = get_config()
     _set(config, field, value)
@@ -79,8 +93,16 @@ def test_a_workdir_that_is_a_file_is_refused(tmp_path):
 
 
 FIELDS = sorted(flatten(json.loads(get_config().to_json())))
-GARBAGE = st.one_of(st.integers(-3, 3), st.integers(), st.floats(allow_nan=True, allow_infinity=True), st.text(),
-                    st.booleans(), st.none(), st.tuples(st.integers(-2, 2)), st.sampled_from(["", "-1", "nan"]))
+GARBAGE = st.one_of(
+    st.integers(-3, 3),
+    st.integers(),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(),
+    st.booleans(),
+    st.none(),
+    st.tuples(st.integers(-2, 2)),
+    st.sampled_from(["", "-1", "nan"]),
+)
 
 
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -116,10 +138,17 @@ def test_garbage_for_the_generator_is_refused_or_accepted_never_a_crash(field, v
         assert "config." in str(error)
 
 
-@pytest.mark.parametrize("field,value", [("data.generator.train_episodes", 0), ("data.generator.distractors", 3),
-                                         ("data.labs.lab_rot000_g10.gain", 0.0), ("data.generator.camera", "side"),
-                                         ("data.generator.execution_noise", -0.1),
-                                         ("data.generator.camera_height", float("nan"))])
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("data.generator.train_episodes", 0),
+        ("data.generator.distractors", 3),
+        ("data.labs.lab_rot000_g10.gain", 0.0),
+        ("data.generator.camera", "side"),
+        ("data.generator.execution_noise", -0.1),
+        ("data.generator.camera_height", float("nan")),
+    ],
+)
 def test_a_bad_generator_value_is_named(field, value):
     config = get_config()
     _set(config, field, value)

@@ -28,10 +28,20 @@ def test_on_device_calibration_matches_the_host_path(data_dir, tmp_path):
     fn, inputs = _device_calibration(config, state.graphdef, shardings, mesh, data.frame_sets, data.buffers)
     result = fn(state.state, *inputs)  # first fit: no warm start
     basis_fn = make_basis_fn(state.graphdef)
-    host, host_diagnostics = calibrate_table(lambda b: basis_fn(state.state, b), data.frame_sets, data.buffers,
-                                             solver="irls", batch_size=config.calibration.forward_batch)
-    _, exact = calibrate_table(lambda b: basis_fn(state.state, b), data.frame_sets, data.buffers,
-                               solver="highs", batch_size=config.calibration.forward_batch)
+    host, host_diagnostics = calibrate_table(
+        lambda b: basis_fn(state.state, b),
+        data.frame_sets,
+        data.buffers,
+        solver="irls",
+        batch_size=config.calibration.forward_batch,
+    )
+    _, exact = calibrate_table(
+        lambda b: basis_fn(state.state, b),
+        data.frame_sets,
+        data.buffers,
+        solver="highs",
+        batch_size=config.calibration.forward_batch,
+    )
     np.testing.assert_allclose(np.asarray(result.objective), host_diagnostics["objective"], rtol=1e-4)
     np.testing.assert_allclose(np.asarray(result.coefficients), host, rtol=1e-3, atol=1e-4)
     # an untrained basis is nearly degenerate: 5 irls iterations stop within 1% of the optimum there
@@ -46,7 +56,8 @@ def test_training_with_on_device_calibration(data_dir, tmp_path):
     config.train.steps = 8
     config.calibration.every = 4
     summary = train(config)
-    assert summary["step"] == 8 and np.isfinite(summary["final_metrics"]["loss"])
+    assert summary["step"] == 8
+    assert np.isfinite(summary["final_metrics"]["loss"])
     # the saved table is the on-device LAD fit of the saved parameters: on the buffers, its L1 objective is
     # within 1% of the exact optimum (HiGHS) of each dataset (LAD minimisers need not be unique, so the
     # objective is compared, not the coefficients)

@@ -48,9 +48,16 @@ def test_guard_skips_a_non_finite_batch(data_dir, tmp_path):
 
 def _train_command(data_dir: Path, workdir: Path) -> list[str]:
     overrides = {
-        "data.data_dir": data_dir, "workdir": workdir, "train.steps": 48, "train.batch_size": 16,
-        "train.checkpoint_every": 16, "train.keep_checkpoints": 5, "train.log_every": 16,
-        "calibration.buffer_size": 64, "calibration.forward_batch": 64, "calibration.one_hot_warmup_steps": 0,
+        "data.data_dir": data_dir,
+        "workdir": workdir,
+        "train.steps": 48,
+        "train.batch_size": 16,
+        "train.checkpoint_every": 16,
+        "train.keep_checkpoints": 5,
+        "train.log_every": 16,
+        "calibration.buffer_size": 64,
+        "calibration.forward_batch": 64,
+        "calibration.one_hot_warmup_steps": 0,
     }
     flags = [f"--config.{key}={value}" for key, value in overrides.items()]
     return [sys.executable, "train.py", "--config", "configs/tiny.py", *flags]
@@ -60,8 +67,9 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(data_dir, tmp_path):
     reference, killed = tmp_path / "reference", tmp_path / "killed"
     subprocess.run(_train_command(data_dir, reference), cwd=ROOT, check=True, capture_output=True, timeout=600)
 
-    process = subprocess.Popen(_train_command(data_dir, killed), cwd=ROOT, stdout=subprocess.DEVNULL,
-                               stderr=subprocess.DEVNULL)
+    process = subprocess.Popen(
+        _train_command(data_dir, killed), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL
+    )
     deadline = time.time() + 300
     while not (killed / "checkpoints" / "16").is_dir() and process.poll() is None and time.time() < deadline:
         time.sleep(0.05)
@@ -71,8 +79,9 @@ def test_sigkill_and_restart_ends_like_an_uninterrupted_run(data_dir, tmp_path):
     finished = sorted(p.name for p in (killed / "checkpoints").iterdir() if p.name.isdigit())
     assert "48" not in finished
 
-    restart = subprocess.run(_train_command(data_dir, killed), cwd=ROOT, check=True, capture_output=True, text=True,
-                             timeout=600)
+    restart = subprocess.run(
+        _train_command(data_dir, killed), cwd=ROOT, check=True, capture_output=True, text=True, timeout=600
+    )
     resumed_at = int(re.search(r"resumed from \S+ at step (\d+)", restart.stdout + restart.stderr).group(1))
     assert resumed_at in (16, 32)  # from a checkpoint the killed run wrote, not from scratch
     a, b = load_trained_run(reference), load_trained_run(killed)

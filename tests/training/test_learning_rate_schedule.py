@@ -12,14 +12,16 @@ def _train(decay: int) -> ConfigDict:
 
 def test_warm_up_then_constant():
     schedule = learning_rate_schedule(_train(0))
-    np.testing.assert_allclose([float(schedule(s)) for s in (0, 5, 10, 50, 99)], [0, 5e-4, 1e-3, 1e-3, 1e-3],
-                               rtol=1e-6, atol=1e-12)
+    np.testing.assert_allclose(
+        [float(schedule(s)) for s in (0, 5, 10, 50, 99)], [0, 5e-4, 1e-3, 1e-3, 1e-3], rtol=1e-6, atol=1e-12
+    )
 
 
 def test_linear_decay_over_the_last_steps():
     schedule = learning_rate_schedule(_train(40))  # constant to step 60, then 1e-3 * (100 - s) / 40
-    np.testing.assert_allclose([float(schedule(s)) for s in (10, 59, 60, 80, 99)],
-                               [1e-3, 1e-3, 1e-3, 5e-4, 2.5e-5], rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(
+        [float(schedule(s)) for s in (10, 59, 60, 80, 99)], [1e-3, 1e-3, 1e-3, 5e-4, 2.5e-5], rtol=1e-5, atol=1e-12
+    )
 
 
 def test_a_decay_longer_than_the_run_starts_after_the_warm_up():

@@ -18,9 +18,13 @@ def fixed_basis(values: np.ndarray):
 
 def batch(actions: np.ndarray, dataset_id: list[int]) -> dict:
     B = len(actions)
-    return {"images": np.zeros((B, 2, 2, 3), np.uint8), "tokens": np.zeros((B, 1), np.int32),
-            "token_mask": np.ones((B, 1), bool), "actions": np.asarray(actions, np.float32),
-            "dataset_id": np.asarray(dataset_id, np.int32)}
+    return {
+        "images": np.zeros((B, 2, 2, 3), np.uint8),
+        "tokens": np.zeros((B, 1), np.int32),
+        "token_mask": np.ones((B, 1), bool),
+        "actions": np.asarray(actions, np.float32),
+        "dataset_id": np.asarray(dataset_id, np.int32),
+    }
 
 
 # two samples, k = 2 basis functions, d_a = 2
@@ -75,6 +79,6 @@ def test_train_step_switches_from_squared_to_l1_at_the_warmup_step(data_dir, tmp
         basis = model(*model_inputs(batch))
         error = jnp.einsum("k,bkd->bd", coefficients[0], basis) - batch["actions"]
         state, metrics = step(state, batch, coefficients)
-        squared.append(bool(np.isclose(metrics["loss"], jnp.mean(error ** 2), rtol=1e-4)))
+        squared.append(bool(np.isclose(metrics["loss"], jnp.mean(error**2), rtol=1e-4)))
         np.testing.assert_allclose(metrics["l1"], jnp.mean(jnp.abs(error)), rtol=1e-4)
     assert squared == [True, True, False]

@@ -33,7 +33,8 @@ def test_memory_source_augments_reproducibly_and_only_the_pixels(data_dir, tmp_p
     a, b = plain.batch(5), augmented.batch(5)
     for key in ("tokens", "token_mask", "actions", "dataset_id"):
         np.testing.assert_array_equal(a[key], b[key])  # the same frames
-    assert b["images"].shape == a["images"].shape and b["images"].dtype == np.uint8
+    assert b["images"].shape == a["images"].shape
+    assert b["images"].dtype == np.uint8
     changed = np.abs(b["images"].astype(int) - a["images"].astype(int)).reshape(len(a["images"]), -1).max(axis=1)
     assert (changed > 0).all()  # every image is augmented
     np.testing.assert_array_equal(augmented.batch(5)["images"], b["images"])  # a resumed run sees the same pixels

@@ -46,7 +46,7 @@ def _final(workdir: Path) -> dict[str, np.ndarray]:
         name, array = "/".join(map(str, path)), np.asarray(value[...])
         if name.endswith("attn/qkv/bias"):
             width = array.shape[-1] // 3
-            array = np.concatenate([array[..., :width], array[..., 2 * width:]], axis=-1)
+            array = np.concatenate([array[..., :width], array[..., 2 * width :]], axis=-1)
         out[name] = array
     return out
 
@@ -60,8 +60,9 @@ def _losses(output: str) -> dict[str, float]:
 def _batches(output: str) -> dict[tuple[int, int], str]:
     """{(step, share): digest} from the worker's "BATCH <step> <share> <digest>" lines (found anywhere in a line:
     the progress bar's carriage returns share them)."""
-    return {(int(step), int(share)): digest
-            for step, share, digest in re.findall(r"BATCH (\d+) (\d+) ([0-9a-f]+)", output)}
+    return {
+        (int(step), int(share)): digest for step, share, digest in re.findall(r"BATCH (\d+) (\d+) ([0-9a-f]+)", output)
+    }
 
 
 def _assert_same_parameters(two: Path, one: Path) -> None:
@@ -73,14 +74,25 @@ def _assert_same_parameters(two: Path, one: Path) -> None:
 
 def test_two_processes_train_like_one(data_dir: Path, tmp_path: Path) -> None:
     port, sources = _free_port(), "memory,stream"
-    procs = [subprocess.Popen([sys.executable, str(WORKER), str(data_dir), str(tmp_path / "two"), "2", sources,
-                               str(i), "2", str(port)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                              text=True)
-             for i in range(2)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, str(WORKER), str(data_dir), str(tmp_path / "two"), "2", sources, str(i), "2", str(port)],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for i in range(2)
+    ]
     outputs = [p.communicate(timeout=900)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), outputs[0][-3000:] + outputs[1][-3000:]
-    one = subprocess.run([sys.executable, str(WORKER), str(data_dir), str(tmp_path / "one"), "4", sources],
-                         cwd=REPO, capture_output=True, text=True, timeout=900)
+    one = subprocess.run(
+        [sys.executable, str(WORKER), str(data_dir), str(tmp_path / "one"), "4", sources],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert one.returncode == 0, one.stdout[-3000:] + one.stderr[-3000:]
     losses, reference = [_losses(o) for o in outputs], _losses(one.stdout)
     for source in ("memory", "stream"):
@@ -93,7 +105,8 @@ def test_two_processes_train_like_one(data_dir: Path, tmp_path: Path) -> None:
     # streamed: process p read exactly share p of the reference's batches, and nothing else
     two_batches = [_batches(o) for o in outputs]
     expected = _batches(one.stdout)
-    assert len(expected) == 2 * 4 and len({d for d in expected.values()}) == 8  # 4 steps x 2 distinct shares
+    assert len(expected) == 2 * 4
+    assert len({d for d in expected.values()}) == 8
     for p in range(2):
         assert two_batches[p] == {key: d for key, d in expected.items() if key[1] == p}
     # Numerics: Adam's first steps move near-zero-gradient entries (zero-initialised biases) by about
@@ -101,5 +114,6 @@ def test_two_processes_train_like_one(data_dir: Path, tmp_path: Path) -> None:
     # a few bias entries after 4 steps. Loss and table are compared just above that noise floor (measured: 1e-4
     # and 1e-3).
     np.testing.assert_allclose(losses[0]["stream"], reference["stream"], rtol=1e-3)
-    np.testing.assert_allclose(_final(tmp_path / "two" / "stream")["table"],
-                               _final(tmp_path / "one" / "stream")["table"], atol=3e-3)
+    np.testing.assert_allclose(
+        _final(tmp_path / "two" / "stream")["table"], _final(tmp_path / "one" / "stream")["table"], atol=3e-3
+    )

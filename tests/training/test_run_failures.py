@@ -49,9 +49,9 @@ def test_a_diverged_run_stops_and_keeps_its_last_good_checkpoint(data_dir, tmp_p
         train(config, data=data)
     assert checkpoints.checkpoint_steps(tmp_path) == [6, 4, 2]
     run = load_trained_run(tmp_path)
-    assert run.step == 6 and np.isfinite(run.coefficients).all()
-    state = checkpoints.restore(checkpoints.make_manager(tmp_path, config.train, create=False), 6,
-                                _abstract(config))[0]
+    assert run.step == 6
+    assert np.isfinite(run.coefficients).all()
+    state = checkpoints.restore(checkpoints.make_manager(tmp_path, config.train, create=False), 6, _abstract(config))[0]
     assert all(np.isfinite(np.asarray(leaf)).all() for leaf in jax.tree.leaves(state))
 
 
@@ -64,8 +64,11 @@ def _abstract(config):
 def test_skipped_steps_are_counted_and_the_run_goes_on(data_dir, tmp_path):
     config = _config(data_dir, tmp_path, 8)
     logged = {}
-    summary = train(config, data=NanFromStep(config, bad_steps={2, 3, 6}),
-                    log_callback=lambda step, metrics: logged.setdefault(step, metrics))
+    summary = train(
+        config,
+        data=NanFromStep(config, bad_steps={2, 3, 6}),
+        log_callback=lambda step, metrics: logged.setdefault(step, metrics),
+    )
     assert summary["step"] == 8
     assert [logged[s]["skipped"] for s in range(1, 9)] == [0, 0, 1, 1, 0, 0, 1, 0]
     assert [logged[s]["skipped_steps_total"] for s in (2, 4, 6, 8)] == [0, 2, 2, 3]

@@ -29,10 +29,21 @@ STEPS = 8
 
 
 def _overrides(data_dir: Path, workdir: Path, **changes) -> list[str]:
-    settings = {"data.data_dir": data_dir, "workdir": workdir, "train.steps": STEPS, "train.batch_size": 16,
-                "train.checkpoint_every": 4, "train.keep_checkpoints": 3, "train.log_every": 4,
-                "calibration.every": 4, "calibration.buffer_size": 32, "calibration.forward_batch": 32,
-                "calibration.one_hot_warmup_steps": 0, "train.l2_warmup_steps": 0, "train.l2_blend_steps": 0}
+    settings = {
+        "data.data_dir": data_dir,
+        "workdir": workdir,
+        "train.steps": STEPS,
+        "train.batch_size": 16,
+        "train.checkpoint_every": 4,
+        "train.keep_checkpoints": 3,
+        "train.log_every": 4,
+        "calibration.every": 4,
+        "calibration.buffer_size": 32,
+        "calibration.forward_batch": 32,
+        "calibration.one_hot_warmup_steps": 0,
+        "train.l2_warmup_steps": 0,
+        "train.l2_blend_steps": 0,
+    }
     settings.update(changes)
     return [f"--config.{key}={value}" for key, value in settings.items()]
 
@@ -75,15 +86,19 @@ def test_a_finished_run_says_so_and_exits_0(finished_run, data_dir, tmp_path):
     before = _snapshot(run)
     result = train_cli(data_dir, run)
     assert result.returncode == 0, result.stderr[-2000:]
-    assert "already complete" in result.stdout and "nan" not in result.stdout
+    assert "already complete" in result.stdout
+    assert "nan" not in result.stdout
     assert _snapshot(run) == before
 
 
 def test_resuming_with_another_architecture_is_refused_with_the_fields(finished_run, data_dir, tmp_path):
     run = _copy(finished_run, tmp_path)
     before = _snapshot(run)
-    result = train_cli(data_dir, run, **{"train.steps": STEPS + 4, "model.head.hidden": 64, "seed": 3,
-                                         "train.allow_config_change": True})
+    result = train_cli(
+        data_dir,
+        run,
+        **{"train.steps": STEPS + 4, "model.head.hidden": 64, "seed": 3, "train.allow_config_change": True},
+    )
     assert_clear_error(result, "cannot change on resume", "model.head.hidden: 128 -> 64", "seed: 0 -> 3")
     assert "train.steps" not in result.stderr  # compatible with the flag: not listed among the refused
     assert _snapshot(run) == before
@@ -93,22 +108,33 @@ def test_compatible_changes_need_the_flag_and_are_recorded(finished_run, data_di
     run = _copy(finished_run, tmp_path)
     changes = {"train.steps": STEPS + 4, "train.learning_rate": 5e-4}
     refused = train_cli(data_dir, run, **changes)
-    assert_clear_error(refused, "train.steps: 8 -> 12", "train.learning_rate: 0.001 -> 0.0005",
-                       "allow_config_change=True")
+    assert_clear_error(
+        refused, "train.steps: 8 -> 12", "train.learning_rate: 0.001 -> 0.0005", "allow_config_change=True"
+    )
     accepted = train_cli(data_dir, run, **changes, **{"train.allow_config_change": True})
     assert accepted.returncode == 0, accepted.stderr[-3000:]
     assert f"resumed from {checkpoints.checkpoint_dir(run)} at step {STEPS}" in accepted.stdout + accepted.stderr
     meta = checkpoints.read_meta(run)
     assert meta["step"] == STEPS + 4
-    assert meta["config_history"] == [{"step": STEPS, "changes": {"train.learning_rate": [1e-3, 5e-4],
-                                                                   "train.steps": [STEPS, STEPS + 4]}}]
+    assert meta["config_history"] == [
+        {"step": STEPS, "changes": {"train.learning_rate": [1e-3, 5e-4], "train.steps": [STEPS, STEPS + 4]}}
+    ]
 
 
 def test_a_second_training_process_on_a_workdir_is_refused(data_dir, tmp_path):
     workdir = tmp_path / "run"
-    first = subprocess.Popen([sys.executable, "train.py", "--config", "configs/tiny.py",
-                              *_overrides(data_dir, workdir, **{"train.steps": 100_000})], cwd=ROOT,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    first = subprocess.Popen(
+        [
+            sys.executable,
+            "train.py",
+            "--config",
+            "configs/tiny.py",
+            *_overrides(data_dir, workdir, **{"train.steps": 100_000}),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         lock_file, deadline = workdir / ".train-lock.0", time.time() + 300
         while not (lock_file.is_file() and lock_file.read_text()) and time.time() < deadline:
@@ -122,10 +148,19 @@ def test_a_second_training_process_on_a_workdir_is_refused(data_dir, tmp_path):
 
 
 def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
-    holder = subprocess.Popen([sys.executable, "-c", "import sys, time; "
-                               "from mosvla_jax.training.workdir_lock import WorkdirLock; "
-                               f"lock = WorkdirLock({str(tmp_path)!r}).acquire(); print('held', flush=True); "
-                               "time.sleep(600)"], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [
+            sys.executable,
+            "-c",
+            "import sys, time; "
+            "from mosvla_jax.training.workdir_lock import WorkdirLock; "
+            f"lock = WorkdirLock({str(tmp_path)!r}).acquire(); print('held', flush=True); "
+            "time.sleep(600)",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     assert holder.stdout.readline().strip() == "held"
     with pytest.raises(WorkdirLockedError, match=f"pid {holder.pid}"):
         WorkdirLock(tmp_path).acquire()
@@ -133,7 +168,8 @@ def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
     holder.wait()
     lock = WorkdirLock(tmp_path).acquire()
     try:
-        assert lock.previous_holder is not None and lock.previous_holder["pid"] == holder.pid
+        assert lock.previous_holder is not None
+        assert lock.previous_holder["pid"] == holder.pid
         with pytest.raises(WorkdirLockedError):
             WorkdirLock(tmp_path).acquire()  # held again, by this process now
     finally:
@@ -152,7 +188,8 @@ def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tm
     restored = load_trained_run(run)
     assert restored.step == STEPS // 2
     warning = capsys.readouterr().err
-    assert f"checkpoint step {STEPS} in" in warning and "does not restore" in warning
+    assert f"checkpoint step {STEPS} in" in warning
+    assert "does not restore" in warning
     manager = checkpoints.make_manager(run, restored.config.train, create=False)
     from mosvla_jax.training.state import abstract_train_state
 
@@ -165,7 +202,8 @@ def test_resume_skips_a_damaged_checkpoint_and_ends_like_the_uninterrupted_run(f
     _damage(run, STEPS)
     result = train_cli(data_dir, run)
     assert result.returncode == 0, result.stderr[-3000:]
-    assert f"checkpoint step {STEPS}" in result.stderr and "does not restore" in result.stderr
+    assert f"checkpoint step {STEPS}" in result.stderr
+    assert "does not restore" in result.stderr
     assert f"at step {STEPS // 2}" in result.stdout + result.stderr
     assert (run / checkpoints.DAMAGED_DIR / str(STEPS) / "meta").is_dir()  # kept aside for inspection
     again, original = load_trained_run(run), load_trained_run(finished_run)
@@ -242,10 +280,12 @@ def test_a_resumed_run_trains_only_the_steps_after_its_checkpoint(data_dir, tmp_
         return c
 
     first = train(config(tmp_path / "split", 6))
-    assert first["resumed_from"] is None and first["step"] == 6
+    assert first["resumed_from"] is None
+    assert first["step"] == 6
     logged: list[int] = []
     second = train(config(tmp_path / "split", 9), log_callback=lambda step, _: logged.append(step))
-    assert second["resumed_from"] == 6 and logged == [7, 8, 9]
+    assert second["resumed_from"] == 6
+    assert logged == [7, 8, 9]
     whole = train(config(tmp_path / "whole", 9))
     a, b = load_trained_run(tmp_path / "split"), load_trained_run(tmp_path / "whole")
     np.testing.assert_allclose(a.coefficients, b.coefficients, rtol=1e-4, atol=1e-5)

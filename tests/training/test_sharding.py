@@ -48,14 +48,24 @@ loop.train(config)
 
 
 OVERRIDES = {
-    "train.steps": 20, "train.batch_size": 16, "train.log_every": 4, "train.checkpoint_every": 20,
-    "calibration.every": 8, "calibration.buffer_size": 32, "calibration.forward_batch": 32,
-    "mesh.min_shard_size": 1024, "model.llm.depth": 1, "model.head.num_blocks": 1,  # less to compile
-    "train.l2_warmup_steps": 0, "train.l2_blend_steps": 0, "train.gram_weight": 1e-2,  # small_config's recipe
+    "train.steps": 20,
+    "train.batch_size": 16,
+    "train.log_every": 4,
+    "train.checkpoint_every": 20,
+    "calibration.every": 8,
+    "calibration.buffer_size": 32,
+    "calibration.forward_batch": 32,
+    "mesh.min_shard_size": 1024,
+    "model.llm.depth": 1,
+    "model.head.num_blocks": 1,  # less to compile
+    "train.l2_warmup_steps": 0,
+    "train.l2_blend_steps": 0,
+    "train.gram_weight": 1e-2,  # small_config's recipe
     "calibration.one_hot_warmup_steps": 0,
     # timm's position init: with the tiny default's std 1.0 the float differences of the 8-device and 1-device
     # programs grow to 1.7e-3 (relative loss) by step 20 (measured), more than the 1e-4 this comparison asks
-    "model.vision.dino.pos_embed_init_std": 0.02, "model.vision.siglip.pos_embed_init_std": 0.02,
+    "model.vision.dino.pos_embed_init_std": 0.02,
+    "model.vision.siglip.pos_embed_init_std": 0.02,
 }
 
 
@@ -63,8 +73,14 @@ def _run_on_eight_fake_devices(data_dir: Path, workdir: Path) -> None:
     overrides = {**OVERRIDES, "data.data_dir": data_dir, "workdir": workdir, "mesh.data": 4, "mesh.fsdp": 2}
     flags = [f"--config.{key}={value}" for key, value in overrides.items()]
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, "-c", CHILD, "--config", "configs/tiny.py", *flags], cwd=ROOT,
-                            env=env, capture_output=True, text=True, timeout=300)
+    result = subprocess.run(
+        [sys.executable, "-c", CHILD, "--config", "configs/tiny.py", *flags],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr[-3000:]
 
 

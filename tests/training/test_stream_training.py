@@ -36,12 +36,15 @@ def _params(workdir) -> list[np.ndarray]:
 
 def test_stream_training_resumes_exactly(data_dir, tmp_path):
     whole = train(_stream_config(data_dir, tmp_path / "whole", 12))
-    assert whole["step"] == 12 and np.isfinite(whole["final_metrics"]["loss"])
+    assert whole["step"] == 12
+    assert np.isfinite(whole["final_metrics"]["loss"])
     # stop at a recalibration step: a run that finishes re-fits its table at the end, as the resumed one then does
     train(_stream_config(data_dir, tmp_path / "split", 8))
     longer = _stream_config(data_dir, tmp_path / "split", 12)
     longer.train.allow_config_change = True  # more steps than the checkpoint's run asked for
     resumed = train(longer)
-    assert resumed["step"] == 12 and resumed["resumed_from"] == 8 and not resumed["already_complete"]
+    assert resumed["step"] == 12
+    assert resumed["resumed_from"] == 8
+    assert not resumed["already_complete"]
     for a, b in zip(_params(tmp_path / "whole"), _params(tmp_path / "split"), strict=True):
         np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)

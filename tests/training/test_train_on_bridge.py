@@ -29,12 +29,16 @@ def test_tiny_model_trains_and_calibrates_on_real_bridge(tmp_path):
     config.train.log_every = 4
     l1 = []
     summary = train(config, log_callback=lambda step, metrics: l1.append(metrics["l1"]))
-    assert summary["step"] == 24 and len(l1) == 6
+    assert summary["step"] == 24
+    assert len(l1) == 6
     assert np.mean(l1[-2:]) < l1[0]  # it learns from the real frames
-    table = checkpoints.restore(checkpoints.make_manager(config.workdir, config.train, create=False), 24,
-                                abstract_train_state(config).state)[1]
-    assert table.shape == (1, config.model.head.num_basis) and not np.allclose(table, 1.0)  # fitted, not the init
+    table = checkpoints.restore(
+        checkpoints.make_manager(config.workdir, config.train, create=False), 24, abstract_train_state(config).state
+    )[1]
+    assert table.shape == (1, config.model.head.num_basis)
+    assert not np.allclose(table, 1.0)
     meta = checkpoints.read_meta(config.workdir)
     stats = meta["dataset_statistics"]["bridge_dataset"]
-    assert stats["num_trajectories"] == 50 and stats["action"]["mask"] == [True] * 6 + [False]
+    assert stats["num_trajectories"] == 50
+    assert stats["action"]["mask"] == [True] * 6 + [False]
     assert list((tmp_path / "statistics" / "bridge_dataset").glob("dataset_statistics_*.json"))

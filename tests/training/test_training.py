@@ -29,7 +29,8 @@ def test_loss_goes_down_and_is_logged(trained_runs):
         assert l1[-1] < 0.95 * l1[0], f"{method}: L1 did not go down: {l1}"
         assert np.isfinite(run["final_metrics"]["grad_norm"])
     residuals = logged_scalars(trained_runs["mos_vla"]["workdir"], "calibration_residual/lab_rot000_g10")
-    assert len(residuals) == trained_runs["mos_vla"]["config"].train.steps // 16 and 0 < residuals[-1] < 1
+    assert len(residuals) == trained_runs["mos_vla"]["config"].train.steps // 16
+    assert 0 < residuals[-1] < 1
 
 
 def _batch(run):
@@ -59,5 +60,6 @@ def test_finished_run_resumes_without_training(trained_runs):
     batch = _batch(run)
     before = np.asarray(load_trained_run(run["workdir"]).basis(batch))
     summary = train(run["config"])
-    assert summary["step"] == summary["resumed_from"] == run["config"].train.steps and summary["already_complete"]
+    assert summary["step"] == summary["resumed_from"] == run["config"].train.steps
+    assert summary["already_complete"]
     np.testing.assert_array_equal(before, np.asarray(load_trained_run(run["workdir"]).basis(batch)))

@@ -47,8 +47,14 @@ def _replay(config, tables) -> list[float]:
 
 
 def _lad(config, basis, data, weights=None):
-    return calibrate_table(basis, data.frame_sets, data.buffers, solver=config.calibration.solver,
-                           batch_size=config.calibration.forward_batch, dim_weights=weights)[0]
+    return calibrate_table(
+        basis,
+        data.frame_sets,
+        data.buffers,
+        solver=config.calibration.solver,
+        batch_size=config.calibration.forward_batch,
+        dim_weights=weights,
+    )[0]
 
 
 def test_one_hot_warmup_uses_the_identity_table_then_lad(data_dir, tmp_path):

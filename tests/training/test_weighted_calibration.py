@@ -16,8 +16,10 @@ def _two_explanations(seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
     rng = np.random.default_rng(seed)
     basis = rng.normal(size=(1, 40, 2, 4)).astype(np.float32)
     alpha_xy, alpha_rest = np.array([1.0, -0.5]), np.array([-0.3, 2.0])
-    targets = np.concatenate([np.einsum("k,smkd->smd", alpha_xy, basis[..., :2]),
-                              np.einsum("k,smkd->smd", alpha_rest, basis[..., 2:])], axis=-1)
+    targets = np.concatenate(
+        [np.einsum("k,smkd->smd", alpha_xy, basis[..., :2]), np.einsum("k,smkd->smd", alpha_rest, basis[..., 2:])],
+        axis=-1,
+    )
     return basis, targets.astype(np.float32), alpha_xy, alpha_rest
 
 
@@ -40,4 +42,5 @@ def test_weighting_scales_each_dimension_and_none_is_the_identity():
     np.testing.assert_allclose(scaled_basis, basis * weights[None, None, None, :])
     np.testing.assert_allclose(scaled_targets, targets * weights[None, None, :])
     same_basis, same_targets = weight_dimensions(basis, targets, None)
-    assert same_basis is basis and same_targets is targets
+    assert same_basis is basis
+    assert same_targets is targets

@@ -76,8 +76,9 @@ def furniture_bench(traj: dict) -> dict:
     state = state[:, :7] ++ state[:, -1]."""
     out = copy_traj(traj)
     a = f32(traj["action"])
-    out["action"] = cat(a[:, :3], quaternion_to_euler(a[:, 3:7]),
-                        invert_gripper_actions(clip_gripper_actions(a[:, -1:])))
+    out["action"] = cat(
+        a[:, :3], quaternion_to_euler(a[:, 3:7]), invert_gripper_actions(clip_gripper_actions(a[:, -1:]))
+    )
     s = f32(traj["observation"]["state"])
     out["observation"]["state"] = cat(s[:, :7], s[:, -1:])
     return out

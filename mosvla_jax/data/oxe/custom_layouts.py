@@ -43,6 +43,9 @@ def bc_z(traj: dict) -> dict:
     1 - float(future/target_close[:, 0]) (target_close is 1 = close)."""
     out = copy_traj(traj)
     act = traj["action"]
-    out["action"] = cat(f32(act["future/xyz_residual"])[:, :3], f32(act["future/axis_angle_residual"])[:, :3],
-                        invert_gripper_actions(column(act["future/target_close"])))
+    out["action"] = cat(
+        f32(act["future/xyz_residual"])[:, :3],
+        f32(act["future/axis_angle_residual"])[:, :3],
+        invert_gripper_actions(column(act["future/target_close"])),
+    )
     return out

@@ -12,10 +12,28 @@ from mosvla_jax.data.oxe.gripper import invert_gripper_actions
 from mosvla_jax.data.oxe.traj_ops import cat, copy_traj, f32, per_step
 from mosvla_jax.data.tf_setup import tf
 
-DROID_ACTION_Q01 = np.array([-0.7776297926902771, -0.5803514122962952, -0.5795090794563293,
-                             -0.6464047729969025, -0.7041108310222626, -0.8895104378461838], np.float32)
-DROID_ACTION_Q99 = np.array([0.7597932070493698, 0.5726242214441299, 0.7351000607013702,
-                             0.6705610305070877, 0.6464948207139969, 0.8897542208433151], np.float32)
+DROID_ACTION_Q01 = np.array(
+    [
+        -0.7776297926902771,
+        -0.5803514122962952,
+        -0.5795090794563293,
+        -0.6464047729969025,
+        -0.7041108310222626,
+        -0.8895104378461838,
+    ],
+    np.float32,
+)
+DROID_ACTION_Q99 = np.array(
+    [
+        0.7597932070493698,
+        0.5726242214441299,
+        0.7351000607013702,
+        0.6705610305070877,
+        0.6464948207139969,
+        0.8897542208433151,
+    ],
+    np.float32,
+)
 DROID_FILTER_TOLERANCE = 1e-5
 
 

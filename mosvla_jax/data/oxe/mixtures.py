@@ -41,7 +41,9 @@ OXE_MAGIC_SOUP_PLUS: MixtureEntries = (
 # the mixture of the registered OpenVLA-7B config: fractal at 1.0, without language_table and droid
 OXE_MAGIC_SOUP_PLUS_MINUS: MixtureEntries = tuple(
     (name, 1.0 if name == "fractal20220817_data" else weight)
-    for name, weight in OXE_MAGIC_SOUP_PLUS if name not in ("language_table", "droid"))
+    for name, weight in OXE_MAGIC_SOUP_PLUS
+    if name not in ("language_table", "droid")
+)
 
 MIXTURES: dict[str, MixtureEntries] = {
     "oxe_magic_soup_plus": OXE_MAGIC_SOUP_PLUS,

@@ -80,82 +80,283 @@ NATIVE, OBS = LANGUAGE_NATIVE, LANGUAGE_OBSERVATION
 EEF_PAD_GRIPPER = ("eef_state", None, "gripper_state")
 
 
-def _spec(name: str, primary: str | None, language: str, proprio: tuple[str | None, ...],
-          encoding: ProprioEncoding, transform: Transform, **kwargs) -> DatasetSpec:
+def _spec(
+    name: str,
+    primary: str | None,
+    language: str,
+    proprio: tuple[str | None, ...],
+    encoding: ProprioEncoding,
+    transform: Transform,
+    **kwargs,
+) -> DatasetSpec:
     return DatasetSpec(name, primary, language, proprio, encoding, transform, **kwargs)
 
 
 _MIXTURE_SPECS = [
-    _spec("fractal20220817_data", "image", OBS, ("base_pose_tool_reached", "gripper_closed"), Q,
-          rt_style.rel2abs_first),
+    _spec(
+        "fractal20220817_data", "image", OBS, ("base_pose_tool_reached", "gripper_closed"), Q, rt_style.rel2abs_first
+    ),
     _spec("kuka", "image", OBS, ("clip_function_input/base_pose_tool_reached", "gripper_closed"), Q, rt_style.kuka),
-    _spec("bridge_orig", "image_0", NATIVE, ("EEF_state", None, "gripper_state"), E, bridge, has_val_split=True,
-          secondary_image="image_1", version="1.0.0"),
-    _spec("taco_play", "rgb_static", OBS, ("state_eef", None, "state_gripper"), E, custom_layouts.taco_play,
-          wrist_image="rgb_gripper"),
-    _spec("jaco_play", "image", OBS, ("state_eef", None, "state_gripper"), E, rt_style.jaco_play,
-          wrist_image="image_wrist"),
-    _spec("berkeley_cable_routing", "image", OBS, ("robot_state", None), J, rt_style.berkeley_cable_routing,
-          secondary_image="top_image", wrist_image="wrist45_image"),
+    _spec(
+        "bridge_orig",
+        "image_0",
+        NATIVE,
+        ("EEF_state", None, "gripper_state"),
+        E,
+        bridge,
+        has_val_split=True,
+        secondary_image="image_1",
+        version="1.0.0",
+    ),
+    _spec(
+        "taco_play",
+        "rgb_static",
+        OBS,
+        ("state_eef", None, "state_gripper"),
+        E,
+        custom_layouts.taco_play,
+        wrist_image="rgb_gripper",
+    ),
+    _spec(
+        "jaco_play",
+        "image",
+        OBS,
+        ("state_eef", None, "state_gripper"),
+        E,
+        rt_style.jaco_play,
+        wrist_image="image_wrist",
+    ),
+    _spec(
+        "berkeley_cable_routing",
+        "image",
+        OBS,
+        ("robot_state", None),
+        J,
+        rt_style.berkeley_cable_routing,
+        secondary_image="top_image",
+        wrist_image="wrist45_image",
+    ),
     _spec("roboturk", "front_rgb", OBS, NO_PROPRIO, N, rt_style.inverted_clipped),
-    _spec("viola", "agentview_rgb", OBS, ("joint_states", "gripper_states"), J, rt_style.inverted_clipped,
-          wrist_image="eye_in_hand_rgb"),
-    _spec("berkeley_autolab_ur5", "image", OBS, ("state",), Q, rt_style.berkeley_autolab_ur5,
-          wrist_image="hand_image"),
+    _spec(
+        "viola",
+        "agentview_rgb",
+        OBS,
+        ("joint_states", "gripper_states"),
+        J,
+        rt_style.inverted_clipped,
+        wrist_image="eye_in_hand_rgb",
+    ),
+    _spec("berkeley_autolab_ur5", "image", OBS, ("state",), Q, rt_style.berkeley_autolab_ur5, wrist_image="hand_image"),
     _spec("toto", "image", OBS, ("state", None), J, rt_style.toto),
-    _spec("language_table", "rgb", LANGUAGE_CODEPOINTS, ("effector_translation",) + (None,) * 6, E,
-          custom_layouts.language_table),
-    _spec("stanford_hydra_dataset_converted_externally_to_rlds", "image", NATIVE, EEF_PAD_GRIPPER, E,
-          converted.stanford_hydra, wrist_image="wrist_image"),
-    _spec("austin_buds_dataset_converted_externally_to_rlds", "image", NATIVE, ("state",), J,
-          converted.austin_buds, wrist_image="wrist_image"),
-    _spec("nyu_franka_play_dataset_converted_externally_to_rlds", "image", NATIVE, ("eef_state", None, None), E,
-          converted.nyu_franka_play, secondary_image="image_additional_view"),
-    _spec("furniture_bench_dataset_converted_externally_to_rlds", "image", NATIVE, ("state",), Q,
-          converted.furniture_bench, wrist_image="wrist_image"),
-    _spec("ucsd_kitchen_dataset_converted_externally_to_rlds", "image", NATIVE, ("joint_state", None), J,
-          converted.ucsd_kitchen),
-    _spec("austin_sailor_dataset_converted_externally_to_rlds", "image", NATIVE, ("state",), Q,
-          converted.first6_inverted_clipped, wrist_image="wrist_image"),
-    _spec("austin_sirius_dataset_converted_externally_to_rlds", "image", NATIVE, ("state",), Q,
-          converted.first6_inverted_clipped, wrist_image="wrist_image"),
-    _spec("dlr_edan_shared_control_converted_externally_to_rlds", "image", NATIVE, ("state", None), E,
-          converted.first6_inverted),
-    _spec("iamlab_cmu_pickup_insert_converted_externally_to_rlds", "image", NATIVE, ("joint_state", "gripper_state"),
-          J, converted.iamlab_cmu_pickup_insert, wrist_image="wrist_image"),
+    _spec(
+        "language_table",
+        "rgb",
+        LANGUAGE_CODEPOINTS,
+        ("effector_translation",) + (None,) * 6,
+        E,
+        custom_layouts.language_table,
+    ),
+    _spec(
+        "stanford_hydra_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        EEF_PAD_GRIPPER,
+        E,
+        converted.stanford_hydra,
+        wrist_image="wrist_image",
+    ),
+    _spec(
+        "austin_buds_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("state",),
+        J,
+        converted.austin_buds,
+        wrist_image="wrist_image",
+    ),
+    _spec(
+        "nyu_franka_play_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("eef_state", None, None),
+        E,
+        converted.nyu_franka_play,
+        secondary_image="image_additional_view",
+    ),
+    _spec(
+        "furniture_bench_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("state",),
+        Q,
+        converted.furniture_bench,
+        wrist_image="wrist_image",
+    ),
+    _spec(
+        "ucsd_kitchen_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("joint_state", None),
+        J,
+        converted.ucsd_kitchen,
+    ),
+    _spec(
+        "austin_sailor_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("state",),
+        Q,
+        converted.first6_inverted_clipped,
+        wrist_image="wrist_image",
+    ),
+    _spec(
+        "austin_sirius_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("state",),
+        Q,
+        converted.first6_inverted_clipped,
+        wrist_image="wrist_image",
+    ),
+    _spec(
+        "dlr_edan_shared_control_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("state", None),
+        E,
+        converted.first6_inverted,
+    ),
+    _spec(
+        "iamlab_cmu_pickup_insert_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("joint_state", "gripper_state"),
+        J,
+        converted.iamlab_cmu_pickup_insert,
+        wrist_image="wrist_image",
+    ),
     _spec("utaustin_mutex", "image", NATIVE, ("state",), J, converted.utaustin_mutex, wrist_image="wrist_image"),
-    _spec("berkeley_fanuc_manipulation", "image", NATIVE, ("joint_state", None, "gripper_state"), J,
-          converted.berkeley_fanuc_manipulation, wrist_image="wrist_image"),
+    _spec(
+        "berkeley_fanuc_manipulation",
+        "image",
+        NATIVE,
+        ("joint_state", None, "gripper_state"),
+        J,
+        converted.berkeley_fanuc_manipulation,
+        wrist_image="wrist_image",
+    ),
     _spec("cmu_stretch", "image", NATIVE, EEF_PAD_GRIPPER, E, converted.cmu_stretch),
-    _spec("bc_z", "image", OBS, ("present/xyz", "present/axis_angle", None, "present/sensed_close"), E,
-          custom_layouts.bc_z),
-    _spec("fmb_dataset", "image_side_1", NATIVE, ("proprio",), E, converted.fmb, secondary_image="image_side_2",
-          wrist_image="image_wrist_1", proprio_dim=None, version=None),
+    _spec(
+        "bc_z",
+        "image",
+        OBS,
+        ("present/xyz", "present/axis_angle", None, "present/sensed_close"),
+        E,
+        custom_layouts.bc_z,
+    ),
+    _spec(
+        "fmb_dataset",
+        "image_side_1",
+        NATIVE,
+        ("proprio",),
+        E,
+        converted.fmb,
+        secondary_image="image_side_2",
+        wrist_image="image_wrist_1",
+        proprio_dim=None,
+        version=None,
+    ),
     _spec("dobbe", "wrist_image", NATIVE, ("proprio",), E, converted.dobbe, proprio_dim=None, version="0.0.1"),
-    _spec("droid", "exterior_image_1_left", NATIVE, ("proprio",), Q, droid,
-          secondary_image="exterior_image_2_left", wrist_image="wrist_image_left", proprio_dim=7, version="1.0.0"),
+    _spec(
+        "droid",
+        "exterior_image_1_left",
+        NATIVE,
+        ("proprio",),
+        Q,
+        droid,
+        secondary_image="exterior_image_2_left",
+        wrist_image="wrist_image_left",
+        proprio_dim=7,
+        version="1.0.0",
+    ),
 ]
 
 _OOD_SPECS = [
-    _spec("nyu_door_opening_surprising_effectiveness", None, OBS, NO_PROPRIO, N, rt_style.rel2abs_first,
-          wrist_image="image"),
-    _spec("columbia_cairlab_pusht_real", "image", OBS, ("robot_state",) + (None,) * 6, E,
-          rt_style.columbia_cairlab_pusht_real, wrist_image="wrist_image"),
-    _spec("ucsd_pick_and_place_dataset_converted_externally_to_rlds", "image", NATIVE, EEF_PAD_GRIPPER, E,
-          ood.ucsd_pick_and_place),
-    _spec("cmu_franka_exploration_dataset_converted_externally_to_rlds", "highres_image", NATIVE, NO_PROPRIO, N,
-          converted.drop_last_dim),
-    _spec("utokyo_xarm_pick_and_place_converted_externally_to_rlds", "image", NATIVE,
-          ("end_effector_pose", None, None), E, converted.identity, secondary_image="image2",
-          wrist_image="hand_image"),
-    _spec("berkeley_mvp_converted_externally_to_rlds", None, NATIVE, ("pose", "gripper"), Q, ood.berkeley_mvp,
-          wrist_image="hand_image", action_encoding=ActionEncoding.JOINT_POS),
-    _spec("kaist_nonprehensile_converted_externally_to_rlds", "image", NATIVE, ("state_last7", None), Q,
-          ood.kaist_nonprehensile),
+    _spec(
+        "nyu_door_opening_surprising_effectiveness",
+        None,
+        OBS,
+        NO_PROPRIO,
+        N,
+        rt_style.rel2abs_first,
+        wrist_image="image",
+    ),
+    _spec(
+        "columbia_cairlab_pusht_real",
+        "image",
+        OBS,
+        ("robot_state",) + (None,) * 6,
+        E,
+        rt_style.columbia_cairlab_pusht_real,
+        wrist_image="wrist_image",
+    ),
+    _spec(
+        "ucsd_pick_and_place_dataset_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        EEF_PAD_GRIPPER,
+        E,
+        ood.ucsd_pick_and_place,
+    ),
+    _spec(
+        "cmu_franka_exploration_dataset_converted_externally_to_rlds",
+        "highres_image",
+        NATIVE,
+        NO_PROPRIO,
+        N,
+        converted.drop_last_dim,
+    ),
+    _spec(
+        "utokyo_xarm_pick_and_place_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("end_effector_pose", None, None),
+        E,
+        converted.identity,
+        secondary_image="image2",
+        wrist_image="hand_image",
+    ),
+    _spec(
+        "berkeley_mvp_converted_externally_to_rlds",
+        None,
+        NATIVE,
+        ("pose", "gripper"),
+        Q,
+        ood.berkeley_mvp,
+        wrist_image="hand_image",
+        action_encoding=ActionEncoding.JOINT_POS,
+    ),
+    _spec(
+        "kaist_nonprehensile_converted_externally_to_rlds",
+        "image",
+        NATIVE,
+        ("state_last7", None),
+        Q,
+        ood.kaist_nonprehensile,
+    ),
     _spec("asu_table_top_converted_externally_to_rlds", "image", NATIVE, EEF_PAD_GRIPPER, E, ood.asu_table_top),
 ] + [
-    _spec(f"libero_{suite}_no_noops", "image", NATIVE, ("EEF_state", None, "gripper_state"), E, ood.libero,
-          wrist_image="wrist_image", proprio_dim=9, version="1.0.0")
+    _spec(
+        f"libero_{suite}_no_noops",
+        "image",
+        NATIVE,
+        ("EEF_state", None, "gripper_state"),
+        E,
+        ood.libero,
+        wrist_image="wrist_image",
+        proprio_dim=9,
+        version="1.0.0",
+    )
     for suite in ("spatial", "object", "goal", "10")
 ]
 
@@ -171,8 +372,9 @@ def spec_for(name: str) -> DatasetSpec:
       InvalidInputError if the dataset is registered but OpenVLA does not load it (JOINT_POS actions).
     """
     if name not in SPECS:
-        raise UnknownDatasetError(f"no Open X-Embodiment standardisation for dataset {name!r}; known datasets: "
-                                  f"{', '.join(sorted(SPECS))}")
+        raise UnknownDatasetError(
+            f"no Open X-Embodiment standardisation for dataset {name!r}; known datasets: {', '.join(sorted(SPECS))}"
+        )
     spec = SPECS[name]
     check_supported(spec)
     return spec
@@ -181,6 +383,8 @@ def spec_for(name: str) -> DatasetSpec:
 def check_supported(spec: DatasetSpec) -> None:
     """Raise InvalidInputError if OpenVLA cannot train on `spec`'s dataset (its action encoding is not EEF_POS)."""
     if not spec.supported:
-        raise InvalidInputError(f"dataset {spec.name!r} has {spec.action_encoding.name} actions; OpenVLA only "
-                                "loads EEF_POS (and EEF_R6) datasets and skips this one, so it cannot be "
-                                "standardised to 7-D end-effector actions. Remove it from the mixture.")
+        raise InvalidInputError(
+            f"dataset {spec.name!r} has {spec.action_encoding.name} actions; OpenVLA only "
+            "loads EEF_POS (and EEF_R6) datasets and skips this one, so it cannot be "
+            "standardised to 7-D end-effector actions. Remove it from the mixture."
+        )

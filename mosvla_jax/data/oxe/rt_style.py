@@ -36,8 +36,7 @@ def kuka(traj: dict) -> dict:
     `clip_function_input/base_pose_tool_reached` (T,) bytes -> (T, 7) and `gripper_closed` (T,) bytes -> (T, 1)."""
     out = rel2abs_first(traj)
     for key, width in (("clip_function_input/base_pose_tool_reached", 7), ("gripper_closed", 1)):
-        raw = tf.io.decode_raw(tf.io.decode_compressed(traj["observation"][key], compression_type="ZLIB"),
-                               tf.float32)
+        raw = tf.io.decode_raw(tf.io.decode_compressed(traj["observation"][key], compression_type="ZLIB"), tf.float32)
         out["observation"][key] = tf.reshape(raw, [-1, width])
     return out
 

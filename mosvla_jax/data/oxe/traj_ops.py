@@ -37,7 +37,7 @@ def column(x: tf.Tensor, index: int = 0) -> tf.Tensor:
     x = f32(x)
     if x.shape.rank == 1:
         return x[:, None]
-    return x[:, index:index + 1] if index != -1 else x[:, -1:]
+    return x[:, index : index + 1] if index != -1 else x[:, -1:]
 
 
 def zeros(like: tf.Tensor, width: int) -> tf.Tensor:

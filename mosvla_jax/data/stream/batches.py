@@ -45,8 +45,14 @@ class Mixture:
     data_dir: str = ""  # where the datasets' files are (named in a damaged-file error)
 
 
-def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = True,
-                  specs: dict[str, Any] | None = None, start_batch: int = 0) -> Mixture:
+def build_mixture(
+    cfg: StreamConfig,
+    *,
+    split: str = "train",
+    progress: bool = True,
+    specs: dict[str, Any] | None = None,
+    start_batch: int = 0,
+) -> Mixture:
     """Build the weighted per-frame mixture of `cfg.datasets` as a tf.data dataset of batches.
 
     `split` "train" repeats every dataset forever, shuffles and (if cfg.augment) augments; "val" reads each
@@ -62,17 +68,21 @@ def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = T
     cfg = dataclasses.replace(cfg, datasets=tuple(unique_entries(cfg.datasets)))  # first of duplicates kept
     names = [name for name, _ in cfg.datasets]
     specs = specs or {}
-    statistics = {n: dataset_statistics(cfg, n, counter=counter, spec=specs.get(n), progress=progress)
-                  for n in names}
+    statistics = {n: dataset_statistics(cfg, n, counter=counter, spec=specs.get(n), progress=progress) for n in names}
     by_name = mixture_probabilities(cfg.datasets, {n: statistics[n]["num_transitions"] for n in names})
     probabilities = np.asarray([by_name[n] for n in names])
     train = split == "train"
-    per_dataset = pad_proprio([dataset_frames(cfg, n, i, split, statistics[n], counter, spec=specs.get(n),
-                                              shuffle_files=train) for i, n in enumerate(names)])
+    per_dataset = pad_proprio(
+        [
+            dataset_frames(cfg, n, i, split, statistics[n], counter, spec=specs.get(n), shuffle_files=train)
+            for i, n in enumerate(names)
+        ]
+    )
     if train:
         per_dataset = [d.repeat() for d in per_dataset]
-        frames = tf.data.Dataset.sample_from_datasets(per_dataset, weights=probabilities.tolist(), seed=cfg.seed,
-                                                      stop_on_empty_dataset=False)
+        frames = tf.data.Dataset.sample_from_datasets(
+            per_dataset, weights=probabilities.tolist(), seed=cfg.seed, stop_on_empty_dataset=False
+        )
         frames = frames.shuffle(cfg.shuffle_buffer, seed=cfg.seed)
     else:
         frames = per_dataset[0]
@@ -84,8 +94,7 @@ def build_mixture(cfg: StreamConfig, *, split: str = "train", progress: bool = T
     if skip_frames:
         frames = frames.skip(skip_frames)
     sizes = [declared_image_size(cfg, n, specs.get(n)) for n in names]
-    frames = decode_frames(frames, cfg, sizes, names, counter, augment=train and cfg.augment,
-                           skip_seeds=skip_frames)
+    frames = decode_frames(frames, cfg, sizes, names, counter, augment=train and cfg.augment, skip_seeds=skip_frames)
     frames = frames.map(lambda f: {k: f[k] for k in ("image", "action", "instruction", "proprio", "dataset_id")})
     batches = frames.batch(cfg.batch_size, drop_remainder=train)
     if start_batch and not skip_frames:
@@ -108,8 +117,10 @@ def pad_proprio(per_dataset: list[tf.data.Dataset]) -> list[tf.data.Dataset]:
         padded = tf.pad(proprio, [[0, tf.maximum(width - tf.shape(proprio)[-1], 0)]])
         return dict(frame, proprio=tf.ensure_shape(padded, [width]))
 
-    return [d if w == width else d.map(pad, num_parallel_calls=tf.data.AUTOTUNE) for d, w in zip(per_dataset, widths,
-                                                                                              strict=True)]
+    return [
+        d if w == width else d.map(pad, num_parallel_calls=tf.data.AUTOTUNE)
+        for d, w in zip(per_dataset, widths, strict=True)
+    ]
 
 
 class BatchIterator:
@@ -138,9 +149,14 @@ class BatchIterator:
             raise data_loss_error(error, self.mixture.data_dir, self.mixture.names) from None
         self.mixture.skips.log_new()
         tokens, mask = self._tokenize(batch["instruction"].numpy())
-        return {"images": batch["image"].numpy(), "tokens": tokens, "token_mask": mask,
-                "actions": batch["action"].numpy(), "proprio": batch["proprio"].numpy(),
-                "dataset_id": batch["dataset_id"].numpy()}
+        return {
+            "images": batch["image"].numpy(),
+            "tokens": tokens,
+            "token_mask": mask,
+            "actions": batch["action"].numpy(),
+            "proprio": batch["proprio"].numpy(),
+            "dataset_id": batch["dataset_id"].numpy(),
+        }
 
     def _tokenize(self, instructions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         tokens = np.full((len(instructions), self.max_tokens), self.tokenizer.pad_id, np.int32)
@@ -150,8 +166,10 @@ class BatchIterator:
             if ids is None:
                 ids = self.tokenizer.encode(build_prompt(text.decode("utf-8")))
                 if len(ids) > self.max_tokens:
-                    raise InvalidInputError(f"the prompt for {text.decode('utf-8')!r} has {len(ids)} tokens, more "
-                                            f"than data.max_prompt_tokens={self.max_tokens}; raise it")
+                    raise InvalidInputError(
+                        f"the prompt for {text.decode('utf-8')!r} has {len(ids)} tokens, more "
+                        f"than data.max_prompt_tokens={self.max_tokens}; raise it"
+                    )
                 self._prompts[text] = ids
             tokens[row, : len(ids)], mask[row, : len(ids)] = ids, True
         return tokens, mask

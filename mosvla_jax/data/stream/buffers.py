@@ -24,8 +24,15 @@ def episode_lengths(cfg: StreamConfig, name: str, split: str) -> np.ndarray:
     return np.fromiter(numpy_items(ds, (cfg.data_dir, [name])), np.int64)
 
 
-def _gather(cfg: StreamConfig, name: str, split: str, picks: dict[int, np.ndarray], statistics: dict | None,
-            tokenizer: Tokenizer, max_tokens: int) -> dict[str, np.ndarray]:
+def _gather(
+    cfg: StreamConfig,
+    name: str,
+    split: str,
+    picks: dict[int, np.ndarray],
+    statistics: dict | None,
+    tokenizer: Tokenizer,
+    max_tokens: int,
+) -> dict[str, np.ndarray]:
     """Frames picks[episode] (step indices) of the chosen episodes as one model batch (in file order)."""
     images, actions, proprios, instructions = [], [], [], []
     for index, t in enumerate(numpy_items(ordered_trajectories(cfg, name, split, statistics), (cfg.data_dir, [name]))):
@@ -39,12 +46,24 @@ def _gather(cfg: StreamConfig, name: str, split: str, picks: dict[int, np.ndarra
     unique = sorted(set(instructions))
     tokens, mask = tokenize_prompts(unique, tokenizer, max_tokens)
     rows = np.asarray([unique.index(i) for i in instructions], np.int64)
-    return {"images": resize_images(np.stack(images), cfg.image_size), "tokens": tokens[rows],
-            "token_mask": mask[rows], "actions": np.concatenate(actions), "proprio": np.concatenate(proprios)}
+    return {
+        "images": resize_images(np.stack(images), cfg.image_size),
+        "tokens": tokens[rows],
+        "token_mask": mask[rows],
+        "actions": np.concatenate(actions),
+        "proprio": np.concatenate(proprios),
+    }
 
 
-def calibration_buffer(cfg: StreamConfig, name: str, size: int, seed: int, tokenizer: Tokenizer, max_tokens: int,
-                       statistics: dict | None = None) -> tuple[dict[str, np.ndarray], np.ndarray]:
+def calibration_buffer(
+    cfg: StreamConfig,
+    name: str,
+    size: int,
+    seed: int,
+    tokenizer: Tokenizer,
+    max_tokens: int,
+    statistics: dict | None = None,
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
     """The fixed, seeded calibration buffer of `name` (train split): (batch of `size` rows, mask (size,) bool).
 
     Rows past the split's size repeat its first frame with mask False. `statistics` normalises the actions.
@@ -56,14 +75,20 @@ def calibration_buffer(cfg: StreamConfig, name: str, size: int, seed: int, token
     picks: dict[int, list[int]] = {}
     for frame, episode in zip(indices[mask], episode_of, strict=True):
         picks.setdefault(int(episode), []).append(int(frame - starts[episode]))
-    batch = _gather(cfg, name, "train", {k: np.asarray(v) for k, v in picks.items()}, statistics, tokenizer,
-                    max_tokens)
+    batch = _gather(cfg, name, "train", {k: np.asarray(v) for k, v in picks.items()}, statistics, tokenizer, max_tokens)
     pad = size - len(batch["actions"])
     return {k: np.concatenate([v, np.repeat(v[:1], pad, axis=0)]) for k, v in batch.items()}, mask
 
 
-def one_shot_demonstration(cfg: StreamConfig, name: str, seed: int, tokenizer: Tokenizer, max_tokens: int,
-                           min_steps: int = 1, statistics: dict | None = None) -> dict[str, np.ndarray]:
+def one_shot_demonstration(
+    cfg: StreamConfig,
+    name: str,
+    seed: int,
+    tokenizer: Tokenizer,
+    max_tokens: int,
+    min_steps: int = 1,
+    statistics: dict | None = None,
+) -> dict[str, np.ndarray]:
     """Every step of one seeded random train episode of `name` (at least `min_steps` long when one is) as a
     batch of T rows: the single expert demonstration one-shot adaptation fits coefficients on."""
     lengths = episode_lengths(cfg, name, "train")

@@ -90,8 +90,11 @@ def augment_image(image: tf.Tensor, seed: tf.Tensor) -> tf.Tensor:
 
 @tf.function(reduce_retracing=True)
 def _augment_batch(images: tf.Tensor, seeds: tf.Tensor) -> tf.Tensor:
-    return tf.map_fn(lambda pair: augment_image(pair[0], pair[1]), (images, seeds),
-                     fn_output_signature=tf.TensorSpec(images.shape[1:], tf.uint8))
+    return tf.map_fn(
+        lambda pair: augment_image(pair[0], pair[1]),
+        (images, seeds),
+        fn_output_signature=tf.TensorSpec(images.shape[1:], tf.uint8),
+    )
 
 
 def augment_images(images: np.ndarray, seeds: np.ndarray) -> np.ndarray:
@@ -99,8 +102,10 @@ def augment_images(images: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     i augmented with seeds[i] (so a batch is reproducible from its seeds). Returns (B, S, S, 3) uint8."""
     images, seeds = np.asarray(images), np.asarray(seeds, np.int64)
     if images.ndim != 4 or images.dtype != np.uint8 or seeds.shape != (len(images), 2):
-        raise ValueError(f"augment_images takes (B, S, S, 3) uint8 images and (B, 2) seeds; got {images.shape} "
-                         f"{images.dtype} and {seeds.shape}")
+        raise ValueError(
+            f"augment_images takes (B, S, S, 3) uint8 images and (B, 2) seeds; got {images.shape} "
+            f"{images.dtype} and {seeds.shape}"
+        )
     if not len(images):
         return images.copy()
     return _augment_batch(tf.constant(images), tf.constant(seeds)).numpy()

@@ -72,8 +72,9 @@ def standardization_text(spec: Any) -> str:
     return json.dumps(fields, sort_keys=True) + source
 
 
-def standardized_trajectories(cfg: StreamConfig, name: str, split: str, *, shuffle_files: bool,
-                              counter: SkipCounter, spec: Any = None) -> tf.data.Dataset:
+def standardized_trajectories(
+    cfg: StreamConfig, name: str, split: str, *, shuffle_files: bool, counter: SkipCounter, spec: Any = None
+) -> tf.data.Dataset:
     """Standardised, validated trajectories of one dataset ({"image", "action", "instruction", "proprio", ...}).
 
     Raises InvalidInputError naming the key when the dataset's features lack one the standardisation reads.
@@ -81,9 +82,16 @@ def standardized_trajectories(cfg: StreamConfig, name: str, split: str, *, shuff
     from mosvla_jax.data.oxe.standardize import standardize_trajectory
 
     spec = spec or _spec_for(name, cfg.data_dir)
-    ds, builder = read_trajectories(cfg.data_dir, name, split, shuffle_files=shuffle_files, seed=cfg.seed,
-                                    process_index=cfg.process_index, process_count=cfg.process_count,
-                                    num_parallel_reads=cfg.num_parallel_reads)
+    ds, builder = read_trajectories(
+        cfg.data_dir,
+        name,
+        split,
+        shuffle_files=shuffle_files,
+        seed=cfg.seed,
+        process_index=cfg.process_index,
+        process_count=cfg.process_count,
+        num_parallel_reads=cfg.num_parallel_reads,
+    )
     if spec.name == "droid":
         ds = swap_exterior_views(ds, cfg.seed)
     try:
@@ -92,8 +100,10 @@ def standardized_trajectories(cfg: StreamConfig, name: str, split: str, *, shuff
         ds = ds.map(standardize, num_parallel_calls=tf.data.AUTOTUNE)
     except (KeyError, InvalidInputError) as error:
         path = dataset_path(cfg.data_dir, name) / "features.json"
-        raise InvalidInputError(f"{error.args[0] if error.args else error} - the features in {path} do not match "
-                                f"the {spec.name!r} standardisation (wrong folder, or another version)") from None
+        raise InvalidInputError(
+            f"{error.args[0] if error.args else error} - the features in {path} do not match "
+            f"the {spec.name!r} standardisation (wrong folder, or another version)"
+        ) from None
     return validate_trajectories(ds, name, cfg.on_bad_data, counter)
 
 
@@ -113,8 +123,9 @@ def swap_exterior_views(trajectories: tf.data.Dataset, seed: int) -> tf.data.Dat
     return tf.data.Dataset.zip((trajectories, coins)).map(maybe_swap, num_parallel_calls=tf.data.AUTOTUNE)
 
 
-def dataset_statistics(cfg: StreamConfig, name: str, *, counter: SkipCounter | None = None, spec: Any = None,
-                       progress: bool = True) -> dict[str, Any]:
+def dataset_statistics(
+    cfg: StreamConfig, name: str, *, counter: SkipCounter | None = None, spec: Any = None, progress: bool = True
+) -> dict[str, Any]:
     """Statistics of dataset `name` over all its splits after standardisation (cached; see stream.statistics).
     The returned dict also holds "action"["mask"] (normalised dims: all but the gripper)."""
     spec = spec or _spec_for(name, cfg.data_dir)
@@ -125,8 +136,13 @@ def dataset_statistics(cfg: StreamConfig, name: str, *, counter: SkipCounter | N
         ds = standardized_trajectories(unsharded, name, "all", shuffle_files=False, counter=counter, spec=spec)
         return compute_statistics(ds, name=name, progress=progress, data_dir=cfg.data_dir)
 
-    stats = cached_statistics(dataset_path(cfg.data_dir, name), name, standardization_text(spec), compute,
-                              cache_dir=cfg.statistics_cache or None)
+    stats = cached_statistics(
+        dataset_path(cfg.data_dir, name),
+        name,
+        standardization_text(spec),
+        compute,
+        cache_dir=cfg.statistics_cache or None,
+    )
     stats["action"]["mask"] = EEF_POS_MASK.tolist()
     return stats
 
@@ -137,15 +153,17 @@ def normalize(trajectories: tf.data.Dataset, stats: dict[str, Any]) -> tf.data.D
 
     def apply(t: dict) -> dict:
         action = normalize_bounds_q99(t["action"], stats["action"], mask, xp=tnp)
-        proprio = normalize_bounds_q99(t["proprio"], stats["proprio"], np.ones(len(stats["proprio"]["q01"]), bool),
-                                       xp=tnp)
+        proprio = normalize_bounds_q99(
+            t["proprio"], stats["proprio"], np.ones(len(stats["proprio"]["q01"]), bool), xp=tnp
+        )
         return dict(t, action=tf.convert_to_tensor(action), proprio=tf.convert_to_tensor(proprio))
 
     return trajectories.map(apply, num_parallel_calls=tf.data.AUTOTUNE)
 
 
-def ordered_trajectories(cfg: StreamConfig, name: str, split: str, statistics: dict[str, Any] | None = None
-                         ) -> tf.data.Dataset:
+def ordered_trajectories(
+    cfg: StreamConfig, name: str, split: str, statistics: dict[str, Any] | None = None
+) -> tf.data.Dataset:
     """Standardised, validated trajectories of `name`/`split` in file order (no shuffling), BOUNDS_Q99-normalised
     with `statistics` when given: what the in-memory loader and the calibration buffers read."""
     ds = standardized_trajectories(cfg, name, split, shuffle_files=False, counter=SkipCounter())
@@ -165,8 +183,17 @@ def declared_image_size(cfg: StreamConfig, name: str, spec: Any = None) -> tuple
     return (int(shape[0]), int(shape[1])) if shape[0] and shape[1] else None
 
 
-def dataset_frames(cfg: StreamConfig, name: str, dataset_id: int, split: str, stats: dict[str, Any],
-                   counter: SkipCounter, *, spec: Any = None, shuffle_files: bool = True) -> tf.data.Dataset:
+def dataset_frames(
+    cfg: StreamConfig,
+    name: str,
+    dataset_id: int,
+    split: str,
+    stats: dict[str, Any],
+    counter: SkipCounter,
+    *,
+    spec: Any = None,
+    shuffle_files: bool = True,
+) -> tf.data.Dataset:
     """Normalised frames of one dataset with encoded images, tagged with `dataset_id`."""
     spec = spec or _spec_for(name, cfg.data_dir)
     ds = standardized_trajectories(cfg, name, split, shuffle_files=shuffle_files, counter=counter, spec=spec)
@@ -179,9 +206,16 @@ def dataset_frames(cfg: StreamConfig, name: str, dataset_id: int, split: str, st
     return ds
 
 
-def decode_frames(frames: tf.data.Dataset, cfg: StreamConfig, expected_sizes: Sequence[tuple[int, int] | None],
-                  names: Sequence[str], counter: SkipCounter, *, augment: bool, skip_seeds: int = 0
-                  ) -> tf.data.Dataset:
+def decode_frames(
+    frames: tf.data.Dataset,
+    cfg: StreamConfig,
+    expected_sizes: Sequence[tuple[int, int] | None],
+    names: Sequence[str],
+    counter: SkipCounter,
+    *,
+    augment: bool,
+    skip_seeds: int = 0,
+) -> tf.data.Dataset:
     """Decode and resize images, check each against its dataset's declared size, and augment (seeded) if
     asked. `expected_sizes[i]` / `names[i]` belong to dataset id i. `skip_seeds`: frames already skipped
     upstream, whose augmentation seeds are skipped too (so frame n always gets seed n)."""
@@ -190,5 +224,6 @@ def decode_frames(frames: tf.data.Dataset, cfg: StreamConfig, expected_sizes: Se
     if augment:
         seeds = tf.data.Dataset.random(seed=cfg.seed + 1).batch(2).skip(skip_seeds)
         frames = tf.data.Dataset.zip((frames, seeds)).map(
-            lambda f, s: dict(f, image=frame_ops.augment_image(f["image"], s)), num_parallel_calls=tf.data.AUTOTUNE)
+            lambda f, s: dict(f, image=frame_ops.augment_image(f["image"], s)), num_parallel_calls=tf.data.AUTOTUNE
+        )
     return frames

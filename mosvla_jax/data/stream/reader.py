@@ -42,9 +42,17 @@ def _num_files(builder: tfds.core.DatasetBuilder, split: str) -> int:
     return min(len(builder.info.splits[s].filenames) for s in base)
 
 
-def read_trajectories(data_dir: str | Path, name: str, split: str, *, shuffle_files: bool = False,
-                      seed: int = 0, process_index: int = 0, process_count: int = 1,
-                      num_parallel_reads: int = 4) -> tuple[tf.data.Dataset, tfds.core.DatasetBuilder]:
+def read_trajectories(
+    data_dir: str | Path,
+    name: str,
+    split: str,
+    *,
+    shuffle_files: bool = False,
+    seed: int = 0,
+    process_index: int = 0,
+    process_count: int = 1,
+    num_parallel_reads: int = 4,
+) -> tuple[tf.data.Dataset, tfds.core.DatasetBuilder]:
     """Stream the episodes of `name`/`split` ("train", "val" or "all", mapped by `split_names`) as trajectories.
 
     Args:
@@ -63,17 +71,24 @@ def read_trajectories(data_dir: str | Path, name: str, split: str, *, shuffle_fi
     files = _num_files(builder, tfds_split)
     by_file = process_count > 1 and files >= process_count
     if process_count > 1 and not by_file:
-        log.warning("dataset %s split %s has %d files for %d processes: sharding by episode instead of by file",
-                    name, tfds_split, files, process_count)
+        log.warning(
+            "dataset %s split %s has %d files for %d processes: sharding by episode instead of by file",
+            name,
+            tfds_split,
+            files,
+            process_count,
+        )
     read_config = tfds.ReadConfig(
         shuffle_seed=seed if shuffle_files else None,
         interleave_cycle_length=num_parallel_reads,
         enable_ordering_guard=False,  # some RLDS builds are "ordered"; episode order does not matter here
-        input_context=(tf.distribute.InputContext(num_input_pipelines=process_count,
-                                                  input_pipeline_id=process_index) if by_file else None),
+        input_context=(
+            tf.distribute.InputContext(num_input_pipelines=process_count, input_pipeline_id=process_index)
+            if by_file
+            else None
+        ),
     )
-    ds = builder.as_dataset(split=tfds_split, shuffle_files=shuffle_files, decoders=decoders,
-                            read_config=read_config)
+    ds = builder.as_dataset(split=tfds_split, shuffle_files=shuffle_files, decoders=decoders, read_config=read_config)
     if process_count > 1 and not by_file:
         ds = ds.shard(process_count, process_index)
     ds = ds.map(_stack_steps, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
@@ -86,4 +101,3 @@ def _stack_steps(episode: dict) -> dict:
     if "episode_metadata" in episode:
         trajectory = dict(trajectory, episode_metadata=episode["episode_metadata"])
     return trajectory
-

@@ -23,9 +23,16 @@ def generated_lab(trajectory: dict) -> dict:
 
 def generated_spec(name: str) -> DatasetSpec:
     """The DatasetSpec of a generated lab called `name`."""
-    return DatasetSpec(name=name, primary_image="image", language=LANGUAGE_NATIVE, proprio=("state", None),
-                       proprio_encoding=ProprioEncoding.POS_EULER, transform=generated_lab, has_val_split=True,
-                       version="1.0.0")
+    return DatasetSpec(
+        name=name,
+        primary_image="image",
+        language=LANGUAGE_NATIVE,
+        proprio=("state", None),
+        proprio_encoding=ProprioEncoding.POS_EULER,
+        transform=generated_lab,
+        has_val_split=True,
+        version="1.0.0",
+    )
 
 
 def dataset_spec(name: str, data_dir: str | Path) -> DatasetSpec:
@@ -35,5 +42,7 @@ def dataset_spec(name: str, data_dir: str | Path) -> DatasetSpec:
         return spec_for(name)
     if (dataset_path(data_dir, name) / GENERATED_MARKER).is_file():
         return generated_spec(name)
-    raise UnknownDatasetError(f"dataset {name!r} in {str(data_dir)!r} is neither a generated lab nor a registered "
-                              f"Open X-Embodiment dataset ({', '.join(sorted(SPECS))})")
+    raise UnknownDatasetError(
+        f"dataset {name!r} in {str(data_dir)!r} is neither a generated lab nor a registered "
+        f"Open X-Embodiment dataset ({', '.join(sorted(SPECS))})"
+    )

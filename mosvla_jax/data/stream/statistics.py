@@ -34,16 +34,23 @@ def default_file_mode() -> int:
     return 0o666 & ~umask
 
 
-def compute_statistics(trajectories: tf.data.Dataset, *, name: str = "", total: int | None = None,
-                       progress: bool = True, data_dir: str = "") -> dict[str, Any]:
+def compute_statistics(
+    trajectories: tf.data.Dataset,
+    *,
+    name: str = "",
+    total: int | None = None,
+    progress: bool = True,
+    data_dir: str = "",
+) -> dict[str, Any]:
     """One pass over standardised trajectories ({"action": (T, 7), "proprio": (T, P), ...}) of dataset `name`
     (under `data_dir`, named in the error if a file is damaged).
 
     Returns {"action": {mean, std, max, min, q01, q99}, "proprio": {same}, "num_transitions",
     "num_trajectories"}, every vector a list of floats (JSON-ready). Empty input raises ValueError.
     """
-    slim = trajectories.map(lambda t: {"action": t["action"], "proprio": t["proprio"]},
-                            num_parallel_calls=tf.data.AUTOTUNE)
+    slim = trajectories.map(
+        lambda t: {"action": t["action"], "proprio": t["proprio"]}, num_parallel_calls=tf.data.AUTOTUNE
+    )
     actions, proprios, count = [], [], 0
     items = numpy_items(slim, (data_dir, [name]))
     for t in tqdm(items, total=total, desc=f"statistics {name}", unit="episode", disable=not progress):
@@ -55,9 +62,12 @@ def compute_statistics(trajectories: tf.data.Dataset, *, name: str = "", total: 
     action = action_statistics(np.concatenate(actions), count)
     proprio = action_statistics(np.concatenate(proprios), count)
     keys = ("mean", "std", "max", "min", "q01", "q99")
-    return {"action": {k: np.asarray(action[k]).tolist() for k in keys},
-            "proprio": {k: np.asarray(proprio[k]).tolist() for k in keys},
-            "num_transitions": int(action["num_transitions"]), "num_trajectories": count}
+    return {
+        "action": {k: np.asarray(action[k]).tolist() for k in keys},
+        "proprio": {k: np.asarray(proprio[k]).tolist() for k in keys},
+        "num_transitions": int(action["num_transitions"]),
+        "num_trajectories": count,
+    }
 
 
 def statistics_key(builder_dir: Path, standardization: str) -> str:
@@ -69,8 +79,13 @@ def statistics_key(builder_dir: Path, standardization: str) -> str:
     return digest.hexdigest()
 
 
-def cached_statistics(builder_dir: Path, name: str, standardization: str, compute: Callable[[], dict[str, Any]],
-                      cache_dir: str | Path | None = None) -> dict[str, Any]:
+def cached_statistics(
+    builder_dir: Path,
+    name: str,
+    standardization: str,
+    compute: Callable[[], dict[str, Any]],
+    cache_dir: str | Path | None = None,
+) -> dict[str, Any]:
     """Read the statistics of dataset `name` from the cache, or `compute()` and store them.
 
     Takes the builder's folder, the dataset name, a text that changes when the standardisation does, a

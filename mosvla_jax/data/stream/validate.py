@@ -46,8 +46,13 @@ class SkipCounter:
         """Log every count that grew since the last call."""
         for key, count in self.counts().items():
             if count > self._logged.get(key, 0):
-                log.warning("skipped %d %s of dataset %s so far (%s)", count,
-                            "frames" if key[1] == REASONS[2] else "trajectories", key[0], key[1])
+                log.warning(
+                    "skipped %d %s of dataset %s so far (%s)",
+                    count,
+                    "frames" if key[1] == REASONS[2] else "trajectories",
+                    key[0],
+                    key[1],
+                )
                 self._logged[key] = count
 
 
@@ -58,28 +63,43 @@ def check_policy(policy: str) -> str:
     return policy
 
 
-def validate_trajectories(trajectories: tf.data.Dataset, dataset: str, policy: str,
-                          counter: SkipCounter) -> tf.data.Dataset:
+def validate_trajectories(
+    trajectories: tf.data.Dataset, dataset: str, policy: str, counter: SkipCounter
+) -> tf.data.Dataset:
     """Check every standardised trajectory for non-finite actions/proprio and an instruction that is empty at
     every step. "error": the iterator raises InvalidArgumentError whose message names the dataset and problem
     (the batch iterator turns it into InvalidInputError); "skip": such trajectories are dropped and counted."""
     check_policy(policy)
 
     def problems(t: dict) -> tuple[tf.Tensor, tf.Tensor]:
-        finite = tf.logical_and(tf.reduce_all(tf.math.is_finite(t["action"])),
-                                tf.reduce_all(tf.math.is_finite(t["proprio"])))
+        finite = tf.logical_and(
+            tf.reduce_all(tf.math.is_finite(t["action"])), tf.reduce_all(tf.math.is_finite(t["proprio"]))
+        )
         labelled = tf.reduce_any(tf.strings.length(t["instruction"]) > 0)
         return finite, labelled
 
     if policy == "error":
+
         def check(t: dict) -> dict:
             finite, labelled = problems(t)
-            with tf.control_dependencies([
-                tf.debugging.Assert(finite, [f"dataset {dataset!r}: an episode has NaN/inf actions or proprio; "
-                                             "fix the data or set config.data.on_bad_data='skip'"]),
-                tf.debugging.Assert(labelled, [f"dataset {dataset!r}: an episode has an empty instruction at "
-                                               "every step; fix the data or set config.data.on_bad_data='skip'"]),
-            ]):
+            with tf.control_dependencies(
+                [
+                    tf.debugging.Assert(
+                        finite,
+                        [
+                            f"dataset {dataset!r}: an episode has NaN/inf actions or proprio; "
+                            "fix the data or set config.data.on_bad_data='skip'"
+                        ],
+                    ),
+                    tf.debugging.Assert(
+                        labelled,
+                        [
+                            f"dataset {dataset!r}: an episode has an empty instruction at "
+                            "every step; fix the data or set config.data.on_bad_data='skip'"
+                        ],
+                    ),
+                ]
+            ):
                 return {k: tf.identity(v) if isinstance(v, tf.Tensor) else v for k, v in t.items()}
 
         return trajectories.map(check, num_parallel_calls=tf.data.AUTOTUNE)
@@ -95,8 +115,13 @@ def validate_trajectories(trajectories: tf.data.Dataset, dataset: str, policy: s
     return trajectories.filter(keep)
 
 
-def check_image_sizes(frames: tf.data.Dataset, names: Sequence[str], expected: Sequence[tuple[int, int] | None],
-                      policy: str, counter: SkipCounter) -> tf.data.Dataset:
+def check_image_sizes(
+    frames: tf.data.Dataset,
+    names: Sequence[str],
+    expected: Sequence[tuple[int, int] | None],
+    policy: str,
+    counter: SkipCounter,
+) -> tf.data.Dataset:
     """Frames whose decoded image size (key "raw_shape", (3,) int32) differs from the (H, W) that features.json
     declares for their dataset (`expected[dataset_id]`; None = not declared, unchecked) fail or are skipped and
     counted. Absent cameras (raw_shape 0) pass."""
@@ -111,11 +136,17 @@ def check_image_sizes(frames: tf.data.Dataset, names: Sequence[str], expected: S
         return tf.reduce_any(tf.stack([unchecked, absent, tf.reduce_all(tf.equal(frame["raw_shape"][:2], size))]))
 
     if policy == "error":
+
         def check(frame: dict) -> dict:
-            message = ["an image's size differs from what features.json declares: dataset",
-                       tf.gather(tf.constant(list(names)), frame["dataset_id"]), "declared (H, W)",
-                       tf.gather(want, frame["dataset_id"]), "got", frame["raw_shape"],
-                       "- fix the data or set config.data.on_bad_data='skip'"]
+            message = [
+                "an image's size differs from what features.json declares: dataset",
+                tf.gather(tf.constant(list(names)), frame["dataset_id"]),
+                "declared (H, W)",
+                tf.gather(want, frame["dataset_id"]),
+                "got",
+                frame["raw_shape"],
+                "- fix the data or set config.data.on_bad_data='skip'",
+            ]
             with tf.control_dependencies([tf.debugging.Assert(ok(frame), message, summarize=8)]):
                 return dict(frame, image=tf.identity(frame["image"]))
 
@@ -124,8 +155,10 @@ def check_image_sizes(frames: tf.data.Dataset, names: Sequence[str], expected: S
 
     def keep(frame: dict) -> tf.Tensor:
         bad = tf.cast(tf.logical_not(ok(frame)), tf.int64)
-        updates = [v.assign_add(tf.where(tf.equal(frame["dataset_id"], i), bad, tf.constant(0, tf.int64)))
-                   for i, v in enumerate(variables)]
+        updates = [
+            v.assign_add(tf.where(tf.equal(frame["dataset_id"], i), bad, tf.constant(0, tf.int64)))
+            for i, v in enumerate(variables)
+        ]
         with tf.control_dependencies(updates):
             return tf.equal(bad, 0)
 

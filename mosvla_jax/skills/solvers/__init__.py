@@ -8,5 +8,15 @@ from mosvla_jax.skills.solvers.lstsq import solve_lstsq
 from mosvla_jax.skills.solvers.regularised import affine_span
 from mosvla_jax.skills.solvers.result import SolveResult, l1_objective
 
-__all__ = ["HOST_SOLVERS", "SOLVERS", "SolveResult", "affine_span", "l1_objective", "solve_coefficients",
-           "solve_cvxpy", "solve_highs", "solve_irls", "solve_lstsq"]
+__all__ = [
+    "HOST_SOLVERS",
+    "SOLVERS",
+    "SolveResult",
+    "affine_span",
+    "l1_objective",
+    "solve_coefficients",
+    "solve_cvxpy",
+    "solve_highs",
+    "solve_irls",
+    "solve_lstsq",
+]

@@ -24,10 +24,21 @@ SOLVERS = ("cvxpy", "highs", "irls", "lstsq")
 HOST_SOLVERS = ("cvxpy", "highs")  # exact, float64, numpy on the host; cannot run under jax.jit
 
 
-def solve_coefficients(basis: Any, targets: Any, mask: Any = None, *, solver: str = "highs",
-                       warm_start: Any = None, prior: Any = None, prior_weight: float = 0.0, span: Any = None,
-                       iterations: int = DEFAULT_ITERATIONS, pivots: int = DEFAULT_PIVOTS,
-                       ridge: float = DEFAULT_RIDGE, check: bool = True) -> SolveResult:
+def solve_coefficients(
+    basis: Any,
+    targets: Any,
+    mask: Any = None,
+    *,
+    solver: str = "highs",
+    warm_start: Any = None,
+    prior: Any = None,
+    prior_weight: float = 0.0,
+    span: Any = None,
+    iterations: int = DEFAULT_ITERATIONS,
+    pivots: int = DEFAULT_PIVOTS,
+    ridge: float = DEFAULT_RIDGE,
+    check: bool = True,
+) -> SolveResult:
     """Fit one coefficient vector per dataset: alpha = argmin_a sum_{valid s} ||y_s - sum_i a_i g_i(s)||_1.
 
     Optionally regularised (regularised.py): with prior_weight > 0 the objective gains
@@ -68,8 +79,10 @@ def solve_coefficients(basis: Any, targets: Any, mask: Any = None, *, solver: st
     weight, span = check_regularisation_shapes(tuple(basis.shape), prior, prior_weight, span)
     traced = is_traced(basis, targets, mask, warm_start, prior, *(span or ()))
     if traced and solver in HOST_SOLVERS:
-        raise InvalidInputError(f"solver {solver!r} runs on the host and cannot be traced by jax.jit; "
-                                "use solver='irls' (or 'lstsq') inside jit")
+        raise InvalidInputError(
+            f"solver {solver!r} runs on the host and cannot be traced by jax.jit; "
+            "use solver='irls' (or 'lstsq') inside jit"
+        )
     if check and not traced:
         check_values(basis, targets, mask, warm_start)
         check_regularisation_values(prior, span)
@@ -83,8 +96,9 @@ def solve_coefficients(basis: Any, targets: Any, mask: Any = None, *, solver: st
     return solve_regularised(solve, solver, basis, targets, mask, warm_start, prior, weight, span, xp)
 
 
-def _solve_plain(basis: Any, targets: Any, mask: Any, solver: str, warm_start: Any, iterations: int, pivots: int,
-                 ridge: float) -> SolveResult:
+def _solve_plain(
+    basis: Any, targets: Any, mask: Any, solver: str, warm_start: Any, iterations: int, pivots: int, ridge: float
+) -> SolveResult:
     """The unregularised fit with checked input, dispatched to the solver."""
     if solver in HOST_SOLVERS:
         host_mask = None if mask is None else np.asarray(mask) != 0

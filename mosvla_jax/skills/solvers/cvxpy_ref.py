@@ -26,8 +26,9 @@ def solve_one_cvxpy(G: np.ndarray, y: np.ndarray, cvxpy_solver: str | None = Non
     return np.asarray(a.value, np.float64), -1 if iterations is None else int(iterations)
 
 
-def solve_cvxpy(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None = None,
-                cvxpy_solver: str | None = None) -> SolveResult:
+def solve_cvxpy(
+    basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None = None, cvxpy_solver: str | None = None
+) -> SolveResult:
     """L1 fits as the paper does them: one cvxpy problem per dataset, on the host in float64.
 
     Args:
@@ -36,5 +37,6 @@ def solve_cvxpy(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None 
     Returns:
       SolveResult of numpy arrays; coefficients (datasets, k) float64.
     """
-    return solve_each_on_host(basis, targets, mask, lambda G, y: solve_one_cvxpy(G, y, cvxpy_solver), "cvxpy",
-                              fallback="highs")
+    return solve_each_on_host(
+        basis, targets, mask, lambda G, y: solve_one_cvxpy(G, y, cvxpy_solver), "cvxpy", fallback="highs"
+    )

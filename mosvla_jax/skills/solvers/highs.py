@@ -36,8 +36,9 @@ def solve_one_highs(G: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, int]:
     col = column_scales(G[:, live])
     Gs = G[:, live] / col
     for method, options in _ATTEMPTS:
-        res = linprog(-y / y_scale, A_eq=Gs.T, b_eq=np.zeros(live.size), bounds=(-1.0, 1.0), method=method,
-                      options=options)
+        res = linprog(
+            -y / y_scale, A_eq=Gs.T, b_eq=np.zeros(live.size), bounds=(-1.0, 1.0), method=method, options=options
+        )
         if res.status == 0:
             break
     else:

@@ -63,8 +63,9 @@ def _line_search(r: jax.Array, q: jax.Array) -> jax.Array:
     return jnp.where(jnp.sum(jnp.abs(r - hi * q)) < jnp.sum(jnp.abs(r - lo * q)), hi, lo)
 
 
-def _irls_single(G: jax.Array, y: jax.Array, n_valid: jax.Array, start: jax.Array | None,
-                 iterations: int, pivots: int) -> tuple[jax.Array, jax.Array]:
+def _irls_single(
+    G: jax.Array, y: jax.Array, n_valid: jax.Array, start: jax.Array | None, iterations: int, pivots: int
+) -> tuple[jax.Array, jax.Array]:
     """One dataset: G (n, k) with invalid rows zeroed, y (n,) likewise, n_valid (), start (k,) or None.
 
     Returns (alpha (k,), iterations + pivots taken ()).
@@ -84,8 +85,9 @@ def _irls_single(G: jax.Array, y: jax.Array, n_valid: jax.Array, start: jax.Arra
         a, r = state
         eps = jnp.maximum(eps0 * decay**t, eps_min)
         Gw = G * jax.lax.rsqrt(r * r + eps * eps)[:, None]
-        d = _solve_psd(jnp.einsum("nk,nl->kl", Gw, G, precision=_HIGHEST),
-                       jnp.einsum("nk,n->k", Gw, r, precision=_HIGHEST))
+        d = _solve_psd(
+            jnp.einsum("nk,nl->kl", Gw, G, precision=_HIGHEST), jnp.einsum("nk,n->k", Gw, r, precision=_HIGHEST)
+        )
         q = jnp.einsum("nk,k->n", G, d, precision=_HIGHEST)
         s = _line_search(r, q)
         return a + s * d, r - s * q  # the pivots recompute the residual exactly
@@ -104,8 +106,9 @@ def _irls_single(G: jax.Array, y: jax.Array, n_valid: jax.Array, start: jax.Arra
 
 
 @partial(jax.jit, static_argnames=("iterations", "pivots"))
-def _irls(basis: jax.Array, targets: jax.Array, mask: jax.Array, warm_start: jax.Array | None,
-          iterations: int, pivots: int) -> SolveResult:
+def _irls(
+    basis: jax.Array, targets: jax.Array, mask: jax.Array, warm_start: jax.Array | None, iterations: int, pivots: int
+) -> SolveResult:
     G, y, rows = stack_rows(basis.astype(jnp.float32), targets.astype(jnp.float32), mask, jnp)
     # Under jit nothing can raise: a dataset with NaN/inf among its valid rows gets zero coefficients and a
     # NaN objective instead (concrete input was already rejected by check_values).
@@ -123,13 +126,19 @@ def _irls(basis: jax.Array, targets: jax.Array, mask: jax.Array, warm_start: jax
     prediction = jnp.einsum("dnk,dk->dn", G, coefficients, precision=_HIGHEST)
     result = device_result(prediction, y, rows, coefficients, iterations, "irls")
     nan = jnp.where(finite, 0.0, jnp.nan)
-    return dataclasses.replace(result, objective=result.objective + nan, iterations=steps,
-                               relative_residual=result.relative_residual + nan)
+    return dataclasses.replace(
+        result, objective=result.objective + nan, iterations=steps, relative_residual=result.relative_residual + nan
+    )
 
 
-def solve_irls(basis: jax.Array, targets: jax.Array, mask: jax.Array | None = None,
-               warm_start: jax.Array | None = None, iterations: int = DEFAULT_ITERATIONS,
-               pivots: int = DEFAULT_PIVOTS) -> SolveResult:
+def solve_irls(
+    basis: jax.Array,
+    targets: jax.Array,
+    mask: jax.Array | None = None,
+    warm_start: jax.Array | None = None,
+    iterations: int = DEFAULT_ITERATIONS,
+    pivots: int = DEFAULT_PIVOTS,
+) -> SolveResult:
     """L1 fits on device: IRLS with an epsilon anneal, then simplex pivots; float32, jit-compatible.
 
     No value checks happen here (solve_coefficients does them for concrete arrays).
@@ -149,5 +158,11 @@ def solve_irls(basis: jax.Array, targets: jax.Array, mask: jax.Array | None = No
         raise InvalidInputError(f"need iterations >= 1 and pivots >= 0; got {iterations} and {pivots}")
     if mask is None:
         mask = jnp.ones(basis.shape[:2], bool)
-    return _irls(jnp.asarray(basis), jnp.asarray(targets), jnp.asarray(mask) != 0,
-                 None if warm_start is None else jnp.asarray(warm_start), iterations, pivots)
+    return _irls(
+        jnp.asarray(basis),
+        jnp.asarray(targets),
+        jnp.asarray(mask) != 0,
+        None if warm_start is None else jnp.asarray(warm_start),
+        iterations,
+        pivots,
+    )

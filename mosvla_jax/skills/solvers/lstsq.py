@@ -38,8 +38,9 @@ def _lstsq(basis: jax.Array, targets: jax.Array, mask: jax.Array, ridge: float) 
     return device_result(prediction, y, rows, coefficients, 1, "lstsq")
 
 
-def solve_lstsq(basis: jax.Array, targets: jax.Array, mask: jax.Array | None = None,
-                ridge: float = DEFAULT_RIDGE) -> SolveResult:
+def solve_lstsq(
+    basis: jax.Array, targets: jax.Array, mask: jax.Array | None = None, ridge: float = DEFAULT_RIDGE
+) -> SolveResult:
     """Ridge least-squares coefficients (G^T G / m + ridge I)^-1 G^T y / m, m = valid samples; jit-compatible.
 
     Args:

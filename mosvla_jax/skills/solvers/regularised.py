@@ -41,12 +41,14 @@ def _is_real(array: Any) -> bool:
 def _check_per_dataset(name: str, array: Any, datasets: int, k: int, hint: str) -> None:
     if not hasattr(array, "shape") or tuple(array.shape) not in ((datasets, k), (k,)) or not _is_real(array):
         got = f"shape {tuple(array.shape)}, dtype {array.dtype}" if hasattr(array, "shape") else type(array).__name__
-        raise InvalidInputError(f"{name} must be a real array of shape (datasets, k) = {(datasets, k)} or (k,) = "
-                                f"({k},), {hint}; got {got}")
+        raise InvalidInputError(
+            f"{name} must be a real array of shape (datasets, k) = {(datasets, k)} or (k,) = ({k},), {hint}; got {got}"
+        )
 
 
-def check_regularisation_shapes(basis_shape: tuple[int, ...], prior: Any, prior_weight: Any,
-                                span: Any) -> tuple[float, tuple[Any, Any] | None]:
+def check_regularisation_shapes(
+    basis_shape: tuple[int, ...], prior: Any, prior_weight: Any, span: Any
+) -> tuple[float, tuple[Any, Any] | None]:
     """Raise InvalidInputError unless prior, prior_weight and span fit a basis of shape basis_shape.
 
     Args:
@@ -58,8 +60,10 @@ def check_regularisation_shapes(basis_shape: tuple[int, ...], prior: Any, prior_
     """
     datasets, _, k, _ = basis_shape
     if is_traced(prior_weight):
-        raise InvalidInputError("prior_weight must be a concrete number, not a traced value; under jax.jit pass "
-                                "it as a static argument (e.g. with functools.partial)")
+        raise InvalidInputError(
+            "prior_weight must be a concrete number, not a traced value; under jax.jit pass "
+            "it as a static argument (e.g. with functools.partial)"
+        )
     if np.ndim(prior_weight) != 0 or not _is_real(np.asarray(prior_weight)):
         raise InvalidInputError(f"prior_weight must be one real number >= 0 (0 = plain fit); got {prior_weight!r}")
     weight = float(prior_weight)
@@ -68,20 +72,25 @@ def check_regularisation_shapes(basis_shape: tuple[int, ...], prior: Any, prior_
     if prior is not None:
         _check_per_dataset("prior", prior, datasets, k, "the coefficients to pull towards")
     elif weight > 0:
-        raise InvalidInputError(f"prior_weight = {weight} needs a prior: pass prior=(datasets, k) or (k,) "
-                                "coefficients to pull towards, or prior_weight=0")
+        raise InvalidInputError(
+            f"prior_weight = {weight} needs a prior: pass prior=(datasets, k) or (k,) "
+            "coefficients to pull towards, or prior_weight=0"
+        )
     if span is None:
         return weight, None
     if not isinstance(span, tuple | list) or len(span) != 2:
-        raise InvalidInputError("span must be a pair (mean, directions) with mean (datasets, k) or (k,) and "
-                                f"directions (k, r), e.g. affine_span(table); got {type(span).__name__}")
+        raise InvalidInputError(
+            "span must be a pair (mean, directions) with mean (datasets, k) or (k,) and "
+            f"directions (k, r), e.g. affine_span(table); got {type(span).__name__}"
+        )
     mean, directions = span
     _check_per_dataset("span mean", mean, datasets, k, "the point alpha = mean + directions @ b starts from")
-    if not hasattr(directions, "shape") or directions.ndim != 2 or directions.shape[0] != k \
-            or not _is_real(directions):
+    if not hasattr(directions, "shape") or directions.ndim != 2 or directions.shape[0] != k or not _is_real(directions):
         got = tuple(directions.shape) if hasattr(directions, "shape") else type(directions).__name__
-        raise InvalidInputError(f"span directions must be a real array of shape (k, r) = ({k}, r), one column "
-                                f"per direction, e.g. from affine_span(table); got {got}")
+        raise InvalidInputError(
+            f"span directions must be a real array of shape (k, r) = ({k}, r), one column "
+            f"per direction, e.g. from affine_span(table); got {got}"
+        )
     return weight, (mean, directions)
 
 
@@ -93,8 +102,9 @@ def check_regularisation_values(prior: Any, span: tuple[Any, Any] | None) -> Non
             raise InvalidInputError(f"{name} contains NaN or inf; pass finite values")
 
 
-def add_prior_rows(basis: Any, targets: Any, mask: Any, prior: Any, weight: float,
-                   xp: ModuleType) -> tuple[Any, Any, Any]:
+def add_prior_rows(
+    basis: Any, targets: Any, mask: Any, prior: Any, weight: float, xp: ModuleType
+) -> tuple[Any, Any, Any]:
     """Append the penalty rows weight * e_i (targets weight * prior_i) as p = ceil(k / d_a) valid samples.
 
     Args:
@@ -116,8 +126,9 @@ def add_prior_rows(basis: Any, targets: Any, mask: Any, prior: Any, weight: floa
     return basis, targets, mask
 
 
-def restrict_to_span(basis: Any, targets: Any, warm_start: Any, mean: Any, directions: Any,
-                     xp: ModuleType) -> tuple[Any, Any, Any]:
+def restrict_to_span(
+    basis: Any, targets: Any, warm_start: Any, mean: Any, directions: Any, xp: ModuleType
+) -> tuple[Any, Any, Any]:
     """The fit for b in alpha = mean + directions @ b.
 
     Args:
@@ -134,8 +145,9 @@ def restrict_to_span(basis: Any, targets: Any, warm_start: Any, mean: Any, direc
     return new_basis, new_targets, warm_start
 
 
-def _data_result(coefficients: Any, basis: Any, targets: Any, mask: Any, solved: SolveResult,
-                 xp: ModuleType) -> SolveResult:
+def _data_result(
+    coefficients: Any, basis: Any, targets: Any, mask: Any, solved: SolveResult, xp: ModuleType
+) -> SolveResult:
     """Diagnostics of coefficients (datasets, k) over the data rows only; NaN where the solver reported NaN."""
     if xp is np:
         G, y, rows = stack_rows(basis, targets, mask, np)
@@ -145,13 +157,27 @@ def _data_result(coefficients: Any, basis: Any, targets: Any, mask: Any, solved:
         prediction = jnp.einsum("dnk,dk->dn", jnp.where(rows[..., None], G, 0.0), coefficients, precision=_HIGHEST)
         result = device_result(prediction, y, rows, coefficients, 1, solved.solver)
     flag = xp.where(xp.isfinite(solved.objective), 0.0, xp.nan).astype(result.objective.dtype)
-    return SolveResult(coefficients=result.coefficients, objective=result.objective + flag,
-                       relative_residual=result.relative_residual + flag, iterations=solved.iterations,
-                       solver=solved.solver)
+    return SolveResult(
+        coefficients=result.coefficients,
+        objective=result.objective + flag,
+        relative_residual=result.relative_residual + flag,
+        iterations=solved.iterations,
+        solver=solved.solver,
+    )
 
 
-def solve_regularised(solve: Solve, solver: str, basis: Any, targets: Any, mask: Any, warm_start: Any,
-                      prior: Any, weight: float, span: tuple[Any, Any] | None, xp: ModuleType) -> SolveResult:
+def solve_regularised(
+    solve: Solve,
+    solver: str,
+    basis: Any,
+    targets: Any,
+    mask: Any,
+    warm_start: Any,
+    prior: Any,
+    weight: float,
+    span: tuple[Any, Any] | None,
+    xp: ModuleType,
+) -> SolveResult:
     """Rewrite the problem for prior and span, solve it, and report alpha with data-row diagnostics.
 
     Args:
@@ -184,13 +210,18 @@ def solve_regularised(solve: Solve, solver: str, basis: Any, targets: Any, mask:
         mean = xp.broadcast_to(xp.asarray(span[0], dtype), (datasets, k))
         directions = xp.asarray(span[1], dtype)
         if directions.shape[1] == 0:  # a single point: nothing to fit
-            solved = SolveResult(coefficients=mean, objective=xp.zeros(datasets, dtype),
-                                 relative_residual=xp.zeros(datasets, dtype),
-                                 iterations=xp.zeros(datasets, np.int32), solver=solver)
+            solved = SolveResult(
+                coefficients=mean,
+                objective=xp.zeros(datasets, dtype),
+                relative_residual=xp.zeros(datasets, dtype),
+                iterations=xp.zeros(datasets, np.int32),
+                solver=solver,
+            )
             coefficients = mean
         else:
-            fit_basis, fit_targets, fit_start = restrict_to_span(fit_basis, fit_targets, fit_start, mean,
-                                                                 directions, xp)
+            fit_basis, fit_targets, fit_start = restrict_to_span(
+                fit_basis, fit_targets, fit_start, mean, directions, xp
+            )
             solved = solve(fit_basis, fit_targets, fit_mask, fit_start)
             coefficients = mean + _einsum(xp, "dr,kr->dk", xp.asarray(solved.coefficients, dtype), directions)
     return _data_result(coefficients, basis, targets, mask, solved, xp)
@@ -208,12 +239,15 @@ def affine_span(table: Any, rank: int | None = None, tol: float = 1e-6) -> tuple
       rows' span from their SVD, r <= min(D - 1, k, rank); r = 0 when the rows are all equal.
     """
     if is_traced(table):
-        raise InvalidInputError("affine_span needs a concrete table (its rank decides the output shape); "
-                                "call it outside jax.jit")
+        raise InvalidInputError(
+            "affine_span needs a concrete table (its rank decides the output shape); call it outside jax.jit"
+        )
     if not hasattr(table, "shape") or table.ndim != 2 or min(table.shape) == 0 or not _is_real(table):
         got = tuple(table.shape) if hasattr(table, "shape") else type(table).__name__
-        raise InvalidInputError(f"affine_span's table must be a real array of shape (D, k), D, k >= 1, one row "
-                                f"of coefficients per task; got {got}")
+        raise InvalidInputError(
+            f"affine_span's table must be a real array of shape (D, k), D, k >= 1, one row "
+            f"of coefficients per task; got {got}"
+        )
     if rank is not None and not (isinstance(rank, int | np.integer) and rank >= 0):
         raise InvalidInputError(f"affine_span's rank must be None or an int >= 0; got {rank!r}")
     if not (np.isfinite(tol) and tol >= 0):

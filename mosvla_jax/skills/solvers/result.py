@@ -75,8 +75,9 @@ def relative_residual(objective: Any, target_norm: Any) -> Any:
     return xp.where(target_norm > 0, objective / xp.where(target_norm > 0, target_norm, 1.0), 0.0)
 
 
-def host_result(G: np.ndarray, y: np.ndarray, rows: np.ndarray, coefficients: np.ndarray,
-                iterations: np.ndarray, solver: str) -> SolveResult:
+def host_result(
+    G: np.ndarray, y: np.ndarray, rows: np.ndarray, coefficients: np.ndarray, iterations: np.ndarray, solver: str
+) -> SolveResult:
     """Package host-side coefficients with float64 diagnostics.
 
     Args:
@@ -88,14 +89,23 @@ def host_result(G: np.ndarray, y: np.ndarray, rows: np.ndarray, coefficients: np
     residual = np.abs(y - np.einsum("dnk,dk->dn", G, coefficients))
     objective = np.where(rows, residual, 0.0).sum(axis=1)
     target_norm = np.where(rows, np.abs(y), 0.0).sum(axis=1)
-    return SolveResult(coefficients=coefficients, objective=objective,
-                       relative_residual=relative_residual(objective, target_norm),
-                       iterations=np.asarray(iterations, np.int64), solver=solver)
+    return SolveResult(
+        coefficients=coefficients,
+        objective=objective,
+        relative_residual=relative_residual(objective, target_norm),
+        iterations=np.asarray(iterations, np.int64),
+        solver=solver,
+    )
 
 
-def solve_each_on_host(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray | None,
-                       solve_one: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]], solver: str,
-                       fallback: str) -> SolveResult:
+def solve_each_on_host(
+    basis: np.ndarray,
+    targets: np.ndarray,
+    mask: np.ndarray | None,
+    solve_one: Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, int]],
+    solver: str,
+    fallback: str,
+) -> SolveResult:
     """Run a host solver dataset by dataset in float64 and package the result.
 
     Args:
@@ -118,8 +128,9 @@ def solve_each_on_host(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray 
     return host_result(G, y, rows, coefficients, iterations, solver)
 
 
-def device_result(prediction: jax.Array, y: jax.Array, rows: jax.Array, coefficients: jax.Array,
-                  iterations: int, solver: str) -> SolveResult:
+def device_result(
+    prediction: jax.Array, y: jax.Array, rows: jax.Array, coefficients: jax.Array, iterations: int, solver: str
+) -> SolveResult:
     """Package on-device coefficients with diagnostics computed in their dtype (jit-compatible).
 
     Args:
@@ -130,6 +141,10 @@ def device_result(prediction: jax.Array, y: jax.Array, rows: jax.Array, coeffici
     """
     objective = jnp.sum(jnp.where(rows, jnp.abs(y - prediction), 0.0), axis=1)
     target_norm = jnp.sum(jnp.where(rows, jnp.abs(y), 0.0), axis=1)
-    return SolveResult(coefficients=coefficients, objective=objective,
-                       relative_residual=relative_residual(objective, target_norm),
-                       iterations=jnp.full(coefficients.shape[:1], iterations, jnp.int32), solver=solver)
+    return SolveResult(
+        coefficients=coefficients,
+        objective=objective,
+        relative_residual=relative_residual(objective, target_norm),
+        iterations=jnp.full(coefficients.shape[:1], iterations, jnp.int32),
+        solver=solver,
+    )

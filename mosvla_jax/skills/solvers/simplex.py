@@ -42,8 +42,9 @@ def _null_rows(gram: jax.Array, rows: int) -> jax.Array:
     return jnp.where(null[:, None], pins, 0.0)
 
 
-def finish_at_vertex(G: jax.Array, y: jax.Array, a: jax.Array, gram: jax.Array,
-                     max_pivots: int) -> tuple[jax.Array, jax.Array]:
+def finish_at_vertex(
+    G: jax.Array, y: jax.Array, a: jax.Array, gram: jax.Array, max_pivots: int
+) -> tuple[jax.Array, jax.Array]:
     """Improve an approximate L1 solution of one dataset by at most `max_pivots` simplex pivots.
 
     Args:
@@ -104,8 +105,13 @@ def finish_at_vertex(G: jax.Array, y: jax.Array, a: jax.Array, gram: jax.Array,
         change = jnp.sum(jnp.abs(rw_new)) - jnp.sum(jnp.abs(rw)) + s * (outer @ direction)
         scale = jnp.sum(jnp.abs(rw)) + jnp.abs(outer @ a) + 1e-30
         take = ~optimal & jnp.any(present) & jnp.isfinite(change) & (change <= PROGRESS_TOL * scale)
-        return (jnp.where(take, a + s * direction, a), jnp.where(take, rw_new, rw),
-                jnp.where(take, B.at[leave].set(enter), B), ~take, count + 1)
+        return (
+            jnp.where(take, a + s * direction, a),
+            jnp.where(take, rw_new, rw),
+            jnp.where(take, B.at[leave].set(enter), B),
+            ~take,
+            count + 1,
+        )
 
     state = (vertex, rw, B.astype(jnp.int32), ~usable, jnp.zeros((), jnp.int32))
     a_end, _, _, _, count = jax.lax.while_loop(lambda s: ~s[3] & (s[4] < max_pivots), pivot, state)

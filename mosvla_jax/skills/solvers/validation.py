@@ -36,17 +36,21 @@ def check_shapes(basis: Any, targets: Any, mask: Any = None, warm_start: Any = N
         raise InvalidInputError(f"basis must have shape (datasets, m, k, d_a); got {tuple(basis.shape)}")
     datasets, m, k, d_a = basis.shape
     if min(datasets, m, k, d_a) == 0:
-        raise InvalidInputError(f"basis has an empty axis: {tuple(basis.shape)} = (datasets, m, k, d_a); "
-                                "a fit needs at least one dataset, sample, basis function and action dim")
+        raise InvalidInputError(
+            f"basis has an empty axis: {tuple(basis.shape)} = (datasets, m, k, d_a); "
+            "a fit needs at least one dataset, sample, basis function and action dim"
+        )
     if tuple(targets.shape) != (datasets, m, d_a):
-        raise InvalidInputError(f"targets must have shape (datasets, m, d_a) = {(datasets, m, d_a)} to match "
-                                f"basis {tuple(basis.shape)}; got {tuple(targets.shape)}")
+        raise InvalidInputError(
+            f"targets must have shape (datasets, m, d_a) = {(datasets, m, d_a)} to match "
+            f"basis {tuple(basis.shape)}; got {tuple(targets.shape)}"
+        )
     if mask is not None and tuple(mask.shape) != (datasets, m):
-        raise InvalidInputError(f"mask must have shape (datasets, m) = {(datasets, m)}; "
-                                f"got {tuple(mask.shape)}")
+        raise InvalidInputError(f"mask must have shape (datasets, m) = {(datasets, m)}; got {tuple(mask.shape)}")
     if warm_start is not None and tuple(warm_start.shape) != (datasets, k):
-        raise InvalidInputError(f"warm_start must have shape (datasets, k) = {(datasets, k)}; "
-                                f"got {tuple(warm_start.shape)}")
+        raise InvalidInputError(
+            f"warm_start must have shape (datasets, k) = {(datasets, k)}; got {tuple(warm_start.shape)}"
+        )
     _check_numeric("basis", basis)
     _check_numeric("targets", targets)
     if warm_start is not None:
@@ -82,17 +86,23 @@ def check_values(basis: Any, targets: Any, mask: Any = None, warm_start: Any = N
     bad_basis, bad_targets, valid = (np.asarray(f) for f in flags)
     empty = np.flatnonzero(~valid.any(axis=1))
     if empty.size:
-        raise InvalidInputError(f"mask selects no samples for dataset {int(empty[0])}; every dataset "
-                                "needs at least one valid sample to fit its coefficients")
+        raise InvalidInputError(
+            f"mask selects no samples for dataset {int(empty[0])}; every dataset "
+            "needs at least one valid sample to fit its coefficients"
+        )
     for name, bad in (("basis", bad_basis), ("targets", bad_targets)):
         datasets = np.flatnonzero(bad.any(axis=1))
         if datasets.size:
             d = int(datasets[0])
             sample = int(np.flatnonzero(bad[d])[0])
-            raise InvalidInputError(f"{name} contains NaN or inf in dataset {d} (first at sample {sample}); "
-                                    f"fix the {name} or mask those samples out")
+            raise InvalidInputError(
+                f"{name} contains NaN or inf in dataset {d} (first at sample {sample}); "
+                f"fix the {name} or mask those samples out"
+            )
     if warm_start is not None:
         bad_datasets = np.flatnonzero(~np.isfinite(np.asarray(warm_start)).all(axis=1))
         if bad_datasets.size:
-            raise InvalidInputError(f"warm_start contains NaN or inf in dataset {int(bad_datasets[0])}; "
-                                    "pass finite coefficients or warm_start=None")
+            raise InvalidInputError(
+                f"warm_start contains NaN or inf in dataset {int(bad_datasets[0])}; "
+                "pass finite coefficients or warm_start=None"
+            )

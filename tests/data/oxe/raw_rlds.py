@@ -55,14 +55,18 @@ def _skip_image_decoding(value):
 def rlds_steps(steps: dict, T: int) -> dict:
     """`steps` (a tree of per-step values, leading axis T) with the RLDS flags, reward and discount added."""
     flags = {
-        "is_first": np.arange(T) == 0, "is_last": np.arange(T) == T - 1, "is_terminal": np.arange(T) == T - 1,
-        "reward": (np.arange(T) == T - 1).astype(np.float32), "discount": np.ones(T, np.float32),
+        "is_first": np.arange(T) == 0,
+        "is_last": np.arange(T) == T - 1,
+        "is_terminal": np.arange(T) == T - 1,
+        "reward": (np.arange(T) == T - 1).astype(np.float32),
+        "discount": np.ones(T, np.float32),
     }
     return {**flags, **steps}
 
 
-def write_rlds(root: Path, name: str, steps: dict, T: int, metadata: dict | None = None,
-               version: str = "0.1.0") -> Path:
+def write_rlds(
+    root: Path, name: str, steps: dict, T: int, metadata: dict | None = None, version: str = "0.1.0"
+) -> Path:
     """Write a one-episode RLDS dataset `root/name/version` (split "train") whose steps have the layout of
     `steps` (numpy (T, ...) arrays, lists of T strings, Img markers, nested dicts) plus the RLDS flags."""
     tree = rlds_steps(steps, T)
@@ -72,8 +76,13 @@ def write_rlds(root: Path, name: str, steps: dict, T: int, metadata: dict | None
         spec["episode_metadata"] = tfds.features.FeaturesDict({k: tfds.features.Text() for k in metadata})
         episode["episode_metadata"] = metadata
     builder = tfds.dataset_builders.AdhocBuilder(
-        name=name, version=version, features=tfds.features.FeaturesDict(spec),
-        split_datasets={"train": [("episode_0", episode)]}, data_dir=str(root), disable_shuffling=True)
+        name=name,
+        version=version,
+        features=tfds.features.FeaturesDict(spec),
+        split_datasets={"train": [("episode_0", episode)]},
+        data_dir=str(root),
+        disable_shuffling=True,
+    )
     with contextlib.redirect_stdout(io.StringIO()):
         builder.download_and_prepare()
     return root / name / version
@@ -101,6 +110,7 @@ def pixel_codes(encoded: np.ndarray) -> list[int]:
     codes = []
     for png in encoded:
         image = tf.io.decode_png(png).numpy()
-        assert image.shape == (IMAGE_SIDE, IMAGE_SIDE, 3) and (image == image.flat[0]).all()
+        assert image.shape == (IMAGE_SIDE, IMAGE_SIDE, 3)
+        assert (image == image.flat[0]).all()
         codes.append(int(image.flat[0]))
     return codes

@@ -21,8 +21,9 @@ UNSUPPORTED = {"berkeley_mvp_converted_externally_to_rlds"}
 def written(tmp_path_factory) -> dict:
     """Every case's raw dataset, written once for the module: {name: path of the TFDS build}."""
     root = tmp_path_factory.mktemp("oxe_raw")
-    return {name: write_rlds(root, name, case.steps, case.T, case.metadata, case.version)
-            for name, case in CASES.items()}
+    return {
+        name: write_rlds(root, name, case.steps, case.T, case.metadata, case.version) for name, case in CASES.items()
+    }
 
 
 def test_every_registered_dataset_has_a_case():
@@ -36,9 +37,11 @@ def test_standardizes_real_rlds_in_graph_mode(name, written):
     (out,) = list(ds.as_numpy_iterator())
     assert set(out) == {"image", "action", "instruction", "proprio", "dataset_name"}
     n = len(case.action)
-    assert out["action"].dtype == np.float32 and out["action"].shape == (n, 7)
+    assert out["action"].dtype == np.float32
+    assert out["action"].shape == (n, 7)
     np.testing.assert_allclose(out["action"], case.action, rtol=1e-5, atol=1e-6)
-    assert out["proprio"].dtype == np.float32 and out["proprio"].shape == case.proprio.shape
+    assert out["proprio"].dtype == np.float32
+    assert out["proprio"].shape == case.proprio.shape
     np.testing.assert_allclose(out["proprio"], case.proprio, rtol=1e-5, atol=1e-6)
     assert [s.decode("utf-8") for s in out["instruction"]] == [case.instruction] * n
     assert list(out["dataset_name"]) == [name.encode()] * n
@@ -56,15 +59,21 @@ def test_unknown_dataset_lists_the_known_ones():
 def test_joint_pos_dataset_is_refused():
     with pytest.raises(InvalidInputError, match="skips"):
         spec_for("berkeley_mvp_converted_externally_to_rlds")
-    traj = {"observation": {"pose": tf.zeros([3, 7]), "gripper": tf.zeros([3, 1])}, "action": tf.zeros([3, 7]),
-            "language_instruction": tf.fill([3], "x")}
+    traj = {
+        "observation": {"pose": tf.zeros([3, 7]), "gripper": tf.zeros([3, 1])},
+        "action": tf.zeros([3, 7]),
+        "language_instruction": tf.fill([3], "x"),
+    }
     with pytest.raises(InvalidInputError, match="JOINT_POS"):
         standardize_trajectory(traj, SPECS["berkeley_mvp_converted_externally_to_rlds"])
 
 
 def test_missing_field_names_the_dataset_and_the_field():
-    traj = {"observation": {"image": tf.fill([3], "")}, "action": tf.zeros([3, 7]),
-            "language_instruction": tf.fill([3], "x")}
+    traj = {
+        "observation": {"image": tf.fill([3], "")},
+        "action": tf.zeros([3, 7]),
+        "language_instruction": tf.fill([3], "x"),
+    }
     with pytest.raises(InvalidInputError, match="austin_buds.*'state'"):
         standardize_trajectory(traj, spec_for("austin_buds_dataset_converted_externally_to_rlds"))
 
@@ -73,8 +82,13 @@ def test_eager_call_matches():
     """The same function runs eagerly (no tf.data): Bridge on a hand-made 4-step trajectory."""
     state = tf.constant([[0.0] * 7, [1.0] * 7, [3.0] * 7, [6.0] * 7])
     action = tf.constant([[0.0] * 7, [0.0] * 6 + [1.0], [0.0] * 6 + [0.0], [0.0] * 6 + [1.0]])
-    traj = {"observation": {"image_0": tf.constant([b"a", b"b", b"c", b"d"]), "state": state}, "action": action,
-            "language_instruction": tf.fill([4], "Go"), "episode_metadata": {"id": tf.constant(3)}}
+    traj = {
+        "observation": {"image_0": tf.constant([b"a", b"b", b"c", b"d"]), "state": state},
+        "action": action,
+        "language_instruction": tf.fill([4], "Go"),
+        "episode_metadata": {"id": tf.constant(3)},
+    }
     out = standardize_trajectory(traj, spec_for("bridge_orig"))
     np.testing.assert_allclose(out["action"].numpy(), [[2.0] * 6 + [1.0], [3.0] * 6 + [0.0]])
-    assert list(out["image"].numpy()) == [b"b", b"c"] and list(out["instruction"].numpy()) == [b"go", b"go"]
+    assert list(out["image"].numpy()) == [b"b", b"c"]
+    assert list(out["instruction"].numpy()) == [b"go", b"go"]

@@ -61,8 +61,9 @@ def test_rel2abs_hand_cases():
 
 def test_binarize_hand_cases():
     # 0.5 takes the next decided value (0.97 -> 1); 0.3 and 0.2 take 0; trailing 0.6 and 0.7 take the last raw 0.7
-    assert np.allclose(run_graph(binarize_gripper_actions, [1.0, 0.5, 0.97, 0.3, 0.2, 0.01, 0.6, 0.7]),
-                       [1, 1, 1, 0, 0, 0, 0.7, 0.7])
+    assert np.allclose(
+        run_graph(binarize_gripper_actions, [1.0, 0.5, 0.97, 0.3, 0.2, 0.01, 0.6, 0.7]), [1, 1, 1, 0, 0, 0, 0.7, 0.7]
+    )
     assert run_graph(binarize_gripper_actions, []) == []
 
 
@@ -90,7 +91,8 @@ def test_invert_is_an_involution_and_clip_bounds(values):
     x = tf.constant(values, tf.float32)
     np.testing.assert_allclose(invert_gripper_actions(invert_gripper_actions(x)).numpy(), values, atol=1e-6)
     clipped = clip_gripper_actions(x).numpy()
-    assert clipped.min() >= 0 and clipped.max() <= 1
+    assert clipped.min() >= 0
+    assert clipped.max() <= 1
     np.testing.assert_allclose(invert_gripper_actions(x).numpy(), 1 - np.float32(values), atol=1e-6)
 
 
@@ -120,12 +122,16 @@ def test_quaternion_to_euler_known_values_and_gimbal_lock():
 
 def test_magic_soup_plus_weights_match_the_table():
     soup = MIXTURES["oxe_magic_soup_plus"]
-    assert len(soup) == 27 and len({n for n, _ in soup}) == 27
-    assert soup[0] == ("fractal20220817_data", 0.54087122203) and soup[-1] == ("droid", 0.06)
+    assert len(soup) == 27
+    assert len({n for n, _ in soup}) == 27
+    assert soup[0] == ("fractal20220817_data", 0.54087122203)
+    assert soup[-1] == ("droid", 0.06)
     assert math.isclose(sum(w for _, w in soup), 31.03497585143, rel_tol=1e-12)
     minus = dict(MIXTURES["oxe_magic_soup_plus_minus"])
-    assert len(minus) == 25 and minus["fractal20220817_data"] == 1.0
-    assert "droid" not in minus and "language_table" not in minus
+    assert len(minus) == 25
+    assert minus["fractal20220817_data"] == 1.0
+    assert "droid" not in minus
+    assert "language_table" not in minus
     assert all(minus[n] == w for n, w in soup if n not in ("fractal20220817_data", "droid", "language_table"))
 
 

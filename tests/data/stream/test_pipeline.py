@@ -27,8 +27,14 @@ def tokenizer(data_dir: Path) -> Tokenizer:
 
 
 def _config(data_dir: Path, **overrides) -> StreamConfig:
-    base = StreamConfig(data_dir=str(data_dir), datasets=((LABS[0], 1.0), (LABS[1], 3.0)), image_size=32,
-                        batch_size=32, shuffle_buffer=512, seed=3)
+    base = StreamConfig(
+        data_dir=str(data_dir),
+        datasets=((LABS[0], 1.0), (LABS[1], 3.0)),
+        image_size=32,
+        batch_size=32,
+        shuffle_buffer=512,
+        seed=3,
+    )
     return dataclasses.replace(base, **overrides)
 
 
@@ -39,15 +45,19 @@ def test_batches_have_the_model_structure_and_follow_the_mixture(data_dir: Path,
     iterator = BatchIterator(mixture, tokenizer, max_tokens=32)
     batches = [next(iterator) for _ in range(12)]
     b = batches[0]
-    assert b["images"].shape == (32, 32, 32, 3) and b["images"].dtype == np.uint8
-    assert b["tokens"].shape == (32, 32) and b["token_mask"][:, 0].all()
+    assert b["images"].shape == (32, 32, 32, 3)
+    assert b["images"].dtype == np.uint8
+    assert b["tokens"].shape == (32, 32)
+    assert b["token_mask"][:, 0].all()
     assert (b["tokens"][:, 0] == tokenizer.bos_id).all()
-    assert b["actions"].shape == (32, 7) and b["proprio"].shape == (32, 8)
+    assert b["actions"].shape == (32, 7)
+    assert b["proprio"].shape == (32, 8)
     ids = np.concatenate([x["dataset_id"] for x in batches])
     share = np.mean(ids == 1)
     assert abs(share - mixture.probabilities[1]) < 0.1  # 384 draws: a 4-sigma band is ~0.09
     actions = np.concatenate([x["actions"] for x in batches])
-    assert np.all(np.abs(actions[:, :6]) <= 1.0) and set(np.unique(actions[:, 6])) <= {0.0, 1.0}
+    assert np.all(np.abs(actions[:, :6]) <= 1.0)
+    assert set(np.unique(actions[:, 6])) <= {0.0, 1.0}
 
 
 def test_same_seed_same_batches_other_seed_other_batches(data_dir: Path, tokenizer: Tokenizer) -> None:
@@ -61,12 +71,14 @@ def test_same_seed_same_batches_other_seed_other_batches(data_dir: Path, tokeniz
     assert not np.array_equal(a["actions"], c["actions"])
     augmented = first(3, augment=True)
     np.testing.assert_array_equal(augmented["actions"], a["actions"])  # same frames, other pixels
-    assert augmented["images"].shape == a["images"].shape and not np.array_equal(augmented["images"], a["images"])
+    assert augmented["images"].shape == a["images"].shape
+    assert not np.array_equal(augmented["images"], a["images"])
 
 
 @pytest.mark.parametrize("augment", [False, True])
-def test_a_stream_started_at_a_batch_continues_the_uninterrupted_one(data_dir: Path, tokenizer: Tokenizer,
-                                                                     augment: bool) -> None:
+def test_a_stream_started_at_a_batch_continues_the_uninterrupted_one(
+    data_dir: Path, tokenizer: Tokenizer, augment: bool
+) -> None:
     """start_batch drops the earlier frames before decoding (and advances the augmentation seeds): the batches
     from there on are those of a stream read from the start."""
     cfg = _config(data_dir, augment=augment)
@@ -94,8 +106,9 @@ def test_with_skipping_a_stream_started_at_a_batch_skips_whole_batches(tmp_path:
 
 def test_val_split_is_read_once_in_order(data_dir: Path, tokenizer: Tokenizer) -> None:
     cfg = _config(data_dir, datasets=((LABS[0], 1.0),), batch_size=64)
-    frames = sum(len(b["actions"]) for b in BatchIterator(build_mixture(cfg, split="val", progress=False),
-                                                           tokenizer, 32))
+    frames = sum(
+        len(b["actions"]) for b in BatchIterator(build_mixture(cfg, split="val", progress=False), tokenizer, 32)
+    )
     episodes = list(read_trajectories(data_dir, LABS[0], "val")[0].as_numpy_iterator())
     assert frames == sum(len(e["action"]) for e in episodes)
 
@@ -108,17 +121,20 @@ def test_processes_read_disjoint_shards_that_cover_the_split(data_dir: Path) -> 
     everything = actions(0, 1)
     parts = [actions(i, 3) for i in range(3)]
     assert sorted(sum(parts, [])) == sorted(everything)
-    assert all(parts) and not set(parts[0]) & set(parts[1])
+    assert all(parts)
+    assert not set(parts[0]) & set(parts[1])
 
 
 def test_statistics_are_cached_under_a_key_of_data_and_standardisation(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setattr(stream_statistics, "USER_CACHE", tmp_path / "user_cache")
     rng = np.random.default_rng(0)
-    write_dataset(tmp_path, "lab_a", {"train": [episode(rng.uniform(-1, 1, (6, 7)), "push it", seed=i)
-                                                for i in range(3)]})
+    write_dataset(
+        tmp_path, "lab_a", {"train": [episode(rng.uniform(-1, 1, (6, 7)), "push it", seed=i) for i in range(3)]}
+    )
     cfg = StreamConfig(data_dir=str(tmp_path), datasets=(("lab_a", 1.0),), image_size=8, batch_size=4)
     stats = dataset_statistics(cfg, "lab_a", progress=False)
-    assert stats["num_transitions"] == 18 and stats["num_trajectories"] == 3
+    assert stats["num_transitions"] == 18
+    assert stats["num_trajectories"] == 3
     cached = list((tmp_path / "lab_a" / "1.0.0").glob("dataset_statistics_*.json"))
     assert len(cached) == 1
     # a second call reads the file (proved by editing it), a changed standardisation computes anew
@@ -137,13 +153,25 @@ def _bad_datasets(root: Path) -> StreamConfig:
     good = np.tile(np.array([[0.1, -0.1, 0.0, 0.0, 0.0, 0.0, 1.0]], np.float32), (5, 1))
     nan = good.copy()
     nan[2, 1] = np.nan
-    write_dataset(root, "lab_bad", {"train": [episode(good, "pick", seed=0), episode(nan, "pick", seed=1),
-                                              episode(good, "", seed=2)]})
-    write_dataset(root, "lab_small_images", {"train": [episode(good, "pick", image_side=6, seed=3),
-                                                       episode(good, "pick", image_side=8, seed=4)]},
-                  image_shape=(None, None, 3), declare_image_shape=(8, 8, 3))
-    return StreamConfig(data_dir=str(root), datasets=(("lab_bad", 1.0), ("lab_small_images", 1.0)),
-                        image_size=8, batch_size=2, shuffle_buffer=8)
+    write_dataset(
+        root,
+        "lab_bad",
+        {"train": [episode(good, "pick", seed=0), episode(nan, "pick", seed=1), episode(good, "", seed=2)]},
+    )
+    write_dataset(
+        root,
+        "lab_small_images",
+        {"train": [episode(good, "pick", image_side=6, seed=3), episode(good, "pick", image_side=8, seed=4)]},
+        image_shape=(None, None, 3),
+        declare_image_shape=(8, 8, 3),
+    )
+    return StreamConfig(
+        data_dir=str(root),
+        datasets=(("lab_bad", 1.0), ("lab_small_images", 1.0)),
+        image_size=8,
+        batch_size=2,
+        shuffle_buffer=8,
+    )
 
 
 def test_bad_data_raises_one_clear_error(tmp_path: Path, tokenizer: Tokenizer) -> None:
@@ -219,16 +247,23 @@ def test_droid_exterior_views_swap_in_half_the_trajectories() -> None:
     from mosvla_jax.data.tf_setup import tf
 
     n = 200
-    trajectories = tf.data.Dataset.from_tensor_slices({"observation": {
-        "exterior_image_1_left": np.asarray([[b"one"] * 3] * n),
-        "exterior_image_2_left": np.asarray([[b"two"] * 3] * n),
-        "wrist_image_left": np.asarray([[b"wrist"] * 3] * n)}})
+    trajectories = tf.data.Dataset.from_tensor_slices(
+        {
+            "observation": {
+                "exterior_image_1_left": np.asarray([[b"one"] * 3] * n),
+                "exterior_image_2_left": np.asarray([[b"two"] * 3] * n),
+                "wrist_image_left": np.asarray([[b"wrist"] * 3] * n),
+            }
+        }
+    )
     out = list(swap_exterior_views(trajectories, seed=0).as_numpy_iterator())
     primary = np.asarray([t["observation"]["exterior_image_1_left"][0] for t in out])
     assert 0.35 < np.mean(primary == b"two") < 0.65  # 200 fair coins: 4.2 sigma band
     for t in out:
         views = {t["observation"]["exterior_image_1_left"][0], t["observation"]["exterior_image_2_left"][0]}
-        assert views == {b"one", b"two"} and len(set(t["observation"]["exterior_image_1_left"])) == 1
-    again = [t["observation"]["exterior_image_1_left"][0]
-             for t in swap_exterior_views(trajectories, 0).as_numpy_iterator()]
+        assert views == {b"one", b"two"}
+        assert len(set(t["observation"]["exterior_image_1_left"])) == 1
+    again = [
+        t["observation"]["exterior_image_1_left"][0] for t in swap_exterior_views(trajectories, 0).as_numpy_iterator()
+    ]
     assert list(primary) == again
