@@ -32,7 +32,7 @@ venv: $(VENV)/.installed
 venv-test: $(VENV)/.installed-test
 
 data: venv
-	$(PY) -m mosvla_jax.data.generate --config $(CONFIG)
+	$(PY) -m mosvla_jax.data.world.generate --config $(CONFIG)
 
 train: data
 	$(PY) train.py --config $(CONFIG):mos_vla --config.workdir=$(RUNS)/mos_vla

@@ -11,14 +11,13 @@ run are in benchmarks/README.md, "Basis ablations".
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 import tempfile
 import time
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
+from benchmarks.common import RESULTS_DIR, comma_separated, write_json
 from configs.tiny import get_config
 
 ONE_LAB = ("lab_rot000_g10",)
@@ -211,15 +210,15 @@ def variant_config(name: str, steps: int, workdir: str):
 
 def main() -> None:
     """Run the chosen variants one after another; print the table and write the JSON."""
-    from mosvla_jax.data.generate import generate_default_dataset
+    from mosvla_jax.data.world.generate import generate_default_dataset
     from mosvla_jax.training.loop import train
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--variants", default=",".join(VARIANTS), help="comma-separated names of VARIANTS")
     parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--output", default=str(Path(__file__).parent / "results" / "basis_ablation.json"))
+    parser.add_argument("--output", default=str(RESULTS_DIR / "basis_ablation.json"))
     args = parser.parse_args()
-    names = args.variants.split(",")
+    names = comma_separated(args.variants)
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         raise SystemExit(f"error: unknown variants {unknown}; choose from {list(VARIANTS)}")
@@ -243,9 +242,7 @@ def main() -> None:
         at = dict(r["l1"])
         cells = [f"{at[s]:.3f}" if s in at else "" for s in steps]
         print(f"| {name} | " + " | ".join(cells) + f" | {r['seconds']:.0f} | {r['calibration_seconds']:.0f} |")
-    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.output).write_text(json.dumps(results, indent=1))
-    print(f"wrote {args.output}")
+    write_json(args.output, results, indent=1)
 
 
 if __name__ == "__main__":

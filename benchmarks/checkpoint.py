@@ -12,10 +12,10 @@ metadata JSON, as the training loop does:
   - restore: `checkpoints.restore` into the abstract state (what a resumed run does), arrays on the device.
 Each figure is the median of --repeats saves of distinct steps (the manager keeps the last 2, as training
 does). Also recorded: parameter and state bytes, the bytes on disk of one checkpoint, and the load the machine
-had (`benchmarks.backbone.contention`). Checkpoints go to a temporary folder under --dir (default: the system's
+had (`benchmarks.cpu_contention.contention`). Checkpoints go to a temporary folder under --dir (default: the system's
 temporary folder), removed at the end.
 
-Models: "tiny" (configs/tiny.py, 0.3 M parameters), "small" (`benchmarks.backbone.small_config`, 6 M), and
+Models: "tiny" (configs/tiny.py, 0.3 M parameters), "small" (`benchmarks.model_configs.small_config`, 6 M), and
 "medium": small with a Llama of width 1024, depth 8, SwiGLU 2752 (about 0.1 B parameters, 1.3 GB of state).
 
 Prints a table and writes benchmarks/results/checkpoint.json (--output).
@@ -24,9 +24,6 @@ Prints a table and writes benchmarks/results/checkpoint.json (--output).
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import shutil
 import statistics
 import sys
@@ -36,33 +33,31 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `benchmarks` and `configs` are top-level folders of the repository
-    sys.path.insert(0, str(ROOT))
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from ml_collections import ConfigDict  # noqa: E402
+import jax
+import numpy as np
+from ml_collections import ConfigDict
 
-from benchmarks.backbone import contention, small_config  # noqa: E402
-from configs import tiny  # noqa: E402
-from mosvla_jax.training import checkpoints  # noqa: E402
-from mosvla_jax.training.state import abstract_train_state, create_train_state  # noqa: E402
+from benchmarks.common import MB, RESULTS_DIR, comma_separated, directory_bytes, machine_info, write_json
+from benchmarks.cpu_contention import contention
+from benchmarks.model_configs import small_config, tiny_config
+from mosvla_jax.training import checkpoints
+from mosvla_jax.training.state import abstract_train_state, create_train_state
 
-RESULTS = ROOT / "benchmarks" / "results" / "checkpoint.json"
-MB = 1e6
+RESULTS = RESULTS_DIR / "checkpoint.json"
 
 
 def medium_config() -> ConfigDict:
-    """backbone.py's small config with a larger Llama (width 1024, depth 8, 8 heads, SwiGLU 2752)."""
+    """`small_config()` with a larger Llama (width 1024, depth 8, 8 heads, SwiGLU 2752)."""
     c = small_config()
     c.model.llm.update(width=1024, depth=8, heads=8, kv_heads=8, mlp_dim=2752)
     return c
 
 
 MODELS: dict[str, Callable[[], ConfigDict]] = {
-    "tiny": lambda: tiny.get_config("mos_vla"),
+    "tiny": tiny_config,
     "small": small_config,
     "medium": medium_config,
 }
@@ -70,10 +65,6 @@ MODELS: dict[str, Callable[[], ConfigDict]] = {
 
 def _tree_bytes(tree: Any) -> int:
     return int(sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(tree)))
-
-
-def _disk_bytes(folder: Path) -> int:
-    return sum(p.stat().st_size for p in folder.rglob("*") if p.is_file())
 
 
 def _like_trained(state: Any, seed: int = 0) -> Any:
@@ -122,7 +113,7 @@ def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
                 restored, _, _ = checkpoints.restore(manager, manager.latest_step(), abstract)
                 jax.block_until_ready(restored)
                 samples["restore_s"].append(time.perf_counter() - start)
-            disk = _disk_bytes(checkpoints.checkpoint_dir(workdir) / str(manager.latest_step()))
+            disk = directory_bytes(checkpoints.checkpoint_dir(workdir) / str(manager.latest_step()))
         manager.close()
     params = int(sum(x.size for x in jax.tree.leaves(state[0])))  # entry 0: the model; 1: the optimizer
     return {
@@ -159,13 +150,13 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--dir", default=tempfile.gettempdir(), help="where the temporary checkpoints go")
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    models = [m.strip() for m in args.models.split(",") if m.strip()]
+    models = comma_separated(args.models)
     unknown = sorted(set(models) - set(MODELS))
     if unknown:
         parser.error(f"unknown --models {unknown}; choose from {sorted(MODELS)}")
     if args.repeats < 1:
         parser.error("--repeats must be at least 1")
-    rows, machine = {}, {"cpu_count": os.cpu_count(), "platform": platform.platform(), "contention": {}}
+    rows, machine = {}, {**machine_info(), "contention": {}}
     scratch = Path(tempfile.mkdtemp(prefix="mosvla_checkpoint_benchmark_", dir=args.dir))
     try:
         for name in models:
@@ -178,10 +169,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         shutil.rmtree(scratch, ignore_errors=True)
     print_table(rows)
     result = {"models": rows, "repeats": args.repeats, "jax": jax.__version__, "machine": machine}
-    output = Path(args.output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(result, indent=2))
-    print(f"\nwrote {output}")
+    write_json(args.output, result)
     return result
 
 

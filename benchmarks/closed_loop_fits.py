@@ -19,17 +19,16 @@ float}, "mean_success": float, "val_l1": float, "failures": {task: {mode: count}
 from __future__ import annotations
 
 import argparse
-import json
-import sys
 from pathlib import Path
+
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
-
-from mosvla_jax.data.scene import (  # noqa: E402
+from benchmarks.common import IN_SPAN, RESULTS_DIR, comma_separated, write_json
+from mosvla_jax.data.loading import load_split, load_tokenizer
+from mosvla_jax.data.world.scene import (
     GRASP_HEIGHT_TOLERANCE,
     GRASP_RADIUS,
     LIFT_SUCCESS_HEIGHT,
@@ -41,19 +40,17 @@ from mosvla_jax.data.scene import (  # noqa: E402
     WorldState,
     task_name,
 )
-from mosvla_jax.evaluation.adaptation import FITS, CalibrationSet  # noqa: E402
-from mosvla_jax.evaluation.closed_loop_eval import (  # noqa: E402
+from mosvla_jax.evaluation.adaptation import FITS, CalibrationSet
+from mosvla_jax.evaluation.closed_loop_eval import (
     closed_loop_demo_draws,
     closed_loop_for_lab,
     episode_alphas,
     model_policy,
     run_lab,
 )
-from mosvla_jax.evaluation.l1_table import LabBasis, adapt  # noqa: E402
-from mosvla_jax.evaluation.trained_run import load_trained_run  # noqa: E402
-from mosvla_jax.training.lab_data import load_split, load_tokenizer  # noqa: E402
+from mosvla_jax.evaluation.l1_table import LabBasis, adapt
+from mosvla_jax.evaluation.trained_run import load_trained_run
 
-IN_SPAN = ("heldout_rot45", "heldout_rot135_inverted")
 DEFAULT_VARIANTS = (
     "lad:one_shot",
     "lad_prior:one_shot",
@@ -225,11 +222,11 @@ def main() -> None:
         "--prior_weight", type=float, default=None, help="the pull of lad_prior and lad_span_prior (default: the run's)"
     )
     parser.add_argument("--failures", action="store_true", help="also count why the failed episodes failed")
-    parser.add_argument("--output", default=str(ROOT / "benchmarks" / "results" / "closed_loop_fits.json"))
+    parser.add_argument("--output", default=str(RESULTS_DIR / "closed_loop_fits.json"))
     args = parser.parse_args()
-    variants = [parse_variant(v) for v in args.variants.split(",")]
+    variants = [parse_variant(v) for v in comma_separated(args.variants)]
     results = closed_loop_by_fit(
-        args.workdir, args.labs.split(","), variants, failures=args.failures, prior_weight=args.prior_weight
+        args.workdir, comma_separated(args.labs), variants, failures=args.failures, prior_weight=args.prior_weight
     )
     tasks = [task_name(t) for t in range(len(TASKS))]
     print("| lab | fit | calibration | " + " | ".join(tasks) + " | mean | val L1 |")
@@ -249,10 +246,7 @@ def main() -> None:
                     if r["failures"].get(t)
                 )
                 print(f"  {name} {key}: {parts or 'none'}")
-    out = Path(args.output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(results, indent=1))
-    print(f"wrote {out}")
+    write_json(args.output, results, indent=1)
 
 
 if __name__ == "__main__":

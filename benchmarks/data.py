@@ -9,7 +9,7 @@ A. Pipeline: the streaming training pipeline (`build_mixture(cfg, split="train")
    - "bridge": the real BridgeData V2 sample (`bridge_dataset` in --bridge_dir, default ../shared/data/rlds
      beside the repository; the row is skipped with a message when the folder is absent), and
    - "generated": the generated default dataset (--generated_dir, default data/generated; generated with
-     `python -m mosvla_jax.data.generate --config configs/tiny.py` when the default folder is missing), all
+     `python -m mosvla_jax.data.world.generate --config configs/tiny.py` when the default folder is missing), all
      training labs of configs/tiny.py as one mixture with weights 1.
    Statistics go to a temporary cache folder (`StreamConfig.statistics_cache`), never next to the data. They are
    computed first and timed on their own ("statistics", cold cache); then "first batch" is build_mixture (warm
@@ -22,9 +22,9 @@ A. Pipeline: the streaming training pipeline (`build_mixture(cfg, split="train")
    reads and larger JPEGs).
    Both use the generated dataset's sentencepiece tokenizer (Bridge brings none; Llama-2's is not here). Bridge
    prompts are padded to 160 tokens (byte fallback makes them long), the generated ones to 32.
-B. Train steps: configs/tiny.py's MoS-VLA and backbone.py's `small_config()` at the model image sizes those
+B. Train steps: configs/tiny.py's MoS-VLA and `benchmarks.model_configs.small_config()` at the model image sizes those
    configs use (32 and 64 pixels; the pipeline of A resizes to --image_size instead, a larger and so dearer
-   resize), timed by `benchmarks.backbone.model_throughput` (the project's own train step on random inputs,
+   resize), timed by `benchmarks.model_throughput.model_throughput` (the project's own train step on random inputs,
    compile excluded, median of --steps calls after 2 warm-up calls), and "small_224": the small config at 224 x 224
    with OpenVLA's patch 14 (256 patches per ViT, 1 + 256 + 31 + 7 = 295 decoder tokens; patch 8 would give 784
    patches and 823 decoder tokens, minutes per step on this CPU) over --steps_224 calls.
@@ -35,7 +35,7 @@ D. Resume: how a resumed run reaches step N of the stream (generated labs, --ima
    first batch (frames before N are sampled and shuffled again, but not decoded); both include building the
    mixture with warm statistics, and the two batches must be identical.
 The CPU count and the load average (`os.getloadavg()`) before and after each part are recorded, with the share
-of the machine's CPU time other processes used during each part (`benchmarks.backbone.contention`).
+of the machine's CPU time other processes used during each part (`benchmarks.cpu_contention.contention`).
 
 Prints a table per part and writes benchmarks/results/data.json (--output).
 """
@@ -43,9 +43,7 @@ Prints a table per part and writes benchmarks/results/data.json (--output).
 from __future__ import annotations
 
 import argparse
-import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -54,23 +52,23 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `benchmarks` and `configs` are top-level folders of the repository
-    sys.path.insert(0, str(ROOT))
-os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
-import jax  # noqa: E402
-import numpy as np  # noqa: E402
-from absl import logging as absl_logging  # noqa: E402
-from ml_collections import ConfigDict  # noqa: E402
+import numpy as np
+from absl import logging as absl_logging
+from ml_collections import ConfigDict
 
-from benchmarks.backbone import MODELS, contention, cpu_name, model_throughput, small_config  # noqa: E402
-from configs import tiny  # noqa: E402
-from mosvla_jax.data.prompts import TOKENIZER_FILE, Tokenizer  # noqa: E402
-from mosvla_jax.data.stream.batches import BatchIterator, build_mixture  # noqa: E402
-from mosvla_jax.data.stream.pipeline import StreamConfig, dataset_statistics  # noqa: E402
+from benchmarks.common import RESULTS_DIR, ROOT, comma_separated, machine_info, write_json
+from benchmarks.cpu_contention import contention
+from benchmarks.model_configs import MODELS, small_config
+from benchmarks.model_throughput import model_throughput
+from configs import tiny
+from mosvla_jax.data.pipeline.batches import BatchIterator, build_mixture
+from mosvla_jax.data.pipeline.trajectories import StreamConfig, dataset_statistics
+from mosvla_jax.data.prompts import TOKENIZER_FILE, Tokenizer
 
-RESULTS = ROOT / "benchmarks" / "results" / "data.json"
+RESULTS = RESULTS_DIR / "data.json"
 BRIDGE_DIR = ROOT.parent / "shared" / "data" / "rlds"
 GENERATED_DIR = ROOT / "data" / "generated"
 BRIDGE_NAME = "bridge_dataset"
@@ -101,12 +99,12 @@ def ensure_generated(data_dir: Path) -> None:
     if data_dir.resolve() != GENERATED_DIR.resolve():
         raise FileNotFoundError(f"no generated dataset at {str(data_dir)!r} (no {TOKENIZER_FILE})")
     print(
-        f"{_relative(data_dir)} is missing: generating it (python -m mosvla_jax.data.generate "
+        f"{_relative(data_dir)} is missing: generating it (python -m mosvla_jax.data.world.generate "
         "--config configs/tiny.py)",
         flush=True,
     )
     subprocess.run(
-        [sys.executable, "-m", "mosvla_jax.data.generate", "--config", "configs/tiny.py"], cwd=ROOT, check=True
+        [sys.executable, "-m", "mosvla_jax.data.world.generate", "--config", "configs/tiny.py"], cwd=ROOT, check=True
     )
 
 
@@ -325,8 +323,9 @@ def pipelines(
 
 
 def small_224_config(patch: int = PATCH_224) -> ConfigDict:
-    """backbone.py's `small_config()` at 224 x 224 with ViT patch `patch` (default 14, OpenVLA's: 16 x 16 = 256
-    patches per ViT, so the decoder reads 1 + 256 + 31 + 7 = 295 tokens). Everything else as small_config."""
+    """`small_config()` (benchmarks/model_configs.py) at 224 x 224 with ViT patch `patch` (default 14, OpenVLA's:
+    16 x 16 = 256 patches per ViT, so the decoder reads 1 + 256 + 31 + 7 = 295 tokens). Everything else as
+    small_config."""
     c = small_config()
     c.data.image_size = 224
     c.model.image_size = 224
@@ -341,7 +340,7 @@ TRAIN_MODELS = {**MODELS, "small_224": small_224_config}
 def train_steps(
     models: Sequence[str], batch_size: int, steps: int, steps_224: int, busy: dict[str, dict]
 ) -> dict[str, Any]:
-    """`benchmarks.backbone.model_throughput` of each model (random batches of `batch_size`): {model: {"params",
+    """`benchmarks.model_throughput.model_throughput` of each model (random batches of `batch_size`): {model: {"params",
     "image_size", "decoder_tokens", "batch_size", "steps", "compile_s", "step_s" (median), "samples_per_s",
     "steps_per_s", "load_before", "load_after", "other_cpu_fraction"}}."""
     rows = {}
@@ -417,7 +416,7 @@ def print_pipelines(rows: dict[str, Any]) -> None:
 
 
 def print_models(rows: dict[str, Any]) -> None:
-    print("\nB. train steps (benchmarks.backbone.model_throughput; median, compile excluded)")
+    print("\nB. train steps (benchmarks.model_throughput; median, compile excluded)")
     print(
         f"{'model':<12}{'params':>11}{'image':>8}{'tokens':>7}{'batch':>6}{'compile':>9}{'s/step':>8}{'steps/s':>9}"
         f"{'samples/s':>10}{'load':>12}{'others':>7}"
@@ -435,10 +434,6 @@ def print_verdict(ratios: dict[str, dict[str, float]], models: Sequence[str]) ->
     print(f"{'pipeline':<20}" + "".join(f"{m:>12}" for m in models))
     for key, row in ratios.items():
         print(f"{key:<20}" + "".join(f"{row[m]:>11.2f}{'' if row[m] > 1 else '!'}" for m in models))
-
-
-def _names(text: str) -> list[str]:
-    return [x.strip() for x in text.split(",") if x.strip()]
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -464,18 +459,18 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--steps_224", type=int, default=3, help="timed train steps of small_224")
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(argv)
-    parts = {p.upper() for p in _names(args.parts)}
+    parts = {p.upper() for p in comma_separated(args.parts)}
     if not parts <= {"A", "B", "C", "D"}:
         parser.error(f"--parts must be a subset of A,B,C,D, got {args.parts!r}")
     if "C" in parts and not {"A", "B"} <= parts:
         parser.error("--parts C (the verdict) needs A and B")
-    models = _names(args.models)
+    models = comma_separated(args.models)
     if unknown := [m for m in models if m not in TRAIN_MODELS]:
         parser.error(f"unknown --models {unknown}; choose from {sorted(TRAIN_MODELS)}")
     settings = {"off": False, "on": True}
-    if unknown := [a for a in _names(args.augment) if a not in settings]:
+    if unknown := [a for a in comma_separated(args.augment) if a not in settings]:
         parser.error(f"--augment takes off and/or on, got {unknown}")
-    augment = [settings[a] for a in _names(args.augment)]
+    augment = [settings[a] for a in comma_separated(args.augment)]
 
     result: dict[str, Any] = {}
     load = {"start": os.getloadavg()}
@@ -486,7 +481,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     if "A" in parts:
         generated_dir = Path(args.generated_dir)
-        sources = pipeline_sources(Path(args.bridge_dir), generated_dir, _names(args.pipelines))
+        sources = pipeline_sources(Path(args.bridge_dir), generated_dir, comma_separated(args.pipelines))
         ensure_generated(generated_dir)  # its tokenizer serves both sources
         tokenizer = Tokenizer(generated_dir / TOKENIZER_FILE)
         result["pipeline"] = pipelines(
@@ -530,11 +525,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             f"({r['speedup']:.1f}x); identical batch"
         )
     result["machine"] = {
-        "platform": platform.platform(),
-        "processor": cpu_name(),
-        "cpu_count": os.cpu_count(),
-        "jax_device": str(jax.devices()[0].device_kind),
-        "jax": jax.__version__,
+        **machine_info(),
         "load_average_1_5_15": load,
         "contention": busy,
     }
@@ -551,17 +542,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "batch_size": args.batch_size,
         "image_size": args.image_size,
         "shuffle_buffer": args.shuffle_buffer,
-        "pipelines": _names(args.pipelines),
-        "augment": _names(args.augment),
+        "pipelines": comma_separated(args.pipelines),
+        "augment": comma_separated(args.augment),
         "models": models,
         "steps": args.steps,
         "steps_224": args.steps_224,
         "resume_batches": args.resume_batches,
     }
-    output = Path(args.output)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(result, indent=2) + "\n")
-    print(f"\nwrote {output.relative_to(Path.cwd()) if output.is_relative_to(Path.cwd()) else output}")
+    write_json(args.output, result)
     return result
 
 

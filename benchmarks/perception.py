@@ -14,13 +14,13 @@ that predicts xy = 0 has an xy error near 0.64 on those frames. Prints one table
 from __future__ import annotations
 
 import argparse
-import json
-import sys
-from pathlib import Path
+
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from benchmarks.common import RESULTS_DIR, comma_separated, write_json
 
 FULL_SPEED = 0.45  # |xy| of a reported action above which the expert is still travelling (gains are >= 0.6)
 
@@ -33,9 +33,9 @@ def direction_errors(predicted: np.ndarray, expert: np.ndarray) -> np.ndarray:
 
 def lab_perception(run, name: str, samples: int, seed: int) -> dict:
     """Per-dimension val L1 (7,), travel-frame xy L1 and direction error quantiles of one lab."""
+    from mosvla_jax.data.loading import load_split
     from mosvla_jax.evaluation.l1_table import LabBasis
     from mosvla_jax.skills import combine, solve_coefficients
-    from mosvla_jax.training.lab_data import load_split
 
     train = load_split(run.config, [name], "train")[0]
     val = load_split(run.config, [name], "val")[0]
@@ -61,17 +61,17 @@ def lab_perception(run, name: str, samples: int, seed: int) -> dict:
 
 def main() -> None:
     """Score every chosen lab of one run; print the table and write the JSON."""
+    from mosvla_jax.data.loading import lab_names
     from mosvla_jax.evaluation.trained_run import load_trained_run
-    from mosvla_jax.training.lab_data import lab_names
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", required=True, help="a trained run (MoS-VLA or baseline)")
     parser.add_argument("--labs", default="", help="comma-separated labs (default: every lab of the run)")
     parser.add_argument("--samples", type=int, default=512, help="training samples for the coefficient fit")
-    parser.add_argument("--output", default=str(Path(__file__).parent / "results" / "perception.json"))
+    parser.add_argument("--output", default=str(RESULTS_DIR / "perception.json"))
     args = parser.parse_args()
     run = load_trained_run(args.workdir)
-    names = args.labs.split(",") if args.labs else lab_names(run.config.data)
+    names = comma_separated(args.labs) or lab_names(run.config.data)
     results = {name: lab_perception(run, name, args.samples, run.config.seed) for name in names}
     print(f"{args.workdir} ({run.method}), coefficients from {args.samples} samples")
     print("| lab | val L1 | L1 x, y, z, gripper | travel xy L1 | direction error median / p90 (deg) |")
@@ -82,9 +82,7 @@ def main() -> None:
             f"| {name} | {r['l1']:.3f} | {dims[0]:.2f}, {dims[1]:.2f}, {dims[2]:.2f}, {dims[6]:.2f} | "
             f"{r['travel_xy_l1']:.2f} | {r['direction_median_deg']:.0f} / {r['direction_p90_deg']:.0f} |"
         )
-    Path(args.output).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.output).write_text(json.dumps({"workdir": args.workdir, "labs": results}, indent=1))
-    print(f"wrote {args.output}")
+    write_json(args.output, {"workdir": args.workdir, "labs": results}, indent=1)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ Layouts (mesh (data, fsdp) of --devices devices):
 Per layout, from the compiled program: `memory_analysis()` (per-device argument, output, alias (donated
 arguments reused as outputs), temp and generated-code bytes; peak = argument + output - alias + temp + code),
 which of 16, 32, 80 and 96 GB accelerators the peak fits, the matmul FLOPs per step counted on the jaxpr (scan
-bodies times their length; `benchmarks.backbone.jaxpr_matmul_flops`) and per device, XLA's `cost_analysis()`
+bodies times their length; `benchmarks.flop_counts.jaxpr_matmul_flops`) and per device, XLA's `cost_analysis()`
 FLOPs (per device, scan bodies counted once), compile time (trace + lower + compile) and parameter counts.
 
 --llm_depth D1,D2 compiles shallower Llama stacks and extrapolates every byte and FLOP figure linearly to the
@@ -34,7 +34,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import subprocess
 import sys
 import time
@@ -60,22 +59,22 @@ if __name__ == "__main__" and "xla_force_host_platform_device_count" not in os.e
     ).strip()
     os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `configs` is a top-level folder of the repository, not part of the package
-    sys.path.insert(0, str(ROOT))
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 from ml_collections import ConfigDict  # noqa: E402
 
-from benchmarks.backbone import cpu_name, jaxpr_matmul_flops, xla_flops  # noqa: E402
+from benchmarks.common import RESULTS_DIR, ROOT, comma_separated, machine_info, write_json  # noqa: E402
+from benchmarks.flop_counts import jaxpr_matmul_flops, xla_flops  # noqa: E402
 from configs import openvla_7b, tiny  # noqa: E402
 from mosvla_jax.models.param_count import parameter_counts  # noqa: E402
 from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, state_shardings  # noqa: E402
 from mosvla_jax.training.state import abstract_train_state, learning_rate_schedule  # noqa: E402
 from mosvla_jax.training.step import make_train_step  # noqa: E402
 
-RESULTS = ROOT / "benchmarks" / "results" / "scale.json"
+RESULTS = RESULTS_DIR / "scale.json"
 CONFIGS = {"openvla_7b": openvla_7b.get_config, "tiny": tiny.get_config}
 CAPACITIES_GB = (16, 32, 80, 96)
 GB = 1e9
@@ -368,7 +367,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     )
     parser.add_argument("--output", default=str(RESULTS), help="JSON file to write")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
-    layouts = [s.strip() for s in args.layouts.split(",") if s.strip()]
+    layouts = comma_separated(args.layouts)
     for layout in layouts:
         try:
             layout_mesh(layout, args.devices)
@@ -388,23 +387,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             env=_device_flag_env(args.devices),
         )
         return json.loads(output.read_text())
-    depths = [int(d) for d in args.llm_depth.split(",") if d.strip()] or None
+    depths = comma_separated(args.llm_depth, int) or None
     start = time.perf_counter()
     result = run(args.config, args.devices, layouts, args.batch_size, depths, args.frozen_dtype or None)
     result["total_s"] = time.perf_counter() - start
     result["machine"] = {
-        "platform": platform.platform(),
-        "processor": cpu_name(),
-        "cpu_count": os.cpu_count(),
-        "jax": jax.__version__,
+        **machine_info(),
         "backend": jax.default_backend(),
         "device_count": jax.device_count(),
     }
     print_tables(result)
-    output.parent.mkdir(parents=True, exist_ok=True)
-    output.write_text(json.dumps(result, indent=2) + "\n")
-    shown = output.relative_to(Path.cwd()) if output.is_relative_to(Path.cwd()) else output
-    print(f"\nwrote {shown}")
+    write_json(output, result)
     return result
 
 

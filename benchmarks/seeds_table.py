@@ -13,19 +13,16 @@ the in-span held-out labs.
 from __future__ import annotations
 
 import csv
-import json
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:  # `configs` is a top-level folder of the repository, not part of the package
-    sys.path.insert(0, str(ROOT))
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from configs import tiny  # noqa: E402
-
-IN_SPAN = ("heldout_rot45", "heldout_rot135_inverted")
+from benchmarks.common import IN_SPAN, RESULTS_DIR, write_json
+from configs import tiny
 
 
 def summarise(eval_dir: Path, fit: str) -> dict[str, float]:
@@ -88,10 +85,7 @@ def main() -> None:
     print("|---|" + "---|" * len(table))
     for key in keys:
         print(f"| {key} | " + " | ".join(f"{t.get(key, float('nan')):.3f}" for t in table.values()) + " |")
-    out = Path(__file__).parent / "results" / "seeds.json"
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(table, indent=1))
-    print(f"wrote {out}")
+    write_json(RESULTS_DIR / "seeds.json", table, indent=1)
 
 
 if __name__ == "__main__":

@@ -15,11 +15,10 @@ over datasets. Prints a table and writes benchmarks/results/solvers.json.
 from __future__ import annotations
 
 import argparse
-import json
-import os
-import platform
 import time
-from pathlib import Path
+
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
 import cvxpy as cp
 import jax
@@ -27,9 +26,10 @@ import jax.numpy as jnp
 import numpy as np
 from tqdm import tqdm
 
+from benchmarks.common import RESULTS_DIR, machine_info, write_json
 from mosvla_jax.skills import SOLVERS, l1_objective, solve_coefficients
 
-RESULTS = Path(__file__).resolve().parent / "results" / "solvers.json"
+RESULTS = RESULTS_DIR / "solvers.json"
 EXACT = ("highs", "cvxpy")
 
 
@@ -88,16 +88,6 @@ def benchmark(name: str, basis: np.ndarray, targets: np.ndarray, repeats: int, v
     }
 
 
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def cvxpy_default_solver() -> str:
     """The solver cvxpy picks by default for an L1 fit."""
     a = cp.Variable(2)
@@ -151,28 +141,19 @@ def main() -> None:
     print_table("One-shot: one 150-step demo, k = 16", demo)
 
     machine = {
-        "platform": platform.platform(),
-        "processor": cpu_name(),
-        "cpu_count": os.cpu_count(),
-        "jax_device": str(jax.devices()[0].device_kind),
-        "jax": jax.__version__,
+        **machine_info(),
         "cvxpy_default_solver": cvxpy_default_solver(),
         "repeats": args.repeats,
     }
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(
-        json.dumps(
-            {
-                "problem": problem,
-                "solvers": calibration,
-                "one_shot": {"problem": one_shot, "solvers": demo},
-                "machine": machine,
-            },
-            indent=2,
-        )
-        + "\n"
+    write_json(
+        RESULTS,
+        {
+            "problem": problem,
+            "solvers": calibration,
+            "one_shot": {"problem": one_shot, "solvers": demo},
+            "machine": machine,
+        },
     )
-    print(f"\nwrote {RESULTS.relative_to(Path.cwd()) if RESULTS.is_relative_to(Path.cwd()) else RESULTS}")
 
 
 if __name__ == "__main__":

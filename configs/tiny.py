@@ -10,7 +10,7 @@ Every field is documented here, where it is defined. Other configs start from th
 
 from ml_collections import ConfigDict
 
-from mosvla_jax.data.labs import default_labs
+from mosvla_jax.data.world.labs import default_labs
 
 METHODS = ("mos_vla", "baseline")
 
@@ -38,7 +38,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.normalize_actions = False
     c.data.statistics_cache = ""  # folder for cached dataset statistics; "" = next to each dataset
     # "memory": load the training splits into RAM, batch = f(seed, step); "stream": the tf.data pipeline
-    # (mosvla_jax.data.stream) for datasets that do not fit, started at the restored step on resume.
+    # (mosvla_jax.data.pipeline) for datasets that do not fit, started at the restored step on resume.
     c.data.source = "memory"
     c.data.shuffle_buffer = 10_000  # frames in the stream's shuffle buffer (OpenVLA: 256,000 for OXE)
     # OpenVLA's train-time image augmentation (90% random crop, brightness, contrast, saturation, hue), on every
@@ -48,7 +48,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.on_bad_data = "error"  # NaN/inf actions, empty instructions, mis-sized images: "error" or "skip"
     c.data.num_parallel_reads = 4  # RLDS files read (interleaved) at once per dataset
     c.data.tokenizer_vocab_size = 384  # vocabulary of the generated tokenizer (<= model.llm.vocab_size)
-    # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/labs.py for the fields.
+    # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/world/labs.py for the fields.
     c.data.labs = default_labs()
     c.data.generator = ConfigDict()
     c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs
@@ -61,7 +61,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.generator.tints = ((1.0, 1.0, 1.0), (1.0, 0.9, 0.8), (0.8, 0.9, 1.0))  # RGB multipliers to pick from
     c.data.generator.max_camera_shift = 2  # camera shifted by up to this many pixels (of 64) in x and y
     # "top_down": a fixed camera over the whole table; "gripper": a wide-angle camera carried above the gripper
-    # (mosvla_jax/data/scene.py, View), axis-aligned with the table, so it shows no lab's convention either
+    # (mosvla_jax/data/world/scene.py, View), axis-aligned with the table, so it shows no lab's convention either
     c.data.generator.camera = "gripper"
     c.data.generator.distractors = 2  # blocks besides the instructed one that the camera shows (0-2)
     c.data.generator.block_size = 7.0  # half the side of a block, in pixels of a 64 px image (top-down data: 3)

@@ -69,7 +69,7 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
 @pytest.fixture(scope="session")
 def data_dir(tmp_path_factory) -> Path:
     """The default labs generated once per test session (small split sizes)."""
-    from mosvla_jax.data.generate import generate_default_dataset
+    from mosvla_jax.data.world.generate import generate_default_dataset
 
     root = tmp_path_factory.mktemp("generated")
     generate_default_dataset(small_config("mos_vla", root, root).data)

@@ -6,7 +6,7 @@ import json
 import math
 from pathlib import Path
 
-from benchmarks import backbone
+from benchmarks import backbone, synthetic_openvla
 
 
 def _positive(value: float) -> bool:
@@ -14,12 +14,12 @@ def _positive(value: float) -> bool:
 
 
 def test_real_shapes_match_openvla_7b_size():
-    shapes = backbone.openvla_tensor_shapes()
+    shapes = synthetic_openvla.openvla_tensor_shapes()
     assert shapes["vision_backbone.featurizer.blocks.23.attn.qkv.weight"] == (3072, 1024)
     assert shapes["vision_backbone.fused_featurizer.attn_pool.kv.weight"] == (2304, 1152)
     assert shapes["projector.fc1.weight"] == (8704, 2176)
     assert shapes["language_model.model.layers.31.mlp.down_proj.weight"] == (4096, 11008)
-    assert 7.5e9 < backbone.checkpoint_bytes() / 2 < 7.6e9  # OpenVLA-7B: 7.54 B parameters
+    assert 7.5e9 < synthetic_openvla.checkpoint_bytes() / 2 < 7.6e9  # OpenVLA-7B: 7.54 B parameters
 
 
 def test_benchmark_small_setting(tmp_path: Path):

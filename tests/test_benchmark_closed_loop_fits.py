@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from benchmarks.closed_loop_fits import failure_mode, parse_variant
-from mosvla_jax.data.scene import LIFT_SUCCESS_HEIGHT, TOUCH_Z, TRAVEL_Z
+from mosvla_jax.data.world.scene import LIFT_SUCCESS_HEIGHT, TOUCH_Z, TRAVEL_Z
 
 PICK_UP, TOUCH, MOVE_ABOVE = 0, 1, 2
 TARGET = np.array([0.3, -0.2, 0.0])

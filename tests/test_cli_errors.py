@@ -99,7 +99,10 @@ def test_closed_loop_without_demonstrations_is_refused(tmp_path):
 
 def test_generator_and_param_count_refuse_bad_values(tmp_path):
     result = run_cli(
-        "-m", "mosvla_jax.data.generate", "--config.data.generator.train_episodes=-1", f"--data_dir={tmp_path / 'data'}"
+        "-m",
+        "mosvla_jax.data.world.generate",
+        "--config.data.generator.train_episodes=-1",
+        f"--data_dir={tmp_path / 'data'}",
     )
     assert_clear_error(result, "config.data.generator.train_episodes=-1")
     assert not (tmp_path / "data").exists()

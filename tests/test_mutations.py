@@ -67,7 +67,7 @@ MUTANTS = (
     ),
     Mutant(
         "BOUNDS_Q99 maps to [0, 1]",
-        "mosvla_jax/data/statistics.py",
+        "mosvla_jax/data/pipeline/statistics.py",
         "scaled = xp.clip(2 * (x - q01) / (q99 - q01 + 1e-8) - 1, -1, 1)",
         "scaled = xp.clip((x - q01) / (q99 - q01 + 1e-8), -1, 1)",
         (
@@ -77,7 +77,7 @@ MUTANTS = (
     ),
     Mutant(
         "the gripper is normalised too",
-        "mosvla_jax/data/statistics.py",
+        "mosvla_jax/data/pipeline/statistics.py",
         "EEF_POS_MASK = np.array([True] * 6 + [False])",
         "EEF_POS_MASK = np.array([True] * 7)",
         ("tests/data/test_bridge_and_statistics.py::test_bounds_q99_forward_by_hand",),
@@ -99,20 +99,20 @@ MUTANTS = (
     Mutant(
         "a resumed run starts again from step 0",
         "mosvla_jax/training/loop.py",
-        "TrainState(abstract.graphdef, restored.state), restored.step, \\",
-        "TrainState(abstract.graphdef, restored.state), 0, \\",
+        "TrainState(abstract.graphdef, restored.state), restored.step\n",
+        "TrainState(abstract.graphdef, restored.state), 0\n",
         ("tests/training/test_run_safety.py::test_a_resumed_run_trains_only_the_steps_after_its_checkpoint",),
     ),
     Mutant(
         "noisy demonstrations executed as labelled",
-        "mosvla_jax/data/scene.py",
+        "mosvla_jax/data/world/scene.py",
         "executed[:3] = np.clip(executed[:3] + rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
         "executed[:3] = np.clip(executed[:3] + 0.0 * rng.normal(0.0, execution_noise, size=3), -1.0, 1.0)",
         ("tests/data/test_scene.py::test_execution_noise_labels_the_corrective_action_in_the_states_reached",),
     ),
     Mutant(
         "the wrist camera ignores the gripper's height",
-        "mosvla_jax/data/scene.py",
+        "mosvla_jax/data/world/scene.py",
         "return (TRAVEL_Z + view.camera_height) / max(world.gripper[2] + view.camera_height - height, 1e-3)",
         "return 1.0",
         ("tests/data/test_scene.py::test_perspective_gripper_camera_magnifies_the_table_as_it_descends",),

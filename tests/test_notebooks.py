@@ -19,4 +19,5 @@ def test_notebook_runs(path):
     client.execute()
     outputs = "".join(o.get("text", "") for cell in notebook.cells for o in cell.get("outputs", []))
     scores = [float(v) for v in re.findall(r"val L1 = ([0-9.]+)", outputs)]
-    assert scores and all(0.0 < v < 2.0 for v in scores), outputs[-2000:]  # one finite L1 per lab it adapts
+    assert scores, outputs[-2000:]
+    assert all(0.0 < v < 2.0 for v in scores), outputs[-2000:]  # one finite L1 per lab it adapts

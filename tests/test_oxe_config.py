@@ -4,11 +4,11 @@ settings as OpenVLA's."""
 import pytest
 
 from configs import oxe_magic_soup
-from mosvla_jax.data.generate import generate_default_dataset
+from mosvla_jax.data.loading import lab_names
 from mosvla_jax.data.oxe import MIXTURES, spec_for
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.world.generate import generate_default_dataset
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.training.data_source import stream_config
-from mosvla_jax.training.lab_data import lab_names
 
 
 def test_magic_soup_plus_config():
@@ -19,7 +19,7 @@ def test_magic_soup_plus_config():
     assert {n: config.data.labs[n].weight for n in training} == dict(MIXTURES["oxe_magic_soup_plus"])
     for name in lab_names(config.data):
         assert spec_for(name).name == name
-    cfg = stream_config(config, training, process_index=1, process_count=4)
+    cfg = PipelineConfig.from_config(config, training, process_index=1, process_count=4)
     assert cfg.batch_size == 80
     assert cfg.shuffle_buffer == 256_000
     assert cfg.process_index == 1

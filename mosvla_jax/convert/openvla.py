@@ -161,6 +161,7 @@ def convert_openvla(
     staging = dst.parent / f".{dst.name}.incomplete"
     shutil.rmtree(staging, ignore_errors=True)
     staging.mkdir(parents=True)
+    params_dir = str(staging / "params")  # orbax's PathLike is str | epath.Path, not pathlib.Path
     total_bytes = sum(math.prod(shapes[n][0]) * np.dtype(_np_dtype(shapes[n][1])).itemsize for n in mapping)
     try:
         group: dict = {}
@@ -172,11 +173,11 @@ def convert_openvla(
             group_bytes += array.nbytes
             bar.update(array.nbytes)
             if group_bytes >= WRITE_GROUP_BYTES:
-                partial.save(staging / "params", group)
+                partial.save(params_dir, group)
                 group, group_bytes = {}, 0
         if group:
-            partial.save(staging / "params", group)
-        partial.finalize(staging / "params")
+            partial.save(params_dir, group)
+        partial.finalize(params_dir)
         bar.close()
         report = {
             "format": FORMAT,
@@ -280,7 +281,9 @@ def main(argv: list[str] | None = None) -> None:
     from mosvla_jax.cli import quiet_logs
     from mosvla_jax.errors import MosVlaError
 
-    parser = argparse.ArgumentParser(prog="python -m mosvla_jax.convert.openvla", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m mosvla_jax.convert.openvla", description=(__doc__ or "").split("\n\n")[0]
+    )
     parser.add_argument("src", help="OpenVLA Hugging Face checkpoint directory")
     parser.add_argument("dst", help="output directory (must not exist)")
     parser.add_argument("--vision_heads", "--vision-heads", help="attention heads per featurizer, e.g. 16,16")

@@ -9,7 +9,7 @@ Explicit overrides win over both, for checkpoints whose ids are not in the table
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, cast
 
 from ml_collections import ConfigDict
 
@@ -115,7 +115,8 @@ def llm_config(
         )
     head_dim = width // heads
     kv_out = _shape(shapes, "language_model.model.layers.0.self_attn.k_proj.weight")[0]
-    kv_heads = kv_heads or text.get("num_key_value_heads") or kv_out // head_dim
+    # config.json values are untyped: an int when present, else the count the k_proj shape implies
+    kv_heads = cast(int, kv_heads or text.get("num_key_value_heads") or kv_out // head_dim)
     if kv_heads * head_dim != kv_out:
         raise InvalidInputError(
             f"k_proj has {kv_out} outputs, not kv_heads {kv_heads} x head_dim {head_dim}; "

@@ -24,11 +24,15 @@ from mosvla_jax.models.pretrained import STACKED
 
 # OpenVLA checkpoint tensors that no output of the model depends on, and why.
 KNOWN_UNUSED = {
-    r"vision_backbone\.(fused_)?featurizer\.norm\.(weight|bias)": "final ViT norm: OpenVLA reads block outputs before it",
+    r"vision_backbone\.(fused_)?featurizer\.norm\.(weight|bias)": (
+        "final ViT norm: OpenVLA reads block outputs before it"
+    ),
     r"vision_backbone\.(fused_)?featurizer\.fc_norm\.(weight|bias)": "ViT classifier norm, not used by OpenVLA",
     r"vision_backbone\.(fused_)?featurizer\.attn_pool\..+": "SigLIP attention-pooling head, not used by OpenVLA",
     r"vision_backbone\.(fused_)?featurizer\.head\.(weight|bias)": "ViT classifier head, not used by OpenVLA",
-    r"language_model\.model\.layers\.\d+\.self_attn\.rotary_emb\.inv_freq": "rotary frequencies saved by older transformers; recomputed from rope_theta",
+    r"language_model\.model\.layers\.\d+\.self_attn\.rotary_emb\.inv_freq": (
+        "rotary frequencies saved by older transformers; recomputed from rope_theta"
+    ),
 }
 
 _LEAF_TO_TORCH = {"kernel": "weight", "scale": "weight", "embedding": "weight"}

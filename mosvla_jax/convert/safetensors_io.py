@@ -61,7 +61,7 @@ def _read_tensor(f, info: dict, data_start: int, name: str) -> np.ndarray:
     begin, end = info["data_offsets"]
     out = np.empty(end - begin, np.uint8)
     f.seek(data_start + begin)
-    if f.readinto(memoryview(out)) != end - begin:
+    if f.readinto(out.data) != end - begin:
         raise InvalidInputError(f"tensor {name} is truncated in {f.name}; the download is incomplete")
     return out.view(NUMPY_DTYPES[info["dtype"]]).reshape(info["shape"])
 
@@ -127,7 +127,7 @@ def iter_tensors(checkpoint_dir: str | Path, names: Iterable[str]) -> Iterator[t
                 if handle is not None:
                     handle.close()
                 header, data_start = read_header(path)
-                handle = open(path, "rb")  # kept open across the tensors of one shard
+                handle = open(path, "rb")  # noqa: SIM115 - kept open across the tensors of one shard, closed below
                 current = path
             yield name, _read_tensor(handle, header[name], data_start, name)
     finally:

@@ -45,7 +45,7 @@ def data_loss_error(error: Exception, data_dir: str | Path, names: Sequence[str]
         listing = "; ".join(f"dataset {name!r}: {str(path)!r}" for name, path in damaged)
         return InvalidInputError(
             f"truncated data file(s) ({listing}): TensorFlow reports {detail!r}. Copy or "
-            "regenerate the dataset again (python -m mosvla_jax.data.generate for the "
+            "regenerate the dataset again (python -m mosvla_jax.data.world.generate for the "
             "generated labs)"
         )
     return InvalidInputError(

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.data.oxe.mixtures import mixture_probabilities as named_probabilities
 
 

@@ -12,6 +12,7 @@ vocabulary) after the prompt when it does not already end with it: `openvla_infe
 from __future__ import annotations
 
 import io
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -114,23 +115,47 @@ def openvla_inference_tokens(ids: list[int], empty_piece_id: int = OPENVLA_EMPTY
     return ids if ids and ids[-1] == empty_piece_id else [*ids, int(empty_piece_id)]
 
 
-def tokenize_prompts(instructions: list[str], tokenizer: Tokenizer, max_tokens: int) -> tuple[np.ndarray, np.ndarray]:
-    """Tokenise the prompts of `instructions`, right-padded to `max_tokens`.
+class PromptEncoder:
+    """Turns instructions into OpenVLA prompts as right-padded token rows: the one prompt tokeniser of every
+    data source. Each distinct instruction is encoded once and cached.
 
-    Returns:
-      tokens (P, max_tokens) int32 and mask (P, max_tokens) bool (True on real tokens).
-    Raises:
-      ValueError if a prompt is longer than `max_tokens` (raise `data.max_prompt_tokens`).
+    Args:
+      tokenizer: the sentencepiece tokenizer; max_tokens: the prompt length L (`config.data.max_prompt_tokens`).
     """
-    tokens = np.full((len(instructions), max_tokens), tokenizer.pad_id, np.int32)
-    mask = np.zeros((len(instructions), max_tokens), bool)
-    for row, instruction in enumerate(instructions):
-        ids = tokenizer.encode(build_prompt(instruction))
-        if len(ids) > max_tokens:
-            raise InvalidInputError(
-                f"the prompt for {instruction!r} has {len(ids)} tokens, more than "
-                f"data.max_prompt_tokens={max_tokens}; raise data.max_prompt_tokens"
-            )
-        tokens[row, : len(ids)] = ids
-        mask[row, : len(ids)] = True
-    return tokens, mask
+
+    def __init__(self, tokenizer: Tokenizer, max_tokens: int):
+        self.tokenizer = tokenizer
+        self.max_tokens = int(max_tokens)
+        self._ids: dict[str, list[int]] = {}
+
+    def ids(self, instruction: str) -> list[int]:
+        """The prompt ids of `instruction` (bos first, unpadded); InvalidInputError when longer than L."""
+        ids = self._ids.get(instruction)
+        if ids is None:
+            ids = self.tokenizer.encode(build_prompt(instruction))
+            if len(ids) > self.max_tokens:
+                raise InvalidInputError(
+                    f"the prompt for {instruction!r} has {len(ids)} tokens, more than "
+                    f"data.max_prompt_tokens={self.max_tokens}; raise data.max_prompt_tokens"
+                )
+            self._ids[instruction] = ids
+        return ids
+
+    def __call__(self, instructions: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """Token rows of `instructions` (P,): tokens (P, L) int32 (pad id after the prompt) and mask (P, L) bool
+        (True on real tokens)."""
+        tokens = np.full((len(instructions), self.max_tokens), self.tokenizer.pad_id, np.int32)
+        mask = np.zeros((len(instructions), self.max_tokens), bool)
+        for row, instruction in enumerate(instructions):
+            ids = self.ids(instruction)
+            tokens[row, : len(ids)] = ids
+            mask[row, : len(ids)] = True
+        return tokens, mask
+
+
+def tokenize_prompts(
+    instructions: Sequence[str], tokenizer: Tokenizer, max_tokens: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """`PromptEncoder(tokenizer, max_tokens)(instructions)`: tokens (P, max_tokens) int32 and mask (P, max_tokens)
+    bool, for a one-off set of prompts. Raises InvalidInputError if a prompt is longer than `max_tokens`."""
+    return PromptEncoder(tokenizer, max_tokens)(instructions)

@@ -9,7 +9,7 @@ import numpy as np
 from mosvla_jax.data.tf_setup import tf, tfds
 from mosvla_jax.errors import DataNotFoundError
 
-GENERATE_HINT = "generate the default dataset with `make data` (python -m mosvla_jax.data.generate --config ...)"
+GENERATE_HINT = "generate the default dataset with `make data` (python -m mosvla_jax.data.world.generate --config ...)"
 
 
 def require_data_dir(data_dir: str | Path) -> Path:

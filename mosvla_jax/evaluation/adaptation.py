@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import dataclasses
 import zlib
+from typing import Any
 
 import numpy as np
 
-from mosvla_jax.data.buffers import calibration_picks
+from mosvla_jax.data.samples import calibration_picks
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.skills import affine_span, combine, solve_coefficients
 
@@ -112,7 +113,7 @@ def fit_alpha(
     """
     if fit not in FITS:
         raise InvalidInputError(f"unknown fit {fit!r}; choose one of {FITS}")
-    args = dict(solver="lstsq" if fit == "lstsq" else solver)
+    args: dict[str, Any] = dict(solver="lstsq" if fit == "lstsq" else solver)
     if fit in ("lad_prior", "lad_span_prior"):
         args.update(prior=table.mean(axis=0), prior_weight=float(prior_weight))
     if fit in ("lad_span", "lad_span_prior"):

@@ -22,7 +22,7 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
 
-from mosvla_jax.data.scene import (
+from mosvla_jax.data.world.scene import (
     ACTION_DIM,
     TASKS,
     View,
@@ -179,7 +179,7 @@ CLOSED_LOOP_COLUMNS = ("dataset", "held_out", "task", "method", "calibration", "
 def write_closed_loop_csv(rows: list[ClosedLoopRow], path: Path) -> None:
     """A CSV with the columns `dataset,held_out,task,method,calibration,episodes,success_rate`, one line per row."""
     with Path(path).open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=CLOSED_LOOP_COLUMNS)
+        writer: csv.DictWriter[str] = csv.DictWriter(handle, fieldnames=CLOSED_LOOP_COLUMNS)
         writer.writeheader()
         for row in rows:
             record = dataclasses.asdict(row)

@@ -11,9 +11,9 @@ from __future__ import annotations
 import numpy as np
 from ml_collections import ConfigDict
 
-from mosvla_jax.data.frames import resize_images
+from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
-from mosvla_jax.data.scene import TASKS, WorldState
+from mosvla_jax.data.world.scene import TASKS, WorldState
 from mosvla_jax.evaluation.closed_loop import (
     ClosedLoopRow,
     Policy,

@@ -7,7 +7,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.data.frame_set import FrameSet
+from mosvla_jax.data.loading import check_dataset_names, lab_names, load_split, load_tokenizer
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
@@ -15,7 +16,6 @@ from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, close
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
 from mosvla_jax.evaluation.trained_run import TrainedRun, load_trained_run
 from mosvla_jax.training.config_checks import validate_eval_config
-from mosvla_jax.training.lab_data import check_dataset_names, lab_names, load_split, load_tokenizer
 
 CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
 
@@ -89,7 +89,9 @@ def evaluate_runs(
 
     mos = next((r for r in runs if r.method == "mos_vla"), None)
     baseline = next((r for r in runs if r.method != "mos_vla"), None)
-    loop_config = (mos or baseline).config
+    loop_run = mos or baseline
+    assert loop_run is not None  # runs is not empty (runs[0] was read above)
+    loop_config = loop_run.config
     tokenizer = load_tokenizer(loop_config) if closed_loop else None
     rows, loop_rows, recorded = [], [], {}
     for name in tqdm(names, desc="evaluate", unit="dataset"):
@@ -115,6 +117,10 @@ def evaluate_runs(
                     if fit == ev.fit and run is mos:
                         adapted[calibration.name] = result
         if closed_loop and "one_shot" in adapted:
+            # adapted is filled only by the MoS-VLA run, and tokenizer is loaded when closed_loop is set
+            assert mos is not None
+            assert mos_lab is not None
+            assert tokenizer is not None
             largest = max(
                 (a for a in adapted.values() if a.calibration.samples),
                 default=None,

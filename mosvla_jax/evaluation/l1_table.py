@@ -11,8 +11,8 @@ import dataclasses
 
 import numpy as np
 
-from mosvla_jax.data.frames import FrameSet
-from mosvla_jax.data.scene import task_family
+from mosvla_jax.data.frame_set import FrameSet
+from mosvla_jax.data.world.scene import task_family
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import (
     CalibrationSet,

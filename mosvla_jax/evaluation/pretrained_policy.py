@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from PIL import Image
 
+from mosvla_jax.data.pipeline.statistics import unnormalize_bounds_q99
 from mosvla_jax.data.prompts import Tokenizer, build_prompt
-from mosvla_jax.data.statistics import unnormalize_bounds_q99
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.models.action_tokenizer import ActionTokenizer
 from mosvla_jax.models.mosvla import MoSVLA
@@ -63,7 +63,10 @@ def preprocess_images(images: np.ndarray, size: int) -> np.ndarray:
                 "pass uint8 images, or divide by 255"
             )
         images = np.clip(np.round(images * 255.0), 0, 255).astype(np.uint8)
-    out = [np.asarray(Image.fromarray(im).resize((size, size), Image.BICUBIC), np.float32) / 255.0 for im in images]
+    out = [
+        np.asarray(Image.fromarray(im).resize((size, size), Image.Resampling.BICUBIC), np.float32) / 255.0
+        for im in images
+    ]
     return np.stack(out)
 
 

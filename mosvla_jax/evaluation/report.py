@@ -55,7 +55,7 @@ def write_csv(rows: list[ResultRow], path: Path) -> None:
     over the draws, l1_q25 / l1_q75 its quartiles, relative_residual the median of the fits' sum|residual| /
     sum|y|, unexplained the median of their unexplained shares (adaptation.unexplained_share)."""
     with path.open("w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=COLUMNS)
+        writer: csv.DictWriter[str] = csv.DictWriter(handle, fieldnames=COLUMNS)
         writer.writeheader()
         for row in rows:
             record = dataclasses.asdict(row)

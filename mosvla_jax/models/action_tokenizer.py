@@ -14,7 +14,7 @@ which OpenVLA pads to a multiple of 64 (32064): action ids are the last 256 ids 
 
 Decoded actions are in the normalised space [-1, 1]. OpenVLA then undoes its BOUNDS_Q99 normalisation
 (a = 0.5 (a + 1) (q99 - q01) + q01 on masked dims); that inverse lives with the statistics, in
-`mosvla_jax.data.statistics.unnormalize_bounds_q99`, and is left to the caller (models/ does not import data/).
+`mosvla_jax.data.pipeline.statistics.unnormalize_bounds_q99`, and is left to the caller (models/ does not import data/).
 """
 
 from __future__ import annotations

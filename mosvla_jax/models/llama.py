@@ -101,7 +101,7 @@ class LlamaAttention(nnx.Module):
         self.heads, self.kv_heads = heads, kv_heads
         self.head_dim = width // heads
         self.rope_theta = rope_theta
-        lin = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+        lin: dict[str, Any] = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
         self.q_proj = nnx.Linear(width, heads * self.head_dim, **lin)
         self.k_proj = nnx.Linear(width, kv_heads * self.head_dim, **lin)
         self.v_proj = nnx.Linear(width, kv_heads * self.head_dim, **lin)
@@ -157,7 +157,7 @@ class LlamaMLP(nnx.Module):
     """SwiGLU feed-forward: down(silu(gate(x)) * up(x)); takes and returns (..., width)."""
 
     def __init__(self, width: int, mlp_dim: int, *, dtype: Any, rngs: nnx.Rngs):
-        lin = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
+        lin: dict[str, Any] = dict(use_bias=False, dtype=dtype, param_dtype=jnp.float32, rngs=rngs)
         self.gate_proj = nnx.Linear(width, mlp_dim, **lin)
         self.up_proj = nnx.Linear(width, mlp_dim, **lin)
         self.down_proj = nnx.Linear(mlp_dim, width, **lin)
@@ -289,7 +289,7 @@ class Llama(nnx.Module):
         Inference only (no remat). index + T > max_len cannot be caught under jit (the index is traced) and
         would make `dynamic_update_slice` clamp the write: size the cache for prefill + generated tokens.
         """
-        B, T = valid.shape
+        _B, T = valid.shape
         max_len = cache.valid.shape[1]
         if max_len < T:
             raise ValueError(f"{T} new tokens do not fit a KV cache of {max_len} slots")

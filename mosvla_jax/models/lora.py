@@ -10,7 +10,7 @@ factors into the kernels for export.
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -64,9 +64,11 @@ def add_lora(
         ]
         for path, linear in targets:
             parent = root
+            # graph path keys are attribute names (str) or list / dict entries
             for key in path[:-1]:
-                parent = parent[key] if isinstance(key, int) or not hasattr(parent, key) else getattr(parent, key)
-            setattr(parent, path[-1], LoRALinear(linear, rank, alpha, rngs=rngs))
+                name = cast(str, key)
+                parent = parent[key] if isinstance(key, int) or not hasattr(parent, name) else getattr(parent, name)
+            setattr(parent, cast(str, path[-1]), LoRALinear(linear, rank, alpha, rngs=rngs))
             count += 1
     return count
 

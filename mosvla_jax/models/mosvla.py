@@ -156,6 +156,7 @@ class MoSVLA(nnx.Module):
         tok = self.llm.embed(tokens)
         parts = [tok[:, :1], self.image_tokens(images).astype(tok.dtype)]
         if self.proprio_dim:
+            assert proprio is not None  # _check_inputs requires proprio when proprio_dim > 0
             parts.append(self.proprio_projector(proprio)[:, None, :].astype(tok.dtype))
         return jnp.concatenate([*parts, tok[:, 1:]], axis=1)
 

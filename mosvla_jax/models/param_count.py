@@ -6,6 +6,7 @@ python -m mosvla_jax.models.param_count --config configs/openvla_7b.py
 from __future__ import annotations
 
 import math
+from typing import Any, cast
 
 import jax
 from flax import nnx
@@ -24,7 +25,8 @@ def parameter_counts(model_config: ConfigDict) -> dict[str, int]:
         part = str(getattr(path[0], "key", path[0]))
         counts[part] = counts.get(part, 0) + math.prod(leaf.shape)
     counts["total"] = sum(counts.values())
-    trainable = nnx.state(abstract, trainable_filter(model_config.get("lora", {"rank": 0})["rank"]))
+    lora = cast(Any, model_config.get("lora", {"rank": 0}))  # a ConfigDict, or the default dict
+    trainable = nnx.state(abstract, trainable_filter(lora["rank"]))
     counts["trainable"] = sum(math.prod(leaf.shape) for leaf in jax.tree.leaves(trainable))
     return counts
 

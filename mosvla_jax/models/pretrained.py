@@ -13,7 +13,7 @@ import dataclasses
 import json
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import jax
 import jax.numpy as jnp
@@ -146,7 +146,11 @@ def initialise(
     if not backbone_dir:
         return graphdef, fresh
     depth = len(model_path)  # checkpoint paths start at the model
-    targets = {key[depth:]: v for key, v in nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter()))}
+    # backbone paths are attribute names only (the layers are stacked, not a list), as in the checkpoint
+    targets = cast(
+        dict[tuple[str, ...], Any],
+        {key[depth:]: v for key, v in nnx.to_flat_state(nnx.filter_state(abstract, backbone_filter()))},
+    )
     put = place or (lambda _, array: jnp.asarray(array))
     placed = _fill(targets, read_backbone_params(backbone_dir), lambda key, array: put((*model_path, *key), array))
     flat = dict(nnx.to_flat_state(abstract))

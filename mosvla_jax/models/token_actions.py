@@ -108,7 +108,7 @@ def predict_actions(
 
     Decodes `model.action_dim` greedy tokens and maps them to bin centres with `action_tokenizer` (whose
     vocab_size is the text tokenizer's, 32000 for OpenVLA). Undo the dataset's BOUNDS_Q99 normalisation with
-    `mosvla_jax.data.statistics.unnormalize_bounds_q99`.
+    `mosvla_jax.data.pipeline.statistics.unnormalize_bounds_q99`.
     """
     ids = predict_action_tokens(model, images, tokens, token_mask, model.action_dim, proprio)
     return action_tokenizer.decode(ids)

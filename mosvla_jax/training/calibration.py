@@ -3,27 +3,36 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 from typing import Any
 
 import jax
 import numpy as np
 
-from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.skills import solve_coefficients
 
 
 def evaluate_basis(
-    basis_fn: Callable[[dict], jax.Array], frames: FrameSet, indices: np.ndarray, batch_size: int
+    basis_fn: Callable[[Any], jax.Array],
+    frames: FrameSet,
+    indices: np.ndarray,
+    batch_size: int,
+    place: Callable[[dict[str, np.ndarray]], Any] | None = None,
+    read: Callable[[jax.Array], np.ndarray] = np.asarray,
 ) -> np.ndarray:
     """Basis outputs (len(indices), k, d_a) float32 of `frames[indices]`, in batches of `batch_size`.
 
-    The last batch is padded to `batch_size` so that only one shape is ever compiled.
+    The last batch is padded to `batch_size` so that only one shape is ever compiled. `place` turns each host
+    batch into the model's input (default: passed as it is) and `read` turns the output back into this host's
+    rows (default: np.asarray); a multi-process run places process-local rows and reads them back.
     """
     outputs = []
     for start in range(0, len(indices), batch_size):
         chunk = indices[start : start + batch_size]
         padded = np.concatenate([chunk, np.full(batch_size - len(chunk), chunk[0])])
-        outputs.append(np.asarray(basis_fn(frames.batch(padded)))[: len(chunk)])
+        batch = frames.batch(padded)
+        outputs.append(read(basis_fn(batch if place is None else place(batch)))[: len(chunk)])
     return np.concatenate(outputs)
 
 
@@ -73,8 +82,8 @@ def calibrate_table(
 
 def calibrate_table_across_processes(
     basis_fn: Callable[[jax.Array], jax.Array],
-    frame_sets: list[FrameSet],
-    buffers: list[tuple[np.ndarray, np.ndarray]],
+    frame_sets: list[FrameSet | None],
+    buffers: list[tuple[np.ndarray, np.ndarray] | None],
     batch_sharding: Any,
     *,
     solver: str,
@@ -98,21 +107,13 @@ def calibrate_table_across_processes(
     slots = -(-len(frame_sets) // count)
     local_devices = len(batch_sharding.mesh.local_devices)
     rows = max(local_devices, batch_size // local_devices * local_devices)
+    place = partial(_process_local_batch, sharding=batch_sharding)
     basis, targets, masks = [], [], []
     for slot in range(slots):
         d = hosted[slot] if slot < len(hosted) else hosted[0]
         indices, mask = buffers[d]
-        outputs = []
-        for start in range(0, len(indices), rows):
-            chunk = indices[start : start + rows]
-            padded = np.concatenate([chunk, np.full(rows - len(chunk), chunk[0])])
-            batch = {
-                k: jax.make_array_from_process_local_data(batch_sharding, v)
-                for k, v in frame_sets[d].batch(padded).items()
-            }
-            outputs.append(local_rows(basis_fn(batch))[: len(chunk)])
-        basis.append(np.concatenate(outputs))
-        targets.append(frame_sets[d].actions[indices])
+        basis.append(evaluate_basis(basis_fn, frames_or_fail(frame_sets, d), indices, rows, place, local_rows))
+        targets.append(frames_or_fail(frame_sets, d).actions[indices])
         masks.append(mask)
     start_table = (
         None if warm_start is None else np.asarray(warm_start)[[hosted[min(s, len(hosted) - 1)] for s in range(slots)]]
@@ -135,3 +136,16 @@ def calibrate_table_across_processes(
 
     diagnostics = {"objective": table("objective"), "relative_residual": table("relative_residual")}
     return table("coefficients").astype(np.float32), diagnostics
+
+
+def _process_local_batch(batch: dict[str, np.ndarray], sharding: Any) -> dict[str, jax.Array]:
+    """A global batch whose rows on this process's devices are `batch` (every process passes its own rows)."""
+    return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+
+
+def frames_or_fail(frame_sets: list[FrameSet | None], d: int) -> FrameSet:
+    """frame_sets[d], which this process must hold (it calibrates dataset d)."""
+    frames = frame_sets[d]
+    if frames is None:
+        raise ValueError(f"this process holds no calibration frames of dataset {d}, which it calibrates")
+    return frames

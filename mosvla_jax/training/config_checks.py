@@ -299,7 +299,7 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
 
 def validate_generator_config(config: ConfigDict) -> None:
     """Check what the dataset generator reads: `config.data` (image size, data_dir), `config.data.generator`
-    and every lab's convention fields (mosvla_jax/data/labs.py).
+    and every lab's convention fields (mosvla_jax/data/world/labs.py).
 
     Raises:
       InvalidInputError naming the first bad field.

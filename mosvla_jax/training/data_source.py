@@ -3,7 +3,7 @@
 config.data.source:
   "memory"  every training split is loaded into RAM (small data: the generated labs, the Bridge sample); the
             batch of step t is a pure function of (seed, t), so a resumed run sees exactly the same batches.
-  "stream"  the tf.data pipeline of mosvla_jax.data.stream (Open X-Embodiment scale): frames are mixed,
+  "stream"  the tf.data pipeline of mosvla_jax.data.pipeline (Open X-Embodiment scale): frames are mixed,
             shuffled, decoded and augmented on the fly. The stream is deterministic for a seed, so a resumed
             run starts it at the restored step (the frames before are read and shuffled again, but their
             images are not decoded) and then sees exactly the batches an uninterrupted run would.
@@ -13,19 +13,19 @@ datasets' statistics (the `TrainingData` protocol, which `train(config, data=...
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Protocol
 
 import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
 
-from mosvla_jax.data.buffers import calibration_indices
-from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.data.frame_set import FrameSet
+from mosvla_jax.data.loading import dataset_statistics_for, lab_names, load_split, prompt_encoder
 from mosvla_jax.data.mixture import MixtureSampler
-from mosvla_jax.data.stream.frames import augment_images
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.frames import augment_images
+from mosvla_jax.data.samples import calibration_buffer, calibration_indices
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.training.lab_data import dataset_statistics_for, lab_names, load_split, load_tokenizer
 
 SOURCES = ("memory", "stream")
 _AUGMENT_STREAM = 1  # keeps the augmentation seeds apart from the batch sampler's (seed, step) stream
@@ -58,7 +58,7 @@ class InMemoryData:
             self.frame_sets, [config.data.labs[n].weight for n in names], config.train.batch_size, config.seed
         )
         self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in self.frame_sets]
-        self.augment = bool(config.data.get("augment", False))
+        self.augment = bool(config.data.augment)
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
         """The global batch of training step `step`; with config.data.augment its images get OpenVLA's
@@ -95,37 +95,31 @@ class StreamData:
         hosted: list[int] | None = None,
         start_step: int = 0,
     ):
-        from mosvla_jax.data.stream.batches import BatchIterator, build_mixture
-        from mosvla_jax.data.stream.buffers import calibration_buffer
+        from mosvla_jax.data.pipeline.batches import BatchIterator, build_mixture
         from mosvla_jax.training.distributed import hosted_datasets
 
         self.names = names
-        data = config.data
-        stream_cfg = stream_config(config, names, process_index, process_count)
-        self.mixture = build_mixture(stream_cfg, start_batch=start_step)
+        pipeline = PipelineConfig.from_config(config, names, process_index, process_count)
+        self.mixture = build_mixture(pipeline, start_batch=start_step)
         self.statistics = self.mixture.statistics
-        tokenizer = load_tokenizer(config)
-        self.iterator = BatchIterator(self.mixture, tokenizer, data.max_prompt_tokens)
-        statistics = self.mixture.statistics if data.get("normalize_actions", False) else {}
+        encoder = prompt_encoder(config)
+        self.iterator = BatchIterator(self.mixture, encoder)
+        statistics = self.mixture.statistics if config.data.normalize_actions else {}
         if hosted is None:
-            everywhere = process_count == 1 or config.calibration.get("on_device", False)
+            everywhere = process_count == 1 or config.calibration.on_device
             hosted = (
                 list(range(len(names))) if everywhere else hosted_datasets(len(names), process_index, process_count)
             )
-        whole = dataclasses.replace(stream_cfg, process_index=0, process_count=1)  # a buffer samples all of it
         self.frame_sets, self.buffers = [None] * len(names), [None] * len(names)
-        for d in hosted:
-            batch, mask = calibration_buffer(
-                whole,
+        for d in hosted:  # a buffer samples its whole dataset, whichever process reads it
+            self.frame_sets[d], self.buffers[d] = calibration_buffer(
+                pipeline.single(names[d]),
                 names[d],
                 config.calibration.buffer_size,
                 config.seed,
-                tokenizer,
-                data.max_prompt_tokens,
+                encoder,
                 statistics.get(names[d]),
             )
-            self.frame_sets[d] = _as_frame_set(names[d], batch)
-            self.buffers[d] = (np.arange(len(mask)), mask)
         self._next_step = start_step
 
     def batch(self, step: int) -> dict[str, np.ndarray]:
@@ -142,52 +136,12 @@ class StreamData:
         return batch
 
 
-def stream_config(config: ConfigDict, names: list[str], process_index: int = 0, process_count: int = 1) -> Any:
-    """The StreamConfig of a run's training mixture (batch per process = global batch / process_count)."""
-    from mosvla_jax.data.stream.pipeline import StreamConfig
-
-    data = config.data
-    if config.train.batch_size % process_count:
-        raise InvalidInputError(
-            f"config.train.batch_size={config.train.batch_size} does not split over {process_count} processes"
-        )
-    return StreamConfig(
-        data_dir=str(data.data_dir),
-        datasets=tuple((n, float(data.labs[n].weight)) for n in names),
-        image_size=int(config.model.image_size),
-        batch_size=config.train.batch_size // process_count,
-        shuffle_buffer=int(data.get("shuffle_buffer", 10_000)),
-        augment=bool(data.get("augment", False)),
-        on_bad_data=str(data.get("on_bad_data", "error")),
-        seed=int(config.seed),
-        process_index=process_index,
-        process_count=process_count,
-        num_parallel_reads=int(data.get("num_parallel_reads", 4)),
-        statistics_cache=str(data.get("statistics_cache", "")),
-    )
-
-
-def _as_frame_set(name: str, batch: dict[str, np.ndarray]) -> FrameSet:
-    """A calibration buffer batch as a FrameSet whose row i is sample i (one prompt row per sample)."""
-    n = len(batch["actions"])
-    return FrameSet(
-        name=name,
-        images=batch["images"],
-        actions=batch["actions"],
-        prompt_ids=np.arange(n),
-        episode_ids=np.zeros(n, np.int32),
-        tokens=batch["tokens"],
-        token_mask=batch["token_mask"],
-        instructions=[],
-    )
-
-
 def make_training_data(
     config: ConfigDict, process_index: int = 0, process_count: int = 1, start_step: int = 0
 ) -> InMemoryData | StreamData:
     """The training data of a run, from `config.data.source` ("memory" or "stream"), whose first batch asked
     will be that of `start_step` (a resumed run's step; the memory source can start anywhere)."""
-    source = config.data.get("source", "memory")
+    source = config.data.source
     if source not in SOURCES:
         raise InvalidInputError(f"config.data.source={source!r}; use one of {SOURCES}")
     names = lab_names(config.data, held_out=False)

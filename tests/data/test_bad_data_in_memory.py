@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 from mosvla_jax.data.damaged_files import is_truncated, tfrecord_files
-from mosvla_jax.data.frames import load_frames
-from mosvla_jax.data.prompts import Tokenizer
+from mosvla_jax.data.frame_set import FrameSet, materialise
+from mosvla_jax.data.loading import load_split
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.prompts import PromptEncoder, Tokenizer
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.training.lab_data import load_split
 from tests.conftest import small_config
 from tests.data.stream.small_rlds import episode, write_dataset
 
@@ -23,6 +24,12 @@ GOOD = np.tile(np.array([[0.1, -0.1, 0.0, 0.0, 0.0, 0.0, 1.0]], np.float32), (5,
 @pytest.fixture(scope="module")
 def tokenizer(data_dir: Path) -> Tokenizer:
     return Tokenizer(data_dir / "tokenizer.model")
+
+
+def _load(root: Path, name: str, tokenizer: Tokenizer, on_bad_data: str = "error") -> FrameSet:
+    """The train split of `name` held in memory at 8 x 8 pixels and 32 prompt tokens."""
+    cfg = PipelineConfig(str(root), ((name, 1.0),), image_size=8, batch_size=1, on_bad_data=on_bad_data)
+    return materialise(cfg, name, "train", PromptEncoder(tokenizer, 32))
 
 
 def _nan_lab(root: Path) -> None:
@@ -48,20 +55,18 @@ def _mis_sized_lab(root: Path) -> None:
 
 def test_non_finite_episode_fails_or_is_skipped(tmp_path: Path, tokenizer: Tokenizer) -> None:
     _nan_lab(tmp_path)
-    load = dict(image_size=8, max_tokens=32, tokenizer=tokenizer)
     with pytest.raises(InvalidInputError, match=r"dataset 'lab_nan': an episode has NaN/inf actions"):
-        load_frames(tmp_path, "lab_nan", "train", **load)
-    frames = load_frames(tmp_path, "lab_nan", "train", on_bad_data="skip", **load)
+        _load(tmp_path, "lab_nan", tokenizer)
+    frames = _load(tmp_path, "lab_nan", tokenizer, on_bad_data="skip")
     np.testing.assert_array_equal(frames.actions, np.concatenate([GOOD, GOOD * 2]))
     np.testing.assert_array_equal(frames.episode_ids, np.repeat([0, 1], 5))
 
 
 def test_mis_sized_images_fail_or_are_skipped(tmp_path: Path, tokenizer: Tokenizer) -> None:
     _mis_sized_lab(tmp_path)
-    load = dict(image_size=8, max_tokens=32, tokenizer=tokenizer)
     with pytest.raises(InvalidInputError, match=r"dataset 'lab_sizes' declares \(H, W\) \(8, 8\), got \(6, 6\)"):
-        load_frames(tmp_path, "lab_sizes", "train", **load)
-    frames = load_frames(tmp_path, "lab_sizes", "train", on_bad_data="skip", **load)
+        _load(tmp_path, "lab_sizes", tokenizer)
+    frames = _load(tmp_path, "lab_sizes", tokenizer, on_bad_data="skip")
     np.testing.assert_array_equal(frames.actions, GOOD * 3)  # only the episode of the declared size
 
 
@@ -87,4 +92,4 @@ def test_truncated_file_is_found_and_named(tmp_path: Path, tokenizer: Tokenizer)
     assert is_truncated(damaged)
     assert not any(is_truncated(f) for f in files[1:])
     with pytest.raises(InvalidInputError, match=rf"truncated data file.*dataset 'lab_cut': '{damaged}'"):
-        load_frames(tmp_path, "lab_cut", "train", image_size=8, max_tokens=32, tokenizer=tokenizer)
+        _load(tmp_path, "lab_cut", tokenizer)

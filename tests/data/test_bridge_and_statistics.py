@@ -5,17 +5,19 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mosvla_jax.data.frames import load_frames
-from mosvla_jax.data.rlds import open_builder, read_episodes
-from mosvla_jax.data.statistics import (
+from mosvla_jax.data.frame_set import materialise
+from mosvla_jax.data.loading import load_tokenizer
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.statistics import (
     EEF_POS_MASK,
     action_statistics,
     normalize_bounds_q99,
     unnormalize_bounds_q99,
 )
-from mosvla_jax.data.stream.pipeline import StreamConfig, dataset_statistics, standardized_trajectories
-from mosvla_jax.data.stream.validate import SkipCounter
-from mosvla_jax.training.lab_data import load_tokenizer
+from mosvla_jax.data.pipeline.trajectories import dataset_statistics, standardized_trajectories
+from mosvla_jax.data.pipeline.validate import SkipCounter
+from mosvla_jax.data.prompts import PromptEncoder
+from mosvla_jax.data.rlds import open_builder, read_episodes
 from tests.conftest import SHARED_DATA, small_config
 
 BRIDGE = SHARED_DATA / "rlds"
@@ -29,7 +31,7 @@ needs_bridge = pytest.mark.skipif(
 def test_real_bridge_episodes_standardise():
     raw = read_episodes(open_builder(BRIDGE, "bridge_dataset"), "train")
     assert len(raw) == 25
-    cfg = StreamConfig(data_dir=str(BRIDGE), datasets=(("bridge_dataset", 1.0),), image_size=32, batch_size=1)
+    cfg = PipelineConfig(data_dir=str(BRIDGE), datasets=(("bridge_dataset", 1.0),), image_size=32, batch_size=1)
     episode = next(
         standardized_trajectories(
             cfg, "bridge_dataset", "train", shuffle_files=False, counter=SkipCounter()
@@ -49,52 +51,28 @@ def test_real_bridge_episodes_standardise():
 @needs_bridge
 def test_real_bridge_frames_and_statistics(tmp_path):
     config = small_config("mos_vla", tmp_path, tmp_path)
-    from mosvla_jax.data.generate import write_tokenizer
+    from mosvla_jax.data.world.generate import write_tokenizer
 
     write_tokenizer(tmp_path, config.data.tokenizer_vocab_size)
     config.data.data_dir = str(tmp_path)
-    frames = load_frames(
-        BRIDGE, "bridge_dataset", "train", image_size=32, max_tokens=160, tokenizer=load_tokenizer(config)
-    )
-    assert len(frames) == 25 * 8
-    assert frames.num_episodes == 25
-    assert frames.images.shape == (200, 32, 32, 3)
-    cfg = StreamConfig(
+    cfg = PipelineConfig(
         data_dir=str(BRIDGE),
         datasets=(("bridge_dataset", 1.0),),
         image_size=32,
         batch_size=1,
-        statistics_cache=str(tmp_path / "cache"),
-    )  # never write into shared/data
+        statistics_cache=str(tmp_path / "cache"),  # never write into shared/data
+    )
+    encoder = PromptEncoder(load_tokenizer(config), 160)
+    frames = materialise(cfg, "bridge_dataset", "train", encoder)
+    assert len(frames) == 25 * 8
+    assert frames.num_episodes == 25
+    assert frames.images.shape == (200, 32, 32, 3)
     stats = dataset_statistics(cfg, "bridge_dataset", progress=False)
     assert stats["num_trajectories"] == 50
     assert stats["num_transitions"] == 50 * 8
-    np.testing.assert_allclose(
-        stats["action"]["q99"],
-        np.quantile(
-            np.concatenate(
-                [
-                    frames.actions,
-                    load_frames(
-                        BRIDGE, "bridge_dataset", "val", image_size=32, max_tokens=160, tokenizer=load_tokenizer(config)
-                    ).actions,
-                ]
-            ),
-            0.99,
-            axis=0,
-        ),
-        rtol=1e-5,
-        atol=1e-7,
-    )
-    normalized = load_frames(
-        BRIDGE,
-        "bridge_dataset",
-        "train",
-        image_size=32,
-        max_tokens=160,
-        tokenizer=load_tokenizer(config),
-        statistics=stats,
-    )
+    every_action = np.concatenate([frames.actions, materialise(cfg, "bridge_dataset", "val", encoder).actions])
+    np.testing.assert_allclose(stats["action"]["q99"], np.quantile(every_action, 0.99, axis=0), rtol=1e-5, atol=1e-7)
+    normalized = materialise(cfg, "bridge_dataset", "train", encoder, statistics=stats)
     assert np.abs(normalized.actions[:, :6]).max() <= 1.0
     np.testing.assert_array_equal(normalized.actions[:, 6], frames.actions[:, 6])  # gripper untouched
 
@@ -139,7 +117,7 @@ def test_pipeline_normalises_actions_and_proprio_by_hand():
     proprio (every dim normalised)."""
     import tensorflow as tf
 
-    from mosvla_jax.data.stream.pipeline import normalize
+    from mosvla_jax.data.pipeline.trajectories import normalize
 
     x = np.array([[1.0, 2.5, 0.5, 0.25, 0.0, 1.0, 0.25]], np.float32)
     stats = {"action": {**HAND_STATS, "mask": EEF_POS_MASK.tolist()}, "proprio": HAND_STATS}

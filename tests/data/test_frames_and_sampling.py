@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from mosvla_jax.data.buffers import calibration_indices, one_shot_indices
+from mosvla_jax.data.loading import load_split, load_tokenizer
 from mosvla_jax.data.mixture import MixtureSampler, mixture_probabilities
 from mosvla_jax.data.prompts import build_prompt, tokenize_prompts
-from mosvla_jax.training.lab_data import load_split, load_tokenizer
+from mosvla_jax.data.samples import calibration_indices, one_shot_indices
 from tests.conftest import small_config
 
 
@@ -52,7 +52,7 @@ def test_frame_batch_structure(frame_sets, config):
 def test_mixture_probabilities_follow_weight_times_size():
     np.testing.assert_allclose(mixture_probabilities([100, 300], [1.0, 1.0]), [0.25, 0.75])
     np.testing.assert_allclose(mixture_probabilities([100, 300], [3.0, 1.0]), [0.5, 0.5])
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="has no weighted transitions"):
         mixture_probabilities([10], [0.0])
 
 
@@ -72,7 +72,7 @@ def test_calibration_buffers_are_fixed_and_distinct(frame_sets):
     np.testing.assert_array_equal(indices, again)
     assert mask.all()
     assert len(np.unique(indices)) == 64
-    big, big_mask = calibration_indices(frames, len(frames) + 10, seed=0)
+    _big, big_mask = calibration_indices(frames, len(frames) + 10, seed=0)
     assert big_mask.sum() == len(frames)
     assert not big_mask[-10:].any()
 

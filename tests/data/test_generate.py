@@ -4,8 +4,8 @@ import json
 
 import numpy as np
 
-from mosvla_jax.data.generate import generate_default_dataset, lab_episodes
 from mosvla_jax.data.rlds import dataset_path, open_builder, read_episodes
+from mosvla_jax.data.world.generate import generate_default_dataset, lab_episodes
 from tests.conftest import small_config
 
 

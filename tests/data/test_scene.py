@@ -6,8 +6,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from configs.tiny import get_config
-from mosvla_jax.data.labs import default_labs, lab
-from mosvla_jax.data.scene import (
+from mosvla_jax.data.world.labs import default_labs, lab
+from mosvla_jax.data.world.scene import (
     COLORS,
     MAX_STEP,
     TOUCH_Z,
@@ -40,7 +40,7 @@ def test_pick_up_lifts_the_block():
         world = sample_world(rng)
         if world.task == 0:
             break
-    from mosvla_jax.data.scene import apply_action
+    from mosvla_jax.data.world.scene import apply_action
 
     for _ in range(60):
         action, done = expert_action(world)
@@ -168,9 +168,9 @@ def test_perspective_gripper_camera_magnifies_the_table_as_it_descends():
     # the green block 0.58 to the right of the gripper: its centre moves outwards as the gripper descends
     far = [_block_centre(picture(z, 0.3, 1), "green")[1] - 31.5 for z in (TRAVEL_Z, 0.4, TOUCH_Z)]
     assert far[0] < far[1] < far[2]
+    generator = get_config().data.generator
+    generator.camera_height = -1.0
     with pytest.raises(ValueError, match="camera_height"):
-        generator = get_config().data.generator
-        generator.camera_height = -1.0
         sample_view(np.random.default_rng(0), default_labs().lab_rot000_g10, generator)
 
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 import os
 import stat
 
-from mosvla_jax.data.stream.statistics import cached_statistics
+from mosvla_jax.data.pipeline.statistics import cached_statistics
 
 
 def test_cache_file_gets_the_default_mode(tmp_path):

@@ -56,8 +56,8 @@ def test_sample_sets_are_seeded_picks_of_every_task():
 
 def test_closed_loop_with_a_draw_per_episode_gives_every_episode_its_own_demonstration():
     """eval.py fits closed_loop_episodes * #tasks one-shot draws: every episode of a task acts with its own."""
-    from mosvla_jax.data.scene import TASKS as WORLD_TASKS
-    from mosvla_jax.data.scene import task_name
+    from mosvla_jax.data.world.scene import TASKS as WORLD_TASKS
+    from mosvla_jax.data.world.scene import task_name
     from mosvla_jax.evaluation.closed_loop_eval import episode_alphas
 
     episodes = 5

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from configs.tiny import get_config
-from mosvla_jax.data.labs import default_labs, lab
-from mosvla_jax.data.scene import (
+from mosvla_jax.data.world.labs import default_labs, lab
+from mosvla_jax.data.world.scene import (
     EXPERT_WAYPOINT_TOLERANCE,
     MAX_STEP,
     TASKS,

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mosvla_jax.data.frames import FrameSet
+from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.evaluation.adaptation import fit_alpha, unexplained_share
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow
 from mosvla_jax.evaluation.report import markdown_table

@@ -64,7 +64,8 @@ def test_training_moves_only_lora_factors_and_the_head():
         for p, v in jax.tree_util.tree_leaves_with_path(nnx.state(model, nnx.Not(nnx.LoRAParam)))
     }
     changed = {k for k in frozen if not np.array_equal(frozen[k], after[k])}
-    assert changed and all(k.startswith("['head']") for k in changed), sorted(changed)[:5]
+    assert changed
+    assert all(k.startswith("['head']") for k in changed), sorted(changed)[:5]
     lora_b = [np.asarray(m.lora_b[...]) for _, m in nnx.iter_modules(model) if isinstance(m, LoRALinear)]
     assert any(np.abs(b).max() > 0 for b in lora_b)
 

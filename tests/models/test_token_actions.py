@@ -70,9 +70,9 @@ def test_encode_inverts_decode_on_action_ids(token):
 
 
 def test_bad_tokenizer_settings_are_refused():
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="n_bins <= vocab_size"):
         ActionTokenizer(100)
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="min_action < max_action"):
         ActionTokenizer(VOCAB, min_action=1.0, max_action=-1.0)
 
 

@@ -37,7 +37,8 @@ def _convert_fails(src: Path, dst: Path, *needles: str) -> str:
     message = str(info.value)
     for needle in needles:
         assert needle in message
-    assert not dst.exists() and not list(dst.parent.glob(f".{dst.name}*")), "a failed conversion left files"
+    assert not dst.exists(), "a failed conversion left files"
+    assert not list(dst.parent.glob(f".{dst.name}*")), "a failed conversion left files"
     return message
 
 
@@ -141,7 +142,8 @@ def test_command_line(parity: Parity, tmp_path: Path) -> None:
             timeout=300,
         )
         assert bad.returncode == 2
-        assert bad.stderr.strip().startswith("error:") and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+        assert bad.stderr.strip().startswith("error:"), bad.stderr
+        assert len(bad.stderr.strip().splitlines()) == 1, bad.stderr
         assert needle in bad.stderr
         assert not (tmp_path / "p").exists()
 
@@ -176,5 +178,5 @@ def test_training_starts_from_the_converted_backbone(parity: Parity) -> None:
         assert b.sharding == spec
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     config.model.llm.rope_theta = 500000.0
-    with pytest.raises(InvalidInputError, match="config.model.llm.rope_theta"):
+    with pytest.raises(InvalidInputError, match=r"config.model.llm.rope_theta"):
         create_train_state(config)

@@ -22,8 +22,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from mosvla_jax.data.loading import lab_names  # noqa: E402
 from mosvla_jax.training.data_source import StreamData  # noqa: E402
-from mosvla_jax.training.lab_data import lab_names  # noqa: E402
 from mosvla_jax.training.loop import train  # noqa: E402
 from tests.conftest import small_config  # noqa: E402
 

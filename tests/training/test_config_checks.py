@@ -68,7 +68,7 @@ def test_checks_come_before_data_and_directories(tmp_path):
     config = get_config()
     config.data.data_dir, config.workdir = str(tmp_path / "no_data"), str(tmp_path / "no_run")
     config.train.batch_size = -4
-    with pytest.raises(InvalidInputError, match="config.train.batch_size=-4"):
+    with pytest.raises(InvalidInputError, match=r"config.train.batch_size=-4"):
         train(config)
     assert not (tmp_path / "no_run").exists()
 
@@ -118,7 +118,10 @@ def test_garbage_in_any_field_is_refused_or_accepted_never_a_crash(field, value)
     try:
         validate_config(config)
     except InvalidInputError as error:
-        assert "config." in str(error)
+        message = str(error)
+    else:
+        return
+    assert "config." in message
 
 
 GENERATOR_FIELDS = sorted(f for f in FIELDS if f.startswith(("data.generator.", "data.labs.", "data.image_size")))
@@ -135,7 +138,10 @@ def test_garbage_for_the_generator_is_refused_or_accepted_never_a_crash(field, v
     try:
         validate_generator_config(config)
     except InvalidInputError as error:
-        assert "config." in str(error)
+        message = str(error)
+    else:
+        return
+    assert "config." in message
 
 
 @pytest.mark.parametrize(

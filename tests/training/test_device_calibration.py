@@ -6,12 +6,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from mosvla_jax.data.buffers import calibration_indices
+from mosvla_jax.data.loading import load_split
+from mosvla_jax.data.samples import calibration_indices
 from mosvla_jax.evaluation.trained_run import load_trained_run
 from mosvla_jax.training.calibration import calibrate_table
+from mosvla_jax.training.calibrators import DeviceCalibrator
 from mosvla_jax.training.data_source import InMemoryData
-from mosvla_jax.training.lab_data import load_split
-from mosvla_jax.training.loop import _device_calibration, train
+from mosvla_jax.training.loop import train
 from mosvla_jax.training.sharding import make_mesh, state_shardings
 from mosvla_jax.training.state import create_train_state
 from mosvla_jax.training.step import make_basis_fn
@@ -25,8 +26,8 @@ def test_on_device_calibration_matches_the_host_path(data_dir, tmp_path):
     state = create_train_state(config)
     mesh = make_mesh(config)
     shardings = state_shardings(state.state, mesh, config.mesh.min_shard_size)
-    fn, inputs = _device_calibration(config, state.graphdef, shardings, mesh, data.frame_sets, data.buffers)
-    result = fn(state.state, *inputs)  # first fit: no warm start
+    device = DeviceCalibrator(config, state.graphdef, shardings, mesh, data.frame_sets, data.buffers)
+    coefficients, diagnostics = device.fit(state.state, None, step=0)  # first fit: no warm start
     basis_fn = make_basis_fn(state.graphdef)
     host, host_diagnostics = calibrate_table(
         lambda b: basis_fn(state.state, b),
@@ -42,11 +43,11 @@ def test_on_device_calibration_matches_the_host_path(data_dir, tmp_path):
         solver="highs",
         batch_size=config.calibration.forward_batch,
     )
-    np.testing.assert_allclose(np.asarray(result.objective), host_diagnostics["objective"], rtol=1e-4)
-    np.testing.assert_allclose(np.asarray(result.coefficients), host, rtol=1e-3, atol=1e-4)
+    np.testing.assert_allclose(diagnostics["objective"], host_diagnostics["objective"], rtol=1e-4)
+    np.testing.assert_allclose(coefficients, host, rtol=1e-3, atol=1e-4)
     # an untrained basis is nearly degenerate: 5 irls iterations stop within 1% of the optimum there
-    assert np.all(np.asarray(result.objective) >= exact["objective"] * (1 - 1e-6))
-    np.testing.assert_allclose(np.asarray(result.objective), exact["objective"], rtol=1e-2)
+    assert np.all(diagnostics["objective"] >= exact["objective"] * (1 - 1e-6))
+    np.testing.assert_allclose(diagnostics["objective"], exact["objective"], rtol=1e-2)
 
 
 def test_training_with_on_device_calibration(data_dir, tmp_path):

@@ -13,8 +13,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from mosvla_jax.data.loading import load_split
 from mosvla_jax.evaluation.trained_run import load_trained_run
-from mosvla_jax.training.lab_data import load_split
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_train_step
 from tests.conftest import small_config
@@ -42,7 +42,7 @@ def test_guard_skips_a_non_finite_batch(data_dir, tmp_path):
     state, metrics = step(state, good, coefficients)
     assert float(metrics["skipped"]) == 0.0
     assert any(not np.array_equal(a, b) for a, b in zip(before, _params(state), strict=True))
-    model, optimizer = nnx.merge(train_state.graphdef, state)
+    _model, optimizer = nnx.merge(train_state.graphdef, state)
     assert int(optimizer.step.value) == 1  # the skipped step did not count
 
 

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from mosvla_jax.training.lab_data import load_split
+from mosvla_jax.data.loading import load_split
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import loss_terms, make_train_step, model_inputs
 from tests.conftest import small_config

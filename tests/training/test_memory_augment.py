@@ -5,10 +5,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mosvla_jax.data.stream.frames import augment_image, augment_images
+from mosvla_jax.data.loading import lab_names
+from mosvla_jax.data.pipeline.frames import augment_image, augment_images
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.training.data_source import InMemoryData
-from mosvla_jax.training.lab_data import lab_names
 from tests.conftest import small_config
 
 

@@ -9,12 +9,12 @@ import jax
 import numpy as np
 import pytest
 
+from mosvla_jax.data.loading import lab_names
 from mosvla_jax.errors import TrainingDivergedError
 from mosvla_jax.evaluation.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.data_source import InMemoryData
 from mosvla_jax.training.distributed import resolve_distributed
-from mosvla_jax.training.lab_data import lab_names
 from mosvla_jax.training.loop import train
 from tests.conftest import small_config
 

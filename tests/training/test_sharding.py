@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.loading import load_split
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.trained_run import load_trained_run
-from mosvla_jax.training.lab_data import load_split
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.sharding import array_spec, mesh_shape
 from tests.conftest import small_config
@@ -114,9 +114,9 @@ def test_mesh_shape_fills_one_axis_and_names_the_fields_on_error():
     assert mesh_shape(ConfigDict({"data": -1, "fsdp": 2}), 8) == (4, 2)
     assert mesh_shape(ConfigDict({"data": 2, "fsdp": -1}), 8) == (2, 4)
     assert mesh_shape(ConfigDict({"data": -1, "fsdp": 1}), jax.device_count()) == (jax.device_count(), 1)
-    with pytest.raises(InvalidInputError, match="config.mesh.data"):
+    with pytest.raises(InvalidInputError, match=r"config.mesh.data"):
         mesh_shape(ConfigDict({"data": 3, "fsdp": 2}), 8)
-    with pytest.raises(InvalidInputError, match="config.mesh.fsdp"):
+    with pytest.raises(InvalidInputError, match=r"config.mesh.fsdp"):
         mesh_shape(ConfigDict({"data": -1, "fsdp": -1}), 8)
 
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from mosvla_jax.data.generate import write_tokenizer
-from mosvla_jax.data.labs import lab
+from mosvla_jax.data.world.generate import write_tokenizer
+from mosvla_jax.data.world.labs import lab
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.state import abstract_train_state

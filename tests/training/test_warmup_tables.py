@@ -11,10 +11,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from mosvla_jax.data.loading import lab_names
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.training.calibration import calibrate_table
 from mosvla_jax.training.data_source import InMemoryData
-from mosvla_jax.training.lab_data import lab_names
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_train_step

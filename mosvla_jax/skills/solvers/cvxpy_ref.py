@@ -18,7 +18,7 @@ def solve_one_cvxpy(G: np.ndarray, y: np.ndarray, cvxpy_solver: str | None = Non
     problem = cp.Problem(cp.Minimize(cp.norm1(y - G @ a)))
     try:
         problem.solve(solver=cvxpy_solver)
-    except cp.error.SolverError as err:
+    except cp.SolverError as err:
         raise SolverError(f"cvxpy failed ({err})") from None
     if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or a.value is None:
         raise SolverError(f"cvxpy returned status {problem.status!r}")

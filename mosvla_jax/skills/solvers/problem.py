@@ -27,10 +27,7 @@ def stack_rows(basis: Any, targets: Any, mask: Any, xp: ModuleType) -> tuple[Any
     datasets, m, k, d_a = basis.shape
     G = xp.swapaxes(basis, 2, 3).reshape(datasets, m * d_a, k)
     y = targets.reshape(datasets, m * d_a)
-    if mask is None:
-        rows = xp.ones((datasets, m * d_a), bool)
-    else:
-        rows = xp.repeat(xp.asarray(mask, bool), d_a, axis=1)
+    rows = xp.ones((datasets, m * d_a), bool) if mask is None else xp.repeat(xp.asarray(mask, bool), d_a, axis=1)
     return G, y, rows
 
 

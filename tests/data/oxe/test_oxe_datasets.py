@@ -74,7 +74,7 @@ def test_missing_field_names_the_dataset_and_the_field():
         "action": tf.zeros([3, 7]),
         "language_instruction": tf.fill([3], "x"),
     }
-    with pytest.raises(InvalidInputError, match="austin_buds.*'state'"):
+    with pytest.raises(InvalidInputError, match=r"austin_buds.*'state'"):
         standardize_trajectory(traj, spec_for("austin_buds_dataset_converted_externally_to_rlds"))
 
 

@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mosvla_jax.data.generate import FINGERPRINT_FILE, VERSION
 from mosvla_jax.data.tf_setup import tfds
+from mosvla_jax.data.world.generate import FINGERPRINT_FILE, VERSION
 
 
 def features(image_shape: tuple) -> tfds.features.FeaturesDict:

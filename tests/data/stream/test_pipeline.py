@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mosvla_jax.data.prompts import Tokenizer
-from mosvla_jax.data.stream import statistics as stream_statistics
-from mosvla_jax.data.stream.batches import BatchIterator, build_mixture
-from mosvla_jax.data.stream.pipeline import StreamConfig, dataset_statistics
-from mosvla_jax.data.stream.reader import read_trajectories
+from mosvla_jax.data.pipeline import statistics as stream_statistics
+from mosvla_jax.data.pipeline.batches import BatchIterator, build_mixture
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.reader import read_trajectories
+from mosvla_jax.data.pipeline.trajectories import dataset_statistics
+from mosvla_jax.data.prompts import PromptEncoder, Tokenizer
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError
 from tests.data.stream.small_rlds import episode, write_dataset
 
@@ -26,8 +27,8 @@ def tokenizer(data_dir: Path) -> Tokenizer:
     return Tokenizer(data_dir / "tokenizer.model")
 
 
-def _config(data_dir: Path, **overrides) -> StreamConfig:
-    base = StreamConfig(
+def _config(data_dir: Path, **overrides) -> PipelineConfig:
+    base = PipelineConfig(
         data_dir=str(data_dir),
         datasets=((LABS[0], 1.0), (LABS[1], 3.0)),
         image_size=32,
@@ -42,7 +43,7 @@ def test_batches_have_the_model_structure_and_follow_the_mixture(data_dir: Path,
     mixture = build_mixture(_config(data_dir), progress=False)
     n = [mixture.statistics[name]["num_transitions"] for name in LABS]
     np.testing.assert_allclose(mixture.probabilities, [n[0] / (n[0] + 3 * n[1]), 3 * n[1] / (n[0] + 3 * n[1])])
-    iterator = BatchIterator(mixture, tokenizer, max_tokens=32)
+    iterator = BatchIterator(mixture, PromptEncoder(tokenizer, 32))
     batches = [next(iterator) for _ in range(12)]
     b = batches[0]
     assert b["images"].shape == (32, 32, 32, 3)
@@ -63,7 +64,7 @@ def test_batches_have_the_model_structure_and_follow_the_mixture(data_dir: Path,
 def test_same_seed_same_batches_other_seed_other_batches(data_dir: Path, tokenizer: Tokenizer) -> None:
     def first(seed: int, augment: bool = False) -> dict:
         mixture = build_mixture(_config(data_dir, seed=seed, augment=augment), progress=False)
-        return next(BatchIterator(mixture, tokenizer, 32))
+        return next(BatchIterator(mixture, PromptEncoder(tokenizer, 32)))
 
     a, b, c = first(3), first(3), first(4)
     for key in a:
@@ -82,9 +83,9 @@ def test_a_stream_started_at_a_batch_continues_the_uninterrupted_one(
     """start_batch drops the earlier frames before decoding (and advances the augmentation seeds): the batches
     from there on are those of a stream read from the start."""
     cfg = _config(data_dir, augment=augment)
-    full = BatchIterator(build_mixture(cfg, progress=False), tokenizer, 32)
+    full = BatchIterator(build_mixture(cfg, progress=False), PromptEncoder(tokenizer, 32))
     expected = [next(full) for _ in range(5)][3:]
-    resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=3), tokenizer, 32)
+    resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=3), PromptEncoder(tokenizer, 32))
     for want in expected:
         got = next(resumed)
         for key in want:
@@ -95,9 +96,9 @@ def test_with_skipping_a_stream_started_at_a_batch_skips_whole_batches(tmp_path:
     """With on_bad_data="skip" an image dropped after decoding changes the frame count, so whole batches are
     skipped instead; the result is again the uninterrupted stream's."""
     cfg = dataclasses.replace(_bad_datasets(tmp_path), on_bad_data="skip")
-    full = BatchIterator(build_mixture(cfg, progress=False), tokenizer, 32)
+    full = BatchIterator(build_mixture(cfg, progress=False), PromptEncoder(tokenizer, 32))
     expected = [next(full) for _ in range(6)][4:]
-    resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=4), tokenizer, 32)
+    resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=4), PromptEncoder(tokenizer, 32))
     for want in expected:
         got = next(resumed)
         for key in want:
@@ -107,7 +108,8 @@ def test_with_skipping_a_stream_started_at_a_batch_skips_whole_batches(tmp_path:
 def test_val_split_is_read_once_in_order(data_dir: Path, tokenizer: Tokenizer) -> None:
     cfg = _config(data_dir, datasets=((LABS[0], 1.0),), batch_size=64)
     frames = sum(
-        len(b["actions"]) for b in BatchIterator(build_mixture(cfg, split="val", progress=False), tokenizer, 32)
+        len(b["actions"])
+        for b in BatchIterator(build_mixture(cfg, split="val", progress=False), PromptEncoder(tokenizer, 32))
     )
     episodes = list(read_trajectories(data_dir, LABS[0], "val")[0].as_numpy_iterator())
     assert frames == sum(len(e["action"]) for e in episodes)
@@ -120,7 +122,7 @@ def test_processes_read_disjoint_shards_that_cover_the_split(data_dir: Path) -> 
 
     everything = actions(0, 1)
     parts = [actions(i, 3) for i in range(3)]
-    assert sorted(sum(parts, [])) == sorted(everything)
+    assert sorted(a for part in parts for a in part) == sorted(everything)
     assert all(parts)
     assert not set(parts[0]) & set(parts[1])
 
@@ -131,7 +133,7 @@ def test_statistics_are_cached_under_a_key_of_data_and_standardisation(tmp_path:
     write_dataset(
         tmp_path, "lab_a", {"train": [episode(rng.uniform(-1, 1, (6, 7)), "push it", seed=i) for i in range(3)]}
     )
-    cfg = StreamConfig(data_dir=str(tmp_path), datasets=(("lab_a", 1.0),), image_size=8, batch_size=4)
+    cfg = PipelineConfig(data_dir=str(tmp_path), datasets=(("lab_a", 1.0),), image_size=8, batch_size=4)
     stats = dataset_statistics(cfg, "lab_a", progress=False)
     assert stats["num_transitions"] == 18
     assert stats["num_trajectories"] == 3
@@ -142,14 +144,14 @@ def test_statistics_are_cached_under_a_key_of_data_and_standardisation(tmp_path:
     data["num_trajectories"] = 99
     cached[0].write_text(json.dumps(data))
     assert dataset_statistics(cfg, "lab_a", progress=False)["num_trajectories"] == 99
-    from mosvla_jax.data.stream.specs import generated_spec
+    from mosvla_jax.data.pipeline.specs import generated_spec
 
     other = dataclasses.replace(generated_spec("lab_a"), proprio=("state", None), transform=lambda t: t)
     assert dataset_statistics(cfg, "lab_a", spec=other, progress=False)["num_trajectories"] == 3
     assert len(list((tmp_path / "lab_a" / "1.0.0").glob("dataset_statistics_*.json"))) == 2
 
 
-def _bad_datasets(root: Path) -> StreamConfig:
+def _bad_datasets(root: Path) -> PipelineConfig:
     good = np.tile(np.array([[0.1, -0.1, 0.0, 0.0, 0.0, 0.0, 1.0]], np.float32), (5, 1))
     nan = good.copy()
     nan[2, 1] = np.nan
@@ -165,7 +167,7 @@ def _bad_datasets(root: Path) -> StreamConfig:
         image_shape=(None, None, 3),
         declare_image_shape=(8, 8, 3),
     )
-    return StreamConfig(
+    return PipelineConfig(
         data_dir=str(root),
         datasets=(("lab_bad", 1.0), ("lab_small_images", 1.0)),
         image_size=8,
@@ -179,17 +181,21 @@ def test_bad_data_raises_one_clear_error(tmp_path: Path, tokenizer: Tokenizer) -
     with pytest.raises(InvalidInputError, match=r"dataset 'lab_bad': an episode has NaN/inf actions"):
         dataset_statistics(cfg, "lab_bad", progress=False)
     only_images = dataclasses.replace(cfg, datasets=(("lab_small_images", 1.0),))
-    with pytest.raises(InvalidInputError, match=r"size differs from what features.json declares"):
-        iterator = BatchIterator(build_mixture(only_images, progress=False), tokenizer, 32)
+
+    def first_batches() -> None:
+        iterator = BatchIterator(build_mixture(only_images, progress=False), PromptEncoder(tokenizer, 32))
         for _ in range(10):
             next(iterator)
+
+    with pytest.raises(InvalidInputError, match=r"size differs from what features.json declares"):
+        first_batches()
 
 
 def test_bad_data_is_skipped_and_counted(tmp_path: Path, tokenizer: Tokenizer) -> None:
     cfg = dataclasses.replace(_bad_datasets(tmp_path), on_bad_data="skip")
     mixture = build_mixture(cfg, progress=False)
     assert mixture.statistics["lab_bad"]["num_trajectories"] == 1  # only the good episode
-    iterator = BatchIterator(mixture, tokenizer, 32)
+    iterator = BatchIterator(mixture, PromptEncoder(tokenizer, 32))
     batches = [next(iterator) for _ in range(20)]
     assert all(np.isfinite(b["actions"]).all() for b in batches)
     counts = mixture.skips.counts()
@@ -210,7 +216,7 @@ def test_missing_dataset_and_mismatched_features_are_named(data_dir: Path, tmp_p
 
 
 def test_proprio_is_padded_to_the_widest_dataset() -> None:
-    from mosvla_jax.data.stream.batches import pad_proprio
+    from mosvla_jax.data.pipeline.batches import pad_proprio
     from mosvla_jax.data.tf_setup import tf
 
     narrow = tf.data.Dataset.from_tensor_slices({"proprio": np.ones((2, 7), np.float32)})
@@ -224,26 +230,32 @@ def test_proprio_is_padded_to_the_widest_dataset() -> None:
 
 
 def test_streamed_buffers_equal_the_in_memory_ones(data_dir: Path, tokenizer: Tokenizer) -> None:
-    from mosvla_jax.data.buffers import calibration_indices, one_shot_indices
-    from mosvla_jax.data.frames import load_frames
-    from mosvla_jax.data.stream.buffers import calibration_buffer, one_shot_demonstration
+    from mosvla_jax.data.frame_set import materialise
+    from mosvla_jax.data.samples import (
+        calibration_buffer,
+        calibration_indices,
+        one_shot_demonstration,
+        one_shot_indices,
+    )
 
     cfg = _config(data_dir, datasets=((LABS[0], 1.0),))
-    frames = load_frames(data_dir, LABS[0], "train", image_size=32, max_tokens=32, tokenizer=tokenizer)
+    encoder = PromptEncoder(tokenizer, 32)
+    frames = materialise(cfg, LABS[0], "train", encoder)
     indices, mask = calibration_indices(frames, 600, seed=5)  # more than the split holds: padded
     expected = frames.batch(indices)
-    streamed, streamed_mask = calibration_buffer(cfg, LABS[0], 600, 5, tokenizer, 32)
+    streamed_frames, (streamed_indices, streamed_mask) = calibration_buffer(cfg, LABS[0], 600, 5, encoder)
     np.testing.assert_array_equal(streamed_mask, mask)
+    streamed = streamed_frames.batch(streamed_indices)
     for key in ("images", "tokens", "token_mask", "actions"):
         np.testing.assert_array_equal(streamed[key][mask], expected[key][mask])
-    demo = one_shot_demonstration(cfg, LABS[0], 5, tokenizer, 32, min_steps=10)
+    demo = one_shot_demonstration(cfg, LABS[0], 5, encoder, min_steps=10)
     steps = one_shot_indices(frames, 5, min_steps=10)
-    np.testing.assert_array_equal(demo["actions"], frames.actions[steps])
-    np.testing.assert_array_equal(demo["images"], frames.images[steps])
+    np.testing.assert_array_equal(demo.actions, frames.actions[steps])
+    np.testing.assert_array_equal(demo.images, frames.images[steps])
 
 
 def test_droid_exterior_views_swap_in_half_the_trajectories() -> None:
-    from mosvla_jax.data.stream.pipeline import swap_exterior_views
+    from mosvla_jax.data.pipeline.trajectories import swap_exterior_views
     from mosvla_jax.data.tf_setup import tf
 
     n = 200

@@ -263,8 +263,8 @@ def render(world: WorldState, size: int, view: View) -> np.ndarray:
         return row, col
 
     def square(center: tuple[float, float], half: float, color, hollow: bool = False) -> None:
-        r0, r1 = int(round(center[0] - half)), int(round(center[0] + half)) + 1
-        c0, c1 = int(round(center[1] - half)), int(round(center[1] + half)) + 1
+        r0, r1 = int(round(center[0] - half)), int(round(center[0] + half)) + 1  # noqa: RUF046 (numpy floats)
+        c0, c1 = int(round(center[1] - half)), int(round(center[1] + half)) + 1  # noqa: RUF046 (numpy floats)
         rs, cs = slice(max(r0, 0), max(min(r1, size), 0)), slice(max(c0, 0), max(min(c1, size), 0))
         patch = image[rs, cs]
         if hollow and patch.shape[0] > 2 and patch.shape[1] > 2:

@@ -1,6 +1,6 @@
 """Which standardisation a dataset gets: the Open X-Embodiment registry, or the generated-lab layout.
 
-The generated default dataset (`mosvla_jax.data.generate`) is stored already standardised: primary camera
+The generated default dataset (`mosvla_jax.data.world.generate`) is stored already standardised: primary camera
 `image`, 7-D `state` as proprio (plus one pad, the 8-wide layout of the OXE encodings), 7-D EEF actions and a
 native `language_instruction`; it goes through the same pipeline with an identity transform.
 """
@@ -13,7 +13,7 @@ from mosvla_jax.data.oxe.registry import LANGUAGE_NATIVE, SPECS, DatasetSpec, Pr
 from mosvla_jax.data.rlds import dataset_path
 from mosvla_jax.errors import UnknownDatasetError
 
-GENERATED_MARKER = "generation.json"  # written by mosvla_jax.data.generate next to dataset_info.json
+GENERATED_MARKER = "generation.json"  # written by mosvla_jax.data.world.generate next to dataset_info.json
 
 
 def generated_lab(trajectory: dict) -> dict:

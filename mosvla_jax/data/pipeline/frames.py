@@ -1,16 +1,22 @@
-"""Frame-level tf.data ops: flatten trajectories to frames, decode and resize images, OpenVLA's augmentation.
+"""Frames, the second link of the chain: one dataset's normalised trajectories flattened to frames, images
+decoded, resized (Lanczos3, as OpenVLA) and, for training, augmented (OpenVLA's augmentation).
 
 A frame is one step of a standardised trajectory: {"image": () string (encoded), "action": (7,) float32,
-"instruction": () string, "proprio": (P,) float32, "dataset_id": () int32}. After `decode_and_resize` the
-image is (S, S, 3) uint8.
+"instruction": () string, "proprio": (P,) float32, "dataset_id": () int32}. After `decode_frame` the image is
+(S, S, 3) uint8.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.trajectories import normalize, spec_for, standardized_trajectories
+from mosvla_jax.data.pipeline.validate import SkipCounter, check_image_sizes
 from mosvla_jax.data.tf_setup import tf
 
 CROP_AREA = 0.9  # random_resized_crop scale [0.9, 0.9], ratio [1, 1]
@@ -48,6 +54,16 @@ def resize_uint8(image: tf.Tensor, size: int) -> tf.Tensor:
         return tf.cast(tf.clip_by_value(tf.round(out), 0, 255), tf.uint8)
 
     return tf.cond(same, lambda: tf.image.convert_image_dtype(image, tf.uint8), resize)
+
+
+def resize_images(images: np.ndarray, size: int) -> np.ndarray:
+    """`resize_uint8` over uint8 images held in memory: (N, H, W, 3) -> (N, size, size, 3), in chunks of 1024."""
+    if images.shape[1:3] == (size, size):
+        return images
+    out = [
+        resize_uint8(tf.constant(images[start : start + 1024]), size).numpy() for start in range(0, len(images), 1024)
+    ]
+    return np.concatenate(out) if out else np.zeros((0, size, size, 3), np.uint8)
 
 
 def decode_frame(frame: dict, size: int) -> dict:
@@ -109,3 +125,49 @@ def augment_images(images: np.ndarray, seeds: np.ndarray) -> np.ndarray:
     if not len(images):
         return images.copy()
     return _augment_batch(tf.constant(images), tf.constant(seeds)).numpy()
+
+
+def dataset_frames(
+    cfg: PipelineConfig,
+    name: str,
+    dataset_id: int,
+    split: str,
+    stats: dict[str, Any],
+    counter: SkipCounter,
+    *,
+    spec: Any = None,
+    shuffle_files: bool = True,
+) -> tf.data.Dataset:
+    """Normalised frames of one dataset with encoded images, tagged with `dataset_id`."""
+    spec = spec or spec_for(name, cfg.data_dir)
+    ds = standardized_trajectories(cfg, name, split, shuffle_files=shuffle_files, counter=counter, spec=spec)
+    ds = drop_unlabeled(normalize(ds, stats))
+    ds = to_frames(ds, dataset_id)
+    if spec.name == "droid":  # OpenVLA drops DROID frames whose normalised action is the normalised zero
+        from mosvla_jax.data.oxe.droid import droid_keep_frame
+
+        ds = ds.filter(lambda f: droid_keep_frame(f["action"]))
+    return ds
+
+
+def decode_frames(
+    frames: tf.data.Dataset,
+    cfg: PipelineConfig,
+    expected_sizes: Sequence[tuple[int, int] | None],
+    names: Sequence[str],
+    counter: SkipCounter,
+    *,
+    augment: bool,
+    skip_seeds: int = 0,
+) -> tf.data.Dataset:
+    """Decode and resize images, check each against its dataset's declared size, and augment (seeded) if
+    asked. `expected_sizes[i]` / `names[i]` belong to dataset id i. `skip_seeds`: frames already skipped
+    upstream, whose augmentation seeds are skipped too (so frame n always gets seed n)."""
+    frames = frames.map(lambda f: decode_frame(f, cfg.image_size), num_parallel_calls=tf.data.AUTOTUNE)
+    frames = check_image_sizes(frames, names, expected_sizes, cfg.on_bad_data, counter)
+    if augment:
+        seeds = tf.data.Dataset.random(seed=cfg.seed + 1).batch(2).skip(skip_seeds)
+        frames = tf.data.Dataset.zip((frames, seeds)).map(
+            lambda f, s: dict(f, image=augment_image(f["image"], s)), num_parallel_calls=tf.data.AUTOTUNE
+        )
+    return frames

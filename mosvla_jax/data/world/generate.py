@@ -1,6 +1,6 @@
 """Generate the embedded default dataset: one real RLDS/TFDS dataset per lab setting, train and val splits.
 
-    python -m mosvla_jax.data.generate --config configs/tiny.py
+    python -m mosvla_jax.data.world.generate --config configs/tiny.py
 
 The output is a pure function of `config.data.generator` and each lab's parameters. A lab whose dataset is
 already on disk with the same parameters is left alone; one whose parameters changed is rewritten. Each lab
@@ -24,8 +24,8 @@ from ml_collections import ConfigDict
 from tqdm import tqdm
 
 from mosvla_jax.data.prompts import TOKENIZER_FILE, train_prompt_tokenizer
-from mosvla_jax.data.scene import ACTION_DIM, COLORS, TASKS, Episode, rollout
 from mosvla_jax.data.tf_setup import tfds
+from mosvla_jax.data.world.scene import ACTION_DIM, COLORS, TASKS, Episode, rollout
 from mosvla_jax.errors import InvalidInputError
 
 VERSION = "1.0.0"

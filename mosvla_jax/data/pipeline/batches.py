@@ -2,7 +2,7 @@
 
 A batch is {"images": (B, S, S, 3) uint8, "tokens": (B, L) int32, "token_mask": (B, L) bool, "actions": (B, 7)
 float32 (normalised), "proprio": (B, P) float32, "dataset_id": (B,) int32}: the same keys as
-`mosvla_jax.data.frames.FrameSet.batch`, so the train step cannot tell the two sources apart.
+`mosvla_jax.data.frame_set.FrameSet.batch`, so the train step cannot tell the two sources apart.
 """
 
 from __future__ import annotations
@@ -14,15 +14,11 @@ import numpy as np
 
 from mosvla_jax.data.damaged_files import data_loss_error
 from mosvla_jax.data.oxe.mixtures import mixture_probabilities, unique_entries
-from mosvla_jax.data.prompts import Tokenizer, build_prompt
-from mosvla_jax.data.stream.pipeline import (
-    StreamConfig,
-    dataset_frames,
-    dataset_statistics,
-    declared_image_size,
-    decode_frames,
-)
-from mosvla_jax.data.stream.validate import SkipCounter, pipeline_error
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.frames import dataset_frames, decode_frames
+from mosvla_jax.data.pipeline.trajectories import dataset_statistics, declared_image_size
+from mosvla_jax.data.pipeline.validate import SkipCounter, pipeline_error
+from mosvla_jax.data.prompts import PromptEncoder
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
 
@@ -46,7 +42,7 @@ class Mixture:
 
 
 def build_mixture(
-    cfg: StreamConfig,
+    cfg: PipelineConfig,
     *,
     split: str = "train",
     progress: bool = True,
@@ -124,18 +120,16 @@ def pad_proprio(per_dataset: list[tf.data.Dataset]) -> list[tf.data.Dataset]:
 
 
 class BatchIterator:
-    """Iterate a Mixture as numpy model batches, tokenising each prompt once (cached by instruction).
+    """Iterate a Mixture as numpy model batches, with prompt tokens from `encoder` (the shared PromptEncoder).
 
     A bad-data error raised inside tf.data (config.data.on_bad_data="error") comes out as one
     InvalidInputError with the pipeline's message; skip counts are logged as they grow.
     """
 
-    def __init__(self, mixture: Mixture, tokenizer: Tokenizer, max_tokens: int):
+    def __init__(self, mixture: Mixture, encoder: PromptEncoder):
         self.mixture = mixture
-        self.tokenizer = tokenizer
-        self.max_tokens = max_tokens
+        self.encoder = encoder
         self._iterator = iter(mixture.dataset)
-        self._prompts: dict[bytes, list[int]] = {}
 
     def __iter__(self) -> BatchIterator:
         return self
@@ -148,7 +142,7 @@ class BatchIterator:
         except tf.errors.DataLossError as error:
             raise data_loss_error(error, self.mixture.data_dir, self.mixture.names) from None
         self.mixture.skips.log_new()
-        tokens, mask = self._tokenize(batch["instruction"].numpy())
+        tokens, mask = self.encoder([text.decode("utf-8") for text in batch["instruction"].numpy()])
         return {
             "images": batch["image"].numpy(),
             "tokens": tokens,
@@ -157,19 +151,3 @@ class BatchIterator:
             "proprio": batch["proprio"].numpy(),
             "dataset_id": batch["dataset_id"].numpy(),
         }
-
-    def _tokenize(self, instructions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        tokens = np.full((len(instructions), self.max_tokens), self.tokenizer.pad_id, np.int32)
-        mask = np.zeros((len(instructions), self.max_tokens), bool)
-        for row, text in enumerate(instructions):
-            ids = self._prompts.get(text)
-            if ids is None:
-                ids = self.tokenizer.encode(build_prompt(text.decode("utf-8")))
-                if len(ids) > self.max_tokens:
-                    raise InvalidInputError(
-                        f"the prompt for {text.decode('utf-8')!r} has {len(ids)} tokens, more "
-                        f"than data.max_prompt_tokens={self.max_tokens}; raise it"
-                    )
-                self._prompts[text] = ids
-            tokens[row, : len(ids)], mask[row, : len(ids)] = ids, True
-        return tokens, mask

@@ -1,0 +1,76 @@
+"""A run's datasets by name: which ones its config lists, their tokenizer and statistics, and their splits held
+in memory, each built from the run config (so every `config.data` field reaches every reader)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from ml_collections import ConfigDict
+
+from mosvla_jax.data.frame_set import FrameSet, materialise
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.trajectories import dataset_statistics
+from mosvla_jax.data.prompts import TOKENIZER_FILE, PromptEncoder, Tokenizer
+from mosvla_jax.data.rlds import GENERATE_HINT, require_data_dir
+from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
+
+
+def lab_names(data_config: ConfigDict, held_out: bool | None = None) -> list[str]:
+    """Sorted lab names of the config; `held_out` True/False selects held-out/training labs, None all."""
+    return sorted(n for n, lab in data_config.labs.items() if held_out is None or bool(lab.held_out) == held_out)
+
+
+def check_dataset_names(data_config: ConfigDict, names: Sequence[str]) -> None:
+    """Raise UnknownDatasetError listing the known labs if any of `names` is not a lab of the config."""
+    known = lab_names(data_config)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise UnknownDatasetError(f"unknown dataset(s) {unknown}; the config's labs are {known}")
+
+
+def load_tokenizer(config: ConfigDict) -> Tokenizer:
+    """The prompt tokenizer of `config.data` (default: the generator's `<data_dir>/tokenizer.model`)."""
+    path = Path(config.data.tokenizer or Path(config.data.data_dir) / TOKENIZER_FILE)
+    if not path.is_file():
+        raise DataNotFoundError(
+            f"no tokenizer model at {str(path)!r}; {GENERATE_HINT}, or set "
+            "config.data.tokenizer to a sentencepiece model file"
+        )
+    tokenizer = Tokenizer(path)
+    if tokenizer.vocab_size > config.model.llm.vocab_size:
+        raise InvalidInputError(
+            f"the tokenizer at {str(path)!r} has {tokenizer.vocab_size} ids but the model "
+            f"embeds only model.llm.vocab_size={config.model.llm.vocab_size}; raise it"
+        )
+    return tokenizer
+
+
+def prompt_encoder(config: ConfigDict) -> PromptEncoder:
+    """The run's prompt tokeniser: `load_tokenizer(config)` at `config.data.max_prompt_tokens`."""
+    return PromptEncoder(load_tokenizer(config), config.data.max_prompt_tokens)
+
+
+def dataset_statistics_for(config: ConfigDict, names: Sequence[str]) -> dict[str, dict]:
+    """{name: statistics} of each dataset (pipeline.trajectories.dataset_statistics: one pass, then cached).
+    Actions are normalised with them when `config.data.normalize_actions` is on; the train loop saves them with
+    every checkpoint either way, so a run's policy can be un-normalised for deployment."""
+    cfg = PipelineConfig.from_config(config, names)
+    return {name: dataset_statistics(cfg.single(name), name) for name in names}
+
+
+def load_split(
+    config: ConfigDict, names: Sequence[str], split: str, statistics: dict[str, dict] | None = None
+) -> list[FrameSet]:
+    """`split` of each dataset in `names` held in memory, at the model's image size and prompt length (actions
+    normalised with each dataset's statistics when `config.data.normalize_actions` is on; pass `statistics`
+    when they are already at hand)."""
+    check_dataset_names(config.data, names)
+    require_data_dir(config.data.data_dir)
+    encoder = prompt_encoder(config)
+    if not config.data.normalize_actions:
+        statistics = {}
+    elif statistics is None:
+        statistics = dataset_statistics_for(config, names)
+    cfg = PipelineConfig.from_config(config, names)
+    return [materialise(cfg.single(name), name, split, encoder, statistics.get(name)) for name in names]
