@@ -9,6 +9,7 @@ Fields not set here keep the meaning and value documented in configs/tiny.py.
 from ml_collections import ConfigDict
 
 from configs import tiny
+from configs.common import vit_config
 
 
 def get_config(method: str = "mos_vla") -> ConfigDict:
@@ -20,7 +21,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.remat = True
     # DINOv2 ViT-L/14 with 4 registers (timm vit_large_patch14_reg4_dinov2.lvd142m) and SigLIP ViT-SO400M/14
     # (vit_so400m_patch14_siglip_224); features from the second-to-last block, concatenated (1024 + 1152).
-    c.model.vision.dino = tiny._vit(
+    c.model.vision.dino = vit_config(
         width=1024,
         depth=24,
         heads=16,
@@ -31,7 +32,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
         mean=c.model.vision.dino.mean,
         std=c.model.vision.dino.std,
     )
-    c.model.vision.siglip = tiny._vit(
+    c.model.vision.siglip = vit_config(
         width=1152,
         depth=27,
         heads=16,

@@ -10,6 +10,7 @@ Every field is documented here, where it is defined. Other configs start from th
 
 from ml_collections import ConfigDict
 
+from configs.common import vit_config
 from mosvla_jax.data.world.labs import default_labs
 
 METHODS = ("mos_vla", "baseline")
@@ -85,7 +86,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.model.remat = False  # rematerialise transformer layers in the backward pass (saves memory)
     # Vision encoders read the same image; their patch features are concatenated (Prismatic "fused" backbone).
     c.model.vision = ConfigDict()
-    c.model.vision.dino = _vit(
+    c.model.vision.dino = vit_config(
         width=32,
         depth=2,
         heads=2,
@@ -96,7 +97,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
         mean=(0.484375, 0.455078125, 0.40625),
         std=(0.228515625, 0.2236328125, 0.224609375),
     )
-    c.model.vision.siglip = _vit(
+    c.model.vision.siglip = vit_config(
         width=32,
         depth=2,
         heads=2,
@@ -227,38 +228,3 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.eval.closed_loop_episodes = 50
     c.eval.closed_loop_max_steps = 50  # actions per closed-loop episode before it counts as a failure
     return c
-
-
-def _vit(
-    *,
-    width: int,
-    depth: int,
-    heads: int,
-    patch: int,
-    registers: int,
-    class_token: bool,
-    layerscale: bool,
-    mean: tuple[float, ...],
-    std: tuple[float, ...],
-) -> ConfigDict:
-    """One ViT featurizer: features are the patch tokens after block `depth - 1` (OpenVLA's second-to-last)."""
-    return ConfigDict(
-        dict(
-            width=width,
-            depth=depth,
-            heads=heads,
-            mlp_dim=4 * width,
-            patch_size=patch,
-            num_registers=registers,
-            class_token=class_token,
-            layerscale=layerscale,
-            mean=mean,
-            std=std,
-            norm_eps=1e-6,
-            # position embeddings start at std 1.0 (timm: 0.02): Adam grows a weight by ~lr per step, so from 0.02
-            # a random tiny ViT takes hundreds of steps before it knows where a patch is (benchmarks/README.md)
-            pos_embed_init="normal",
-            pos_embed_init_std=1.0,
-            layerscale_init=1e-5,
-        )
-    )
