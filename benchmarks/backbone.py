@@ -42,9 +42,7 @@ from benchmarks.matmul_peak import matmul_peak, print_matmul
 from benchmarks.model_configs import MODELS
 from benchmarks.model_throughput import model_throughput, print_models
 from benchmarks.openvla_converter import converter_benchmark, print_converter
-from benchmarks.synthetic_openvla import LLAMA_7B, openvla_tensor_shapes
-
-__all__ = ["main", "openvla_tensor_shapes"]  # tests/convert/test_openvla_config.py imports the shapes from here
+from benchmarks.synthetic_openvla import LLAMA_7B
 
 RESULTS = RESULTS_DIR / "backbone.json"
 

@@ -5,13 +5,13 @@
 
 A. Pipeline: the streaming training pipeline (`build_mixture(cfg, split="train")` read through `BatchIterator`, so
    host-side prompt tokenisation and the tf -> numpy copy are included) at --image_size (default 224, OpenVLA's
-   resolution), with and without OpenVLA's augmentation (`StreamConfig.augment`), for
+   resolution), with and without OpenVLA's augmentation (`PipelineConfig.augment`), for
    - "bridge": the real BridgeData V2 sample (`bridge_dataset` in --bridge_dir, default ../shared/data/rlds
      beside the repository; the row is skipped with a message when the folder is absent), and
    - "generated": the generated default dataset (--generated_dir, default data/generated; generated with
      `python -m mosvla_jax.data.world.generate --config configs/tiny.py` when the default folder is missing), all
      training labs of configs/tiny.py as one mixture with weights 1.
-   Statistics go to a temporary cache folder (`StreamConfig.statistics_cache`), never next to the data. They are
+   Statistics go to a temporary cache folder (`PipelineConfig.statistics_cache`), never next to the data. They are
    computed first and timed on their own ("statistics", cold cache); then "first batch" is build_mixture (warm
    statistics cache) + the first batch: opening the files and filling the shuffle buffer (--shuffle_buffer,
    default 1000 frames, sized to these tiny datasets). After --warmup more batches, --batches batches are timed:
@@ -65,8 +65,9 @@ from benchmarks.model_configs import MODELS, small_config
 from benchmarks.model_throughput import model_throughput
 from configs import tiny
 from mosvla_jax.data.pipeline.batches import BatchIterator, build_mixture
-from mosvla_jax.data.pipeline.trajectories import StreamConfig, dataset_statistics
-from mosvla_jax.data.prompts import TOKENIZER_FILE, Tokenizer
+from mosvla_jax.data.pipeline.config import PipelineConfig
+from mosvla_jax.data.pipeline.trajectories import dataset_statistics
+from mosvla_jax.data.prompts import TOKENIZER_FILE, PromptEncoder, Tokenizer
 
 RESULTS = RESULTS_DIR / "data.json"
 BRIDGE_DIR = ROOT.parent / "shared" / "data" / "rlds"
@@ -123,7 +124,7 @@ def pipeline_throughput(
     statistics_cache: Path,
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Throughput of the training stream `BatchIterator(build_mixture(cfg, split="train"), tokenizer, max_tokens)`.
+    """Throughput of the training stream: `BatchIterator` over `build_mixture(cfg, split="train")`.
 
     Each batch is {"images": (B, S, S, 3) uint8 with S = image_size, "tokens" / "token_mask": (B, max_tokens),
     "actions": (B, 7), "proprio": (B, P), "dataset_id": (B,)} with B = batch_size.
@@ -133,7 +134,7 @@ def pipeline_throughput(
     "seconds", "batches_per_s", "frames_per_s", "batch_ms_median", "batch_ms_p90", "batch_ms_max",
     "image_shape", "datasets", "augment", ...}.
     """
-    cfg = StreamConfig(
+    cfg = PipelineConfig(
         data_dir=str(data_dir),
         datasets=tuple(datasets),
         image_size=image_size,
@@ -149,7 +150,7 @@ def pipeline_throughput(
     statistics_s = time.perf_counter() - start
 
     start = time.perf_counter()
-    iterator = BatchIterator(build_mixture(cfg, split="train", progress=False), tokenizer, max_tokens)
+    iterator = BatchIterator(build_mixture(cfg, split="train", progress=False), PromptEncoder(tokenizer, max_tokens))
     first = next(iterator)
     first_batch_s = time.perf_counter() - start
     for _ in range(warmup):
@@ -202,7 +203,7 @@ def resume_cost(
     """Seconds to the batch `resume_batches` of the augmented training stream: read up to it ("read_s") or
     start there (`build_mixture(start_batch=...)`, "start_batch_s"). Returns those, "speedup", "identical"
     (the two batches are equal: raises AssertionError otherwise) and the settings."""
-    cfg = StreamConfig(
+    cfg = PipelineConfig(
         data_dir=str(data_dir),
         datasets=tuple(datasets),
         image_size=image_size,
@@ -214,13 +215,17 @@ def resume_cost(
     )
     build_mixture(cfg, progress=False)  # statistics computed and cached outside the timings
     start = time.perf_counter()
-    iterator = BatchIterator(build_mixture(cfg, progress=False), tokenizer, max_tokens)
+    iterator = BatchIterator(build_mixture(cfg, progress=False), PromptEncoder(tokenizer, max_tokens))
     for _ in range(resume_batches):
         next(iterator)
     read = next(iterator)
     read_s = time.perf_counter() - start
     start = time.perf_counter()
-    started = next(BatchIterator(build_mixture(cfg, progress=False, start_batch=resume_batches), tokenizer, max_tokens))
+    started = next(
+        BatchIterator(
+            build_mixture(cfg, progress=False, start_batch=resume_batches), PromptEncoder(tokenizer, max_tokens)
+        )
+    )
     start_batch_s = time.perf_counter() - start
     if not all(np.array_equal(read[k], started[k]) for k in read):
         raise AssertionError(f"the stream started at batch {resume_batches} differs from the one read up to it")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -61,7 +62,8 @@ def read_episodes(builder: tfds.core.DatasetBuilder, split: str) -> list[dict]:
         raise DataNotFoundError(
             f"dataset {builder.name!r} has no split {split!r}; it has {sorted(builder.info.splits)}"
         )
-    ds = builder.as_dataset(split=split, shuffle_files=False)
+    # the wrapt stubs drop `split` from the signature of the decorated as_dataset
+    ds = builder.as_dataset(split=split, shuffle_files=False)  # pyright: ignore[reportCallIssue]
     ds = ds.map(
         lambda episode: episode["steps"].batch(1 << 20).get_single_element(),
         num_parallel_calls=tf.data.AUTOTUNE,
@@ -70,7 +72,8 @@ def read_episodes(builder: tfds.core.DatasetBuilder, split: str) -> list[dict]:
     return [_to_numpy(ep) for ep in tfds.as_numpy(ds)]
 
 
-def _to_numpy(tree):
+def _to_numpy(tree: Any) -> Any:
+    """A nested dict of tensors -> the same nesting of numpy arrays."""
     if isinstance(tree, dict):
         return {k: _to_numpy(v) for k, v in tree.items()}
     return np.asarray(tree)

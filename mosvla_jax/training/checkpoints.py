@@ -293,7 +293,7 @@ def finish_saves(manager: ocp.CheckpointManager, workdir: str | Path) -> None:
         raise _save_failed(checkpoint_dir(workdir), error) from None
 
 
-def _save_failed(folder: str | Path, error: BaseException) -> CheckpointError:
+def _save_failed(folder: str | os.PathLike[str], error: BaseException) -> CheckpointError:
     return CheckpointError(
         f"saving a checkpoint to {str(folder)!r} failed ({_reason(error)}); training stopped. "
         "Free disk space or fix the folder, then rerun to resume from the last checkpoint"

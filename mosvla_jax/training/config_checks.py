@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from ml_collections import ConfigDict
 
@@ -23,7 +23,7 @@ SOURCES = ("memory", "stream")
 BAD_DATA_POLICIES = ("error", "skip")
 
 
-def _fail(field: str, value: Any, wants: str) -> None:
+def _fail(field: str, value: Any, wants: str) -> NoReturn:
     raise InvalidInputError(f"config.{field}={value!r} is not valid: it must be {wants}")
 
 

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from collections.abc import Callable
+from typing import Any, cast
 
 import jax
 import numpy as np
@@ -24,7 +25,7 @@ def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
     many of the run's `steps`.
     """
     rate, warmup = train_config.learning_rate, max(train_config.warmup_steps, 1)
-    decay = int(train_config.get("lr_decay_steps", 0))
+    decay = int(cast(Any, train_config.get("lr_decay_steps", 0)))  # an optional field
     if decay <= 0:
         return optax.join_schedules(
             [optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate)], boundaries=[warmup]
@@ -69,7 +70,7 @@ def create_train_state(config: ConfigDict, shardings: Any = None) -> TrainState:
     pretrained = config.model.get("pretrained")
     if pretrained:
         check_architecture(config.model, read_pretrained_info(pretrained).model_config)
-    place = None
+    place: Callable[[tuple[Any, ...], np.ndarray], jax.Array] | None = None
     if pretrained and shardings is not None:
         placements = {key: s.get_value() for key, s in nnx.to_flat_state(shardings)}
 

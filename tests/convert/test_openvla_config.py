@@ -48,8 +48,8 @@ FINAL_NORMS = [f"vision_backbone.{p}.norm.{n}" for p in ("featurizer", "fused_fe
 @pytest.fixture(scope="module")
 def real_shapes() -> dict:
     """{tensor name: (torch shape, "BF16")} of OpenVLA-7B from the list written out by hand in
-    benchmarks/backbone.py (independent of the converter's name mapping)."""
-    from benchmarks.backbone import openvla_tensor_shapes
+    benchmarks/synthetic_openvla.py (independent of the converter's name mapping)."""
+    from benchmarks.synthetic_openvla import openvla_tensor_shapes
 
     return {name: (shape, "BF16") for name, shape in openvla_tensor_shapes().items()}
 

@@ -13,7 +13,8 @@ def codepoints_to_text(codepoints: tf.Tensor) -> tf.Tensor:
     is_nul = tf.equal(cp, 0)
     first_nul = tf.argmax(tf.cast(is_nul, tf.int32), axis=1, output_type=tf.int32)
     lengths = tf.where(tf.reduce_any(is_nul, axis=1), first_nul, tf.shape(cp)[1])
-    return tf.strings.unicode_encode(tf.RaggedTensor.from_tensor(cp, lengths=lengths), "UTF-8")
+    ragged = tf.RaggedTensor.from_tensor(cp, lengths=lengths)  # pyright: ignore[reportAttributeAccessIssue]  # tf stubs lack from_tensor
+    return tf.strings.unicode_encode(ragged, "UTF-8")
 
 
 def language_table(traj: dict) -> dict:

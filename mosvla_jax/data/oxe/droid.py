@@ -60,5 +60,7 @@ def droid_normalized_zero() -> np.ndarray:
 def droid_keep_frame(normalized_action: tf.Tensor) -> tf.Tensor:
     """(..., 7) normalised action -> (...) bool: True where some of the first 6 dims differ from the normalised
     zero by more than 1e-5 (OpenVLA keeps only those DROID frames)."""
-    diff = tf.abs(tf.cast(normalized_action, tf.float32)[..., :6] - droid_normalized_zero())
+    # the tf stubs leave Ellipsis out of Tensor.__getitem__
+    first6 = tf.cast(normalized_action, tf.float32)[..., :6]  # pyright: ignore[reportArgumentType]
+    diff = tf.abs(first6 - droid_normalized_zero())
     return tf.reduce_any(diff > DROID_FILTER_TOLERANCE, axis=-1)

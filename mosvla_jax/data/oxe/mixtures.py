@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 from mosvla_jax.errors import InvalidInputError
 
@@ -55,7 +56,11 @@ Weights = Mapping[str, float] | Sequence[tuple[str, float]]
 
 def unique_entries(weights: Weights) -> list[tuple[str, float]]:
     """(name, weight) pairs with repeated names dropped (the first entry of a name is kept), in order."""
-    pairs = list(weights.items()) if isinstance(weights, Mapping) else [tuple(p) for p in weights]
+    pairs = (
+        list(weights.items())
+        if isinstance(weights, Mapping)
+        else [cast(tuple[str, float], tuple(p)) for p in weights]
+    )
     seen: dict[str, float] = {}
     for name, weight in pairs:
         seen.setdefault(name, float(weight))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Any, cast
 
 from mosvla_jax.data.rlds import open_builder
 from mosvla_jax.data.tf_setup import tf, tfds
@@ -33,7 +34,8 @@ def split_names(builder: tfds.core.DatasetBuilder) -> dict[str, str]:
 
 def image_features(builder: tfds.core.DatasetBuilder) -> list[str]:
     """Observation keys of the builder that are encoded images (tfds Image features)."""
-    observation = builder.info.features["steps"]["observation"]
+    # an RLDS builder's features are a FeaturesDict of nested FeaturesDicts; tfds types them as the base class
+    observation = cast(Any, builder.info.features)["steps"]["observation"]
     return [k for k, f in observation.items() if isinstance(f, tfds.features.Image)]
 
 
@@ -88,7 +90,10 @@ def read_trajectories(
             else None
         ),
     )
-    ds = builder.as_dataset(split=tfds_split, shuffle_files=shuffle_files, decoders=decoders, read_config=read_config)
+    # the wrapt stubs drop `split` from the signature of the decorated as_dataset
+    ds = builder.as_dataset(  # pyright: ignore[reportCallIssue]
+        split=tfds_split, shuffle_files=shuffle_files, decoders=decoders, read_config=read_config
+    )
     if process_count > 1 and not by_file:
         ds = ds.shard(process_count, process_index)
     ds = ds.map(_stack_steps, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)

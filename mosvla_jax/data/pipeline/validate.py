@@ -35,7 +35,8 @@ class SkipCounter:
         """The counter of `reason` for `dataset` (created on first use)."""
         key = (dataset, reason)
         if key not in self._counts:
-            self._counts[key] = tf.Variable(0, dtype=tf.int64, trainable=False)
+            # the tf stubs accept only a Tensor as initial_value; tf.Variable converts Python numbers too
+            self._counts[key] = tf.Variable(0, dtype=tf.int64, trainable=False)  # pyright: ignore[reportArgumentType]
         return self._counts[key]
 
     def counts(self) -> dict[tuple[str, str], int]:
