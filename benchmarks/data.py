@@ -162,8 +162,8 @@ def pipeline_throughput(
         batch = next(iterator)
         times.append(time.perf_counter() - tick)
     seconds = time.perf_counter() - begin
-    if batch["images"].shape != (batch_size, image_size, image_size, 3) or first["tokens"].shape[1] != max_tokens:
-        raise AssertionError(f"unexpected batch shapes {batch['images'].shape}, {first['tokens'].shape}")
+    if batch.images.shape != (batch_size, image_size, image_size, 3) or first.tokens.shape[1] != max_tokens:
+        raise AssertionError(f"unexpected batch shapes {batch.images.shape}, {first.tokens.shape}")
     ms = np.asarray(times) * 1e3
     return {
         "datasets": [name for name, _ in datasets],
@@ -172,7 +172,7 @@ def pipeline_throughput(
         "batch_size": batch_size,
         "max_tokens": max_tokens,
         "shuffle_buffer": shuffle_buffer,
-        "image_shape": list(batch["images"].shape),
+        "image_shape": list(batch.images.shape),
         "statistics_s": statistics_s,
         "first_batch_s": first_batch_s,
         "warmup_batches": warmup,

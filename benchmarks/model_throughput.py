@@ -79,13 +79,13 @@ def _model_throughput(config: ConfigDict, batch_size: int, steps: int, seed: int
     model, _ = nnx.merge(train_state.graphdef, train_state.state)
     params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(nnx.state(model, nnx.Param)))
     model_def, model_state = nnx.split(model)
-    images = batch["images"].astype(jnp.float32) / 255.0
+    images = batch.images.astype(jnp.float32) / 255.0
 
     def forward(state: nnx.State, images: jax.Array, tokens: jax.Array, token_mask: jax.Array) -> jax.Array:
         return nnx.merge(model_def, state)(images, tokens, token_mask)
 
     forward_jit = jax.jit(forward)
-    forward_args = (model_state, images, batch["tokens"], batch["token_mask"])
+    forward_args = (model_state, images, batch.tokens, batch.token_mask)
     start = time.perf_counter()
     forward_compiled = forward_jit.lower(*forward_args).compile()
     forward_compile = time.perf_counter() - start

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.batch import Batch
 
-def random_batch(config: ConfigDict, batch_size: int, num_datasets: int, seed: int = 0) -> dict[str, np.ndarray]:
-    """A batch with the structure of `FrameSet.batch`, filled with random values.
 
-    Returns {"images": (B, S, S, 3) uint8 with S = config.model.image_size, "tokens": (B, L) int32 (bos = 1
-    first, random ids, zero padding), "token_mask": (B, L) bool (random lengths 4 .. L), "actions": (B, d_a)
-    float32, "dataset_id": (B,) int32 in [0, num_datasets)} with L = config.data.max_prompt_tokens.
+def random_batch(config: ConfigDict, batch_size: int, num_datasets: int, seed: int = 0) -> Batch:
+    """A model Batch of random values: images (B, S, S, 3) uint8 with S = config.model.image_size, tokens
+    (B, L) int32 (bos = 1 first, random ids, zero padding), token_mask (B, L) bool (random lengths 4 .. L),
+    actions (B, d_a) float32, dataset_id (B,) int32 in [0, num_datasets), with L = config.data.max_prompt_tokens.
     """
     rng = np.random.default_rng(seed)
     S, L, B = config.model.image_size, config.data.max_prompt_tokens, batch_size
@@ -20,13 +20,13 @@ def random_batch(config: ConfigDict, batch_size: int, num_datasets: int, seed: i
     tokens = rng.integers(4, config.data.tokenizer_vocab_size, size=(B, L)).astype(np.int32)
     tokens[:, 0] = 1
     tokens[~token_mask] = 0
-    return {
-        "images": rng.integers(0, 256, size=(B, S, S, 3), dtype=np.uint8),
-        "tokens": tokens,
-        "token_mask": token_mask,
-        "actions": rng.normal(size=(B, config.model.action_dim)).astype(np.float32),
-        "dataset_id": rng.integers(0, num_datasets, size=B).astype(np.int32),
-    }
+    return Batch(
+        images=rng.integers(0, 256, size=(B, S, S, 3), dtype=np.uint8),
+        tokens=tokens,
+        token_mask=token_mask,
+        actions=rng.normal(size=(B, config.model.action_dim)).astype(np.float32),
+        dataset_id=rng.integers(0, num_datasets, size=B).astype(np.int32),
+    )
 
 
 def random_coefficients(num_datasets: int, num_basis: int, seed: int = 0) -> np.ndarray:

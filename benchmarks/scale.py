@@ -69,6 +69,7 @@ from ml_collections import ConfigDict  # noqa: E402
 from benchmarks.common import RESULTS_DIR, ROOT, comma_separated, machine_info, write_json  # noqa: E402
 from benchmarks.flop_counts import jaxpr_matmul_flops, xla_flops  # noqa: E402
 from configs import openvla_7b, tiny  # noqa: E402
+from mosvla_jax.data.batch import Batch  # noqa: E402
 from mosvla_jax.models.param_count import parameter_counts  # noqa: E402
 from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, state_shardings  # noqa: E402
 from mosvla_jax.training.state import abstract_train_state, learning_rate_schedule  # noqa: E402
@@ -113,9 +114,9 @@ def abstract_inputs(config: ConfigDict, mesh: jax.sharding.Mesh) -> tuple[Any, A
     """Abstract (state, batch, coefficients) placed on `mesh` as the training loop places them, and the state's
     shardings.
 
-    Returns (state: nnx.State of ShapeDtypeStructs with the `state_shardings` rule, batch: {"images": (B, S, S, 3)
-    uint8, "tokens": (B, L) int32, "token_mask": (B, L) bool, "actions": (B, d_a) float32, "dataset_id": (B,)
-    int32}, split over all devices on B, coefficients: (D, k) float32 replicated, shardings), B =
+    Returns (state: nnx.State of ShapeDtypeStructs with the `state_shardings` rule, batch: a Batch of
+    ShapeDtypeStructs (images (B, S, S, 3) uint8, tokens / token_mask (B, L), actions (B, d_a), dataset_id (B,))
+    split over all devices on B, coefficients: (D, k) float32 replicated, shardings), B =
     config.train.batch_size, S = config.model.image_size, L = config.data.max_prompt_tokens, D = training labs.
     """
     train_state = abstract_train_state(config)
@@ -123,13 +124,13 @@ def abstract_inputs(config: ConfigDict, mesh: jax.sharding.Mesh) -> tuple[Any, A
     state = jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s), train_state.state, shardings)
     B, S, L = config.train.batch_size, config.model.image_size, config.data.max_prompt_tokens
     split = batch_sharding(mesh)
-    batch = {
-        "images": jax.ShapeDtypeStruct((B, S, S, 3), jnp.uint8, sharding=split),
-        "tokens": jax.ShapeDtypeStruct((B, L), jnp.int32, sharding=split),
-        "token_mask": jax.ShapeDtypeStruct((B, L), jnp.bool_, sharding=split),
-        "actions": jax.ShapeDtypeStruct((B, config.model.action_dim), jnp.float32, sharding=split),
-        "dataset_id": jax.ShapeDtypeStruct((B,), jnp.int32, sharding=split),
-    }
+    batch = Batch(
+        images=jax.ShapeDtypeStruct((B, S, S, 3), jnp.uint8, sharding=split),
+        tokens=jax.ShapeDtypeStruct((B, L), jnp.int32, sharding=split),
+        token_mask=jax.ShapeDtypeStruct((B, L), jnp.bool_, sharding=split),
+        actions=jax.ShapeDtypeStruct((B, config.model.action_dim), jnp.float32, sharding=split),
+        dataset_id=jax.ShapeDtypeStruct((B,), jnp.int32, sharding=split),
+    )
     num_datasets = sum(not lab.held_out for lab in config.data.labs.values())
     coefficients = jax.ShapeDtypeStruct(
         (num_datasets, config.model.head.num_basis), jnp.float32, sharding=replicated(mesh)

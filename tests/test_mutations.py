@@ -54,15 +54,15 @@ MUTANTS = (
     Mutant(
         "every sample uses dataset 0's coefficients",
         "mosvla_jax/training/step.py",
-        'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
-        'alpha = jax.lax.stop_gradient(coefficients)[jnp.zeros_like(batch["dataset_id"])]',
+        "alpha = jax.lax.stop_gradient(coefficients)[batch.dataset_id]",
+        "alpha = jax.lax.stop_gradient(coefficients)[jnp.zeros_like(batch.dataset_id)]",
         ("tests/training/test_loss_terms.py::test_each_sample_uses_its_own_datasets_row",),
     ),
     Mutant(
         "the coefficient table is trained",
         "mosvla_jax/training/step.py",
-        'alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]',
-        'alpha = coefficients[batch["dataset_id"]]',
+        "alpha = jax.lax.stop_gradient(coefficients)[batch.dataset_id]",
+        "alpha = coefficients[batch.dataset_id]",
         ("tests/training/test_loss_terms.py::test_the_frozen_table_gets_no_gradient",),
     ),
     Mutant(

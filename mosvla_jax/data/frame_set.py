@@ -12,6 +12,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.data.pipeline.trajectories import declared_image_size, ordered_trajectories
@@ -48,21 +49,16 @@ class FrameSet:
         """Number of episodes in this split."""
         return int(self.episode_ids.max()) + 1 if len(self) else 0
 
-    def batch(self, indices: np.ndarray, dataset_id: int | np.ndarray = 0) -> dict[str, np.ndarray]:
-        """Gather samples `indices` (B,) into a model batch.
-
-        Returns:
-          {"images": (B, S, S, 3) uint8, "tokens": (B, L) int32, "token_mask": (B, L) bool,
-           "actions": (B, d_a) float32, "dataset_id": (B,) int32}.
-        """
+    def batch(self, indices: np.ndarray, dataset_id: int | np.ndarray = 0) -> Batch:
+        """Samples `indices` (B,) as a model Batch whose dataset_id is `dataset_id` (a number or (B,))."""
         prompts = self.prompt_ids[indices]
-        return {
-            "images": self.images[indices],
-            "tokens": self.tokens[prompts],
-            "token_mask": self.token_mask[prompts],
-            "actions": self.actions[indices],
-            "dataset_id": np.broadcast_to(np.asarray(dataset_id, np.int32), (len(indices),)).copy(),
-        }
+        return Batch(
+            images=self.images[indices],
+            tokens=self.tokens[prompts],
+            token_mask=self.token_mask[prompts],
+            actions=self.actions[indices],
+            dataset_id=np.broadcast_to(np.asarray(dataset_id, np.int32), (len(indices),)).copy(),
+        )
 
 
 def materialise(

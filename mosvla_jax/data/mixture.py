@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.data.oxe.mixtures import mixture_probabilities as named_probabilities
 
@@ -29,8 +30,8 @@ class MixtureSampler:
         self.batch_size = batch_size
         self.seed = seed
 
-    def batch(self, step: int) -> dict[str, np.ndarray]:
-        """The batch for training step `step` (see FrameSet.batch for the keys); dataset_id indexes frame_sets."""
+    def batch(self, step: int) -> Batch:
+        """The batch of training step `step`; its dataset_id indexes frame_sets."""
         rng = np.random.default_rng([self.seed, step])
         dataset_ids = rng.choice(len(self.frame_sets), size=self.batch_size, p=self.probabilities)
         parts = []
@@ -39,4 +40,4 @@ class MixtureSampler:
             indices = rng.integers(len(self.frame_sets[d]), size=count)
             parts.append(self.frame_sets[d].batch(indices, int(d)))
         order = rng.permutation(self.batch_size)
-        return {key: np.concatenate([p[key] for p in parts])[order] for key in parts[0]}
+        return Batch.concatenate(parts).take(order)

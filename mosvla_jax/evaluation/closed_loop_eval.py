@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
 from mosvla_jax.data.world.scene import TASKS, WorldState
@@ -47,7 +48,9 @@ def model_policy(run: TrainedRun, tokenizer: Tokenizer, alphas: dict[int, np.nda
         tokens, mask = tokenize_prompts(prompts, tokenizer, max_tokens)
         rows = np.array([prompts.index(i) for i in instructions] + [0] * (batch - count))
         pixels = resize_images(np.concatenate([images, np.repeat(images[:1], batch - count, axis=0)]), size)
-        basis = np.asarray(run.basis({"images": pixels, "tokens": tokens[rows], "token_mask": mask[rows]}))[:count]
+        targets = np.zeros((batch, run.config.model.action_dim), np.float32)  # not read by the basis forward
+        inputs = Batch(pixels, tokens[rows], mask[rows], actions=targets, dataset_id=np.zeros(batch, np.int32))
+        basis = np.asarray(run.basis(inputs))[:count]
         return np.asarray(combine(np.stack([alphas[id(w)] for w in worlds]), basis))
 
     return policy

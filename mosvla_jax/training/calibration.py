@@ -9,6 +9,7 @@ from typing import Any
 import jax
 import numpy as np
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.skills import solve_coefficients
 
@@ -18,7 +19,7 @@ def evaluate_basis(
     frames: FrameSet,
     indices: np.ndarray,
     batch_size: int,
-    place: Callable[[dict[str, np.ndarray]], Any] | None = None,
+    place: Callable[[Batch], Batch] | None = None,
     read: Callable[[jax.Array], np.ndarray] = np.asarray,
 ) -> np.ndarray:
     """Basis outputs (len(indices), k, d_a) float32 of `frames[indices]`, in batches of `batch_size`.
@@ -138,9 +139,9 @@ def calibrate_table_across_processes(
     return table("coefficients").astype(np.float32), diagnostics
 
 
-def _process_local_batch(batch: dict[str, np.ndarray], sharding: Any) -> dict[str, jax.Array]:
+def _process_local_batch(batch: Batch, sharding: Any) -> Batch:
     """A global batch whose rows on this process's devices are `batch` (every process passes its own rows)."""
-    return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
+    return jax.tree.map(lambda v: jax.make_array_from_process_local_data(sharding, v), batch)
 
 
 def frames_or_fail(frame_sets: list[FrameSet | None], d: int) -> FrameSet:

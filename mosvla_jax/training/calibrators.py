@@ -7,6 +7,7 @@ import math
 from functools import partial
 from typing import Any, Protocol
 
+import jax
 import numpy as np
 from flax import nnx
 from ml_collections import ConfigDict
@@ -103,12 +104,11 @@ class DeviceCalibrator:
         size = len(pairs[0][0])
         chunk = math.gcd(size, int(config.calibration.forward_batch))
         self.fn = make_device_calibration(graphdef, chunk, state_shardings=shardings, replicated=replicated(mesh))
-        parts = [f.batch(indices) for f, (indices, _) in zip(frames, pairs, strict=True)]
-        stacked = {k: np.stack([p[k] for p in parts]) for k in ("images", "tokens", "token_mask")}
-        targets = np.stack([f.actions[indices] for f, (indices, _) in zip(frames, pairs, strict=True)])
+        parts = [f.batch(indices, d) for d, (f, (indices, _)) in enumerate(zip(frames, pairs, strict=True))]
+        stacked = jax.tree.map(lambda *fields: np.stack(fields), *parts)  # (D, m, ...) per field
         mask = np.stack([m for _, m in pairs])
         put = partial(distributed.global_array, sharding=replicated(mesh))
-        self.inputs = ({k: put(v) for k, v in stacked.items()}, put(targets), put(mask))
+        self.inputs = (jax.tree.map(put, stacked), put(mask))
 
     def fit(
         self, state: nnx.State, warm_start: np.ndarray | None, step: int

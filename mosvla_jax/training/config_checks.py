@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any, NoReturn, cast
 
 from ml_collections import ConfigDict
 
@@ -164,13 +164,13 @@ def _check_data(config: ConfigDict) -> None:
     labs = _lookup(config, "data.labs")
     if not isinstance(labs, ConfigDict) or not labs:
         _fail("data.labs", labs, "a non-empty mapping of dataset name to its settings")
-    training = [name for name, lab in labs.items() if not bool(lab.get("held_out", False))]
+    training = [name for name, lab in labs.items() if not bool(cast(ConfigDict, lab).get("held_out", False))]
     if not training:
         raise InvalidInputError(
             "config.data.labs has no training dataset (every one is held_out); mark at least one with held_out=False"
         )
     for name in training:
-        weight = labs[name].get("weight", None)
+        weight = cast(ConfigDict, labs[name]).get("weight", None)
         if not isinstance(weight, int | float) or isinstance(weight, bool) or not math.isfinite(weight) or weight <= 0:
             _fail(f"data.labs.{name}.weight", weight, "a finite number > 0 for a training dataset")
 

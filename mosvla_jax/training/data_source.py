@@ -19,6 +19,7 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.data.loading import dataset_statistics_for, lab_names, load_split, prompt_encoder
 from mosvla_jax.data.mixture import MixtureSampler
@@ -42,7 +43,7 @@ class TrainingData(Protocol):
     frame_sets: list[FrameSet | None]
     buffers: list[tuple[np.ndarray, np.ndarray] | None]
 
-    def batch(self, step: int) -> dict[str, np.ndarray]: ...
+    def batch(self, step: int) -> Batch: ...
 
 
 class InMemoryData:
@@ -60,15 +61,15 @@ class InMemoryData:
         self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in self.frame_sets]
         self.augment = bool(config.data.augment)
 
-    def batch(self, step: int) -> dict[str, np.ndarray]:
+    def batch(self, step: int) -> Batch:
         """The global batch of training step `step`; with config.data.augment its images get OpenVLA's
         augmentation (the stream's op), seeded by (seed, step), so a resumed run sees the same pixels."""
         batch = self.sampler.batch(step)
         if self.augment:
             seeds = np.random.default_rng([self.sampler.seed, step, _AUGMENT_STREAM]).integers(
-                0, 2**62, size=(len(batch["images"]), 2)
+                0, 2**62, size=(len(batch), 2)
             )
-            batch["images"] = augment_images(batch["images"], seeds)
+            batch = batch.replace(images=augment_images(batch.images, seeds))
         return batch
 
 
@@ -122,7 +123,7 @@ class StreamData:
             )
         self._next_step = start_step
 
-    def batch(self, step: int) -> dict[str, np.ndarray]:
+    def batch(self, step: int) -> Batch:
         """The batch of training step `step` (this process's part); steps must be asked in order from
         `start_step` on (a later step than the next is reached by reading the batches in between)."""
         if step < self._next_step:
@@ -131,9 +132,7 @@ class StreamData:
             for _ in tqdm(range(step - self._next_step), desc="replaying the data stream", unit="batch"):
                 next(self.iterator)
         self._next_step = step + 1
-        batch = next(self.iterator)
-        batch.pop("proprio", None)  # the model reads no proprio unless config.model.proprio_dim says so
-        return batch
+        return next(self.iterator).replace(proprio=None)  # no model reads proprio yet
 
 
 def make_training_data(

@@ -13,7 +13,6 @@ import math
 from typing import Any
 
 import jax
-import numpy as np
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from ml_collections import ConfigDict
 
@@ -102,12 +101,11 @@ def shard_batch(batch: dict[str, Any], mesh: Mesh, *, process_local: bool = Fals
     """
     sharding = batch_sharding(mesh)
     share = jax.process_count() if process_local else 1
-    for name, value in batch.items():
-        if (np.shape(value)[0] * share) % mesh.size:
-            raise InvalidInputError(
-                f"batch {name!r} has {np.shape(value)[0] * share} samples, not divisible by the {mesh.size} "
-                f"devices of the mesh; make config.train.batch_size a multiple of {mesh.size}"
-            )
+    if (len(batch) * share) % mesh.size:
+        raise InvalidInputError(
+            f"the batch has {len(batch) * share} samples, not divisible by the {mesh.size} devices of the mesh; "
+            f"make config.train.batch_size a multiple of {mesh.size}"
+        )
     if process_local and jax.process_count() > 1:
-        return {k: jax.make_array_from_process_local_data(sharding, v) for k, v in batch.items()}
-    return {k: global_array(v, sharding) for k, v in batch.items()}
+        return jax.tree.map(lambda v: jax.make_array_from_process_local_data(sharding, v), batch)
+    return jax.tree.map(lambda v: global_array(v, sharding), batch)

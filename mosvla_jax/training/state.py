@@ -74,8 +74,10 @@ def create_train_state(config: ConfigDict, shardings: Any = None) -> TrainState:
     if pretrained and shardings is not None:
         placements = {key: s.get_value() for key, s in nnx.to_flat_state(shardings)}
 
-        def place(key: tuple[Any, ...], array: np.ndarray) -> jax.Array:
+        def place_shards(key: tuple[Any, ...], array: np.ndarray) -> jax.Array:
             return distributed.global_array(array, placements[key])
+
+        place = place_shards
 
     # the model is entry 0 of the (model, optimizer) pair
     graphdef, state = initialise(

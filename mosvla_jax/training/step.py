@@ -10,19 +10,20 @@ import jax.numpy as jnp
 import optax
 from flax import nnx
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.models import MoSVLA
 from mosvla_jax.models.sharding_hints import activation_sharding
 from mosvla_jax.skills import combine, gram_loss
 
 
-def model_inputs(batch: dict[str, jax.Array]) -> tuple[jax.Array, jax.Array, jax.Array]:
+def model_inputs(batch: Batch) -> tuple[jax.Array, jax.Array, jax.Array]:
     """(images float32 in [0, 1] (B, S, S, 3), tokens (B, L), token_mask (B, L)) from a uint8 batch."""
-    return batch["images"].astype(jnp.float32) / 255.0, batch["tokens"], batch["token_mask"]
+    return batch.images.astype(jnp.float32) / 255.0, batch.tokens, batch.token_mask
 
 
 def loss_terms(
     model: MoSVLA,
-    batch: dict[str, jax.Array],
+    batch: Batch,
     coefficients: jax.Array,
     gram_weight: float,
     squared_weight: jax.Array | float = 0.0,
@@ -30,7 +31,7 @@ def loss_terms(
     """Loss for one batch.
 
     Args:
-      model: MoSVLA; batch: see FrameSet.batch; coefficients: (n_datasets, k) frozen table (no gradient).
+      model: MoSVLA; batch: a Batch of B samples; coefficients: (n_datasets, k) frozen table (no gradient).
       gram_weight: weight of the Gram regulariser (0 for the single-head baseline).
       squared_weight: w in [0, 1] (a number or a traced scalar): the action term is w * mean squared error +
         (1 - w) * mean L1 (the optional L2 warm-up, `train.l2_warmup_steps`); 0 is the method's L1, and "l1"
@@ -39,8 +40,8 @@ def loss_terms(
       (total loss, {"loss", "l1", "gram"}) scalars.
     """
     basis = model(*model_inputs(batch))
-    alpha = jax.lax.stop_gradient(coefficients)[batch["dataset_id"]]
-    error = combine(alpha, basis) - batch["actions"]
+    alpha = jax.lax.stop_gradient(coefficients)[batch.dataset_id]
+    error = combine(alpha, basis) - batch.actions
     l1 = jnp.mean(jnp.abs(error))
     action_loss = squared_weight * jnp.mean(jnp.square(error)) + (1.0 - squared_weight) * l1
     gram = gram_loss(basis) if gram_weight else jnp.zeros(())
@@ -58,7 +59,7 @@ def make_train_step(
     state_shardings: Any = None,
     batch_sharding: Any = None,
     replicated: Any = None,
-) -> Callable[[nnx.State, dict, jax.Array], tuple[nnx.State, dict]]:
+) -> Callable[[nnx.State, Batch, jax.Array], tuple[nnx.State, dict]]:
     """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
 
     For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error; over the next
@@ -75,7 +76,7 @@ def make_train_step(
         table (D, k) and the scalar metrics) it pins the step's in/out shardings. All None: jit decides.
     """
 
-    def step(state: nnx.State, batch: dict[str, jax.Array], coefficients: jax.Array):
+    def step(state: nnx.State, batch: Batch, coefficients: jax.Array):
         previous = jax.tree.map(lambda x: x, state)  # own copy: merge shares Variables that update mutates
         model, optimizer = nnx.merge(graphdef, state)
         # gradients only of what the optimizer trains (with LoRA: the factors and the head, not the frozen base)
@@ -107,14 +108,14 @@ def make_train_step(
 
 def make_basis_fn(
     graphdef: nnx.GraphDef, *, state_shardings: Any = None, batch_sharding: Any = None
-) -> Callable[[nnx.State, dict], jax.Array]:
+) -> Callable[[nnx.State, Batch], jax.Array]:
     """Return jit(basis)(state, batch) -> basis outputs (B, k, d_a) of the model inside a TrainState.
 
     state_shardings / batch_sharding (both or neither) pin where the state and the batch live; the output
     follows the batch's sharding.
     """
 
-    def basis(state: nnx.State, batch: dict[str, jax.Array]) -> jax.Array:
+    def basis(state: nnx.State, batch: Batch) -> jax.Array:
         model, _ = nnx.merge(graphdef, state)
         return model(*model_inputs(batch))
 
@@ -132,27 +133,26 @@ def make_device_calibration(
     state_shardings: Any = None,
     replicated: Any = None,
 ) -> Callable[..., Any]:
-    """Return calibrate(state, buffers, targets, mask, warm_start=None) -> SolveResult, jitted: the whole
+    """Return calibrate(state, buffers, mask, warm_start=None) -> SolveResult, jitted: the whole
     recalibration as one computation on the mesh: the basis forward over every dataset's buffer (in chunks of
     `chunk` samples, a lax.map) and the on-device "irls" solver, with no round trip through the host.
 
-    buffers: {name: (D, m, ...)} model inputs of the calibration buffers (D datasets, m samples, m*D divisible
-    by `chunk`); targets (D, m, d_a); mask (D, m) bool; warm_start (D, k) or None (irls then starts from its own
-    initial fit; two programs are compiled). The result's coefficients are (D, k).
+    buffers: the calibration buffers as one Batch of (D, m, ...) fields (D datasets, m samples, m*D divisible by
+    `chunk`; its actions (D, m, d_a) are the targets); mask (D, m) bool; warm_start (D, k) or None (irls then
+    starts from its own initial fit; two programs are compiled). The result's coefficients are (D, k).
     """
     from mosvla_jax.skills import solve_coefficients
 
     def calibrate(
         state: nnx.State,
-        buffers: dict[str, jax.Array],
-        targets: jax.Array,
+        buffers: Batch,
         mask: jax.Array,
         warm_start: jax.Array | None,
     ) -> Any:
         D, m = mask.shape
-        chunks = {k: v.reshape((D * m // chunk, chunk, *v.shape[2:])) for k, v in buffers.items()}
+        chunks = jax.tree.map(lambda v: v.reshape((D * m // chunk, chunk, *v.shape[2:])), buffers)
 
-        def forward(carried: nnx.State, batch: dict[str, jax.Array]) -> tuple[nnx.State, jax.Array]:
+        def forward(carried: nnx.State, batch: Batch) -> tuple[nnx.State, jax.Array]:
             model, _ = nnx.merge(graphdef, carried)  # the state is carried so its modules live in the loop body
             return carried, model(*model_inputs(batch))
 
@@ -160,7 +160,7 @@ def make_device_calibration(
         basis = basis.reshape((D, m, *basis.shape[2:]))
         return solve_coefficients(
             basis,
-            targets,
+            buffers.actions,
             mask,
             solver="irls",
             warm_start=warm_start,
@@ -170,24 +170,18 @@ def make_device_calibration(
         )
 
     if state_shardings is None:
-        cold = jax.jit(lambda s, b, t, m: calibrate(s, b, t, m, None))
+        cold = jax.jit(lambda s, b, m: calibrate(s, b, m, None))
         warm = jax.jit(calibrate)
     else:
         cold = jax.jit(
-            lambda s, b, t, m: calibrate(s, b, t, m, None),
-            in_shardings=(state_shardings,) + (replicated,) * 3,
+            lambda s, b, m: calibrate(s, b, m, None),
+            in_shardings=(state_shardings,) + (replicated,) * 2,
             out_shardings=replicated,
         )
-        warm = jax.jit(calibrate, in_shardings=(state_shardings,) + (replicated,) * 4, out_shardings=replicated)
+        warm = jax.jit(calibrate, in_shardings=(state_shardings,) + (replicated,) * 3, out_shardings=replicated)
 
-    def run(
-        state: nnx.State, buffers: dict[str, jax.Array], targets: jax.Array, mask: jax.Array, warm_start: Any = None
-    ) -> Any:
+    def run(state: nnx.State, buffers: Batch, mask: jax.Array, warm_start: Any = None) -> Any:
         """Recalibrate; `warm_start` (D, k) is the previous table, or None for the first fit."""
-        return (
-            cold(state, buffers, targets, mask)
-            if warm_start is None
-            else warm(state, buffers, targets, mask, warm_start)
-        )
+        return cold(state, buffers, mask) if warm_start is None else warm(state, buffers, mask, warm_start)
 
     return run

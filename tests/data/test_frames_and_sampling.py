@@ -41,12 +41,12 @@ def test_frame_batch_structure(frame_sets, config):
     frames = frame_sets[0]
     batch = frames.batch(np.array([0, 5, 7]), dataset_id=3)
     S = config.model.image_size
-    assert batch["images"].shape == (3, S, S, 3)
-    assert batch["images"].dtype == np.uint8
-    assert batch["tokens"].shape == (3, config.data.max_prompt_tokens)
-    assert batch["actions"].shape == (3, 7)
-    assert (batch["dataset_id"] == 3).all()
-    assert np.isin(batch["actions"][:, 6], [0.0, 1.0]).all()  # gripper is binary in the default labs
+    assert batch.images.shape == (3, S, S, 3)
+    assert batch.images.dtype == np.uint8
+    assert batch.tokens.shape == (3, config.data.max_prompt_tokens)
+    assert batch.actions.shape == (3, 7)
+    assert (batch.dataset_id == 3).all()
+    assert np.isin(batch.actions[:, 6], [0.0, 1.0]).all()  # gripper is binary in the default labs
 
 
 def test_mixture_probabilities_follow_weight_times_size():
@@ -59,9 +59,9 @@ def test_mixture_probabilities_follow_weight_times_size():
 def test_sampler_is_a_function_of_the_step(frame_sets):
     sampler = MixtureSampler(frame_sets, [1.0, 3.0], batch_size=512, seed=0)
     a, b, c = sampler.batch(5), sampler.batch(5), sampler.batch(6)
-    np.testing.assert_array_equal(a["actions"], b["actions"])
-    assert not np.array_equal(a["actions"], c["actions"])
-    share = np.mean(sampler.batch(0)["dataset_id"] == 1)
+    np.testing.assert_array_equal(a.actions, b.actions)
+    assert not np.array_equal(a.actions, c.actions)
+    share = np.mean(sampler.batch(0).dataset_id == 1)
     assert abs(share - sampler.probabilities[1]) < 0.08
 
 
@@ -90,8 +90,8 @@ def test_every_sampled_frame_carries_its_own_datasets_id(frame_sets):
     """Row r of a batch is a frame of frame_sets[dataset_id[r]]: its action row and image occur there (the two
     labs' frames differ, so a mixed-up pairing shows)."""
     batch = MixtureSampler(frame_sets, [1.0, 1.0], batch_size=256, seed=4).batch(3)
-    assert set(np.unique(batch["dataset_id"])) == {0, 1}
-    for row in range(len(batch["actions"])):
-        frames = frame_sets[batch["dataset_id"][row]]
-        same = np.flatnonzero((frames.actions == batch["actions"][row]).all(1))
-        assert any(np.array_equal(frames.images[i], batch["images"][row]) for i in same), row
+    assert set(np.unique(batch.dataset_id)) == {0, 1}
+    for row in range(len(batch.actions)):
+        frames = frame_sets[batch.dataset_id[row]]
+        same = np.flatnonzero((frames.actions == batch.actions[row]).all(1))
+        assert any(np.array_equal(frames.images[i], batch.images[row]) for i in same), row

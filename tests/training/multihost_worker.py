@@ -20,8 +20,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspa
 
 from pathlib import Path  # noqa: E402
 
+import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
+from mosvla_jax.data.batch import Batch  # noqa: E402
 from mosvla_jax.data.loading import lab_names  # noqa: E402
 from mosvla_jax.training.data_source import StreamData  # noqa: E402
 from mosvla_jax.training.loop import train  # noqa: E402
@@ -33,8 +35,8 @@ SHARES = 2  # processes of the multi-host run
 def digest(batch) -> str:
     """A short hash of a batch's arrays (to compare the batches two runs read)."""
     h = hashlib.sha1()
-    for key in sorted(batch):
-        h.update(np.ascontiguousarray(batch[key]).tobytes())
+    for field in jax.tree.leaves(batch):
+        h.update(np.ascontiguousarray(field).tobytes())
     return h.hexdigest()[:16]
 
 
@@ -60,7 +62,7 @@ class Shares:
         parts = {p: share.batch(step) for p, share in self.shares.items()}
         for p, part in parts.items():
             print("BATCH", step, p, digest(part), flush=True)
-        return {k: np.concatenate([part[k] for part in parts.values()]) for k in next(iter(parts.values()))}
+        return Batch.concatenate(list(parts.values()))
 
 
 for source in sources:

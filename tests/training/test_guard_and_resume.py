@@ -32,7 +32,7 @@ def test_guard_skips_a_non_finite_batch(data_dir, tmp_path):
     step = make_train_step(train_state.graphdef, config.train.gram_weight, learning_rate_schedule(config.train))
     frames = load_split(config, ["lab_rot000_g10"], "train")[0]
     good = jax.tree.map(jnp.asarray, frames.batch(np.arange(16)))
-    bad = dict(good, actions=good["actions"].at[3, 0].set(jnp.nan))
+    bad = good.replace(actions=good.actions.at[3, 0].set(jnp.nan))
     coefficients = jnp.ones((1, config.model.head.num_basis)) / config.model.head.num_basis
     before = _params(train_state.state)
     state, metrics = step(jax.tree.map(jnp.copy, train_state.state), bad, coefficients)

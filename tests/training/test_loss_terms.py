@@ -5,6 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.loading import load_split
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import loss_terms, make_train_step, model_inputs
@@ -16,15 +17,15 @@ def fixed_basis(values: np.ndarray):
     return lambda images, tokens, mask: jnp.asarray(values)
 
 
-def batch(actions: np.ndarray, dataset_id: list[int]) -> dict:
+def batch(actions: np.ndarray, dataset_id: list[int]) -> Batch:
     B = len(actions)
-    return {
-        "images": np.zeros((B, 2, 2, 3), np.uint8),
-        "tokens": np.zeros((B, 1), np.int32),
-        "token_mask": np.ones((B, 1), bool),
-        "actions": np.asarray(actions, np.float32),
-        "dataset_id": np.asarray(dataset_id, np.int32),
-    }
+    return Batch(
+        images=np.zeros((B, 2, 2, 3), np.uint8),
+        tokens=np.zeros((B, 1), np.int32),
+        token_mask=np.ones((B, 1), bool),
+        actions=np.asarray(actions, np.float32),
+        dataset_id=np.asarray(dataset_id, np.int32),
+    )
 
 
 # two samples, k = 2 basis functions, d_a = 2
@@ -77,7 +78,7 @@ def test_train_step_switches_from_squared_to_l1_at_the_warmup_step(data_dir, tmp
     for _ in range(3):  # optimizer steps 0 and 1 are warm-up, step 2 is not
         model, _ = nnx.merge(train_state.graphdef, jax.tree.map(jnp.copy, state))  # the step donates `state`
         basis = model(*model_inputs(batch))
-        error = jnp.einsum("k,bkd->bd", coefficients[0], basis) - batch["actions"]
+        error = jnp.einsum("k,bkd->bd", coefficients[0], basis) - batch.actions
         state, metrics = step(state, batch, coefficients)
         squared.append(bool(np.isclose(metrics["loss"], jnp.mean(error**2), rtol=1e-4)))
         np.testing.assert_allclose(metrics["l1"], jnp.mean(jnp.abs(error)), rtol=1e-4)

@@ -32,13 +32,13 @@ def test_memory_source_augments_reproducibly_and_only_the_pixels(data_dir, tmp_p
     augmented = InMemoryData(config, names)
     a, b = plain.batch(5), augmented.batch(5)
     for key in ("tokens", "token_mask", "actions", "dataset_id"):
-        np.testing.assert_array_equal(a[key], b[key])  # the same frames
-    assert b["images"].shape == a["images"].shape
-    assert b["images"].dtype == np.uint8
-    changed = np.abs(b["images"].astype(int) - a["images"].astype(int)).reshape(len(a["images"]), -1).max(axis=1)
+        np.testing.assert_array_equal(getattr(a, key), getattr(b, key))  # the same frames
+    assert b.images.shape == a.images.shape
+    assert b.images.dtype == np.uint8
+    changed = np.abs(b.images.astype(int) - a.images.astype(int)).reshape(len(a.images), -1).max(axis=1)
     assert (changed > 0).all()  # every image is augmented
-    np.testing.assert_array_equal(augmented.batch(5)["images"], b["images"])  # a resumed run sees the same pixels
+    np.testing.assert_array_equal(augmented.batch(5).images, b.images)  # a resumed run sees the same pixels
     c = augmented.batch(6)
     plain_c = plain.batch(6)
-    np.testing.assert_array_equal(c["actions"], plain_c["actions"])
-    assert not np.array_equal(c["images"], plain_c["images"])
+    np.testing.assert_array_equal(c.actions, plain_c.actions)
+    assert not np.array_equal(c.images, plain_c.images)

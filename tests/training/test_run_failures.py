@@ -29,7 +29,7 @@ class NanFromStep(InMemoryData):
     def batch(self, step):
         batch = super().batch(step)
         if step in self.bad_steps:
-            batch = dict(batch, actions=np.full_like(batch["actions"], np.nan))
+            batch = batch.replace(actions=np.full_like(batch.actions, np.nan))
         return batch
 
 

@@ -57,9 +57,7 @@ Weights = Mapping[str, float] | Sequence[tuple[str, float]]
 def unique_entries(weights: Weights) -> list[tuple[str, float]]:
     """(name, weight) pairs with repeated names dropped (the first entry of a name is kept), in order."""
     pairs = (
-        list(weights.items())
-        if isinstance(weights, Mapping)
-        else [cast(tuple[str, float], tuple(p)) for p in weights]
+        list(weights.items()) if isinstance(weights, Mapping) else [cast(tuple[str, float], tuple(p)) for p in weights]
     )
     seen: dict[str, float] = {}
     for name, weight in pairs:

@@ -1,8 +1,7 @@
 """The mixture as a stream of model batches, and the host-side iterator that tokenises prompts.
 
-A batch is {"images": (B, S, S, 3) uint8, "tokens": (B, L) int32, "token_mask": (B, L) bool, "actions": (B, 7)
-float32 (normalised), "proprio": (B, P) float32, "dataset_id": (B,) int32}: the same keys as
-`mosvla_jax.data.frame_set.FrameSet.batch`, so the train step cannot tell the two sources apart.
+Each batch is a `mosvla_jax.data.batch.Batch` (with proprio), the type every other source yields too, so the
+train step cannot tell the sources apart.
 """
 
 from __future__ import annotations
@@ -12,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.damaged_files import data_loss_error
 from mosvla_jax.data.oxe.mixtures import mixture_probabilities, unique_entries
 from mosvla_jax.data.pipeline.config import PipelineConfig
@@ -134,7 +134,7 @@ class BatchIterator:
     def __iter__(self) -> BatchIterator:
         return self
 
-    def __next__(self) -> dict[str, np.ndarray]:
+    def __next__(self) -> Batch:
         try:
             batch = next(self._iterator)
         except tf.errors.InvalidArgumentError as error:
@@ -143,11 +143,11 @@ class BatchIterator:
             raise data_loss_error(error, self.mixture.data_dir, self.mixture.names) from None
         self.mixture.skips.log_new()
         tokens, mask = self.encoder([text.decode("utf-8") for text in batch["instruction"].numpy()])
-        return {
-            "images": batch["image"].numpy(),
-            "tokens": tokens,
-            "token_mask": mask,
-            "actions": batch["action"].numpy(),
-            "proprio": batch["proprio"].numpy(),
-            "dataset_id": batch["dataset_id"].numpy(),
-        }
+        return Batch(
+            images=batch["image"].numpy(),
+            tokens=tokens,
+            token_mask=mask,
+            actions=batch["action"].numpy(),
+            dataset_id=batch["dataset_id"].numpy(),
+            proprio=batch["proprio"].numpy(),
+        )

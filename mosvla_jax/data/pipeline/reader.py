@@ -91,8 +91,11 @@ def read_trajectories(
         ),
     )
     # the wrapt stubs drop `split` from the signature of the decorated as_dataset
-    ds = builder.as_dataset(  # pyright: ignore[reportCallIssue]
-        split=tfds_split, shuffle_files=shuffle_files, decoders=decoders, read_config=read_config
+    ds = builder.as_dataset(
+        split=tfds_split,  # pyright: ignore[reportCallIssue]
+        shuffle_files=shuffle_files,
+        decoders=decoders,
+        read_config=read_config,
     )
     if process_count > 1 and not by_file:
         ds = ds.shard(process_count, process_index)

@@ -7,6 +7,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 
@@ -20,6 +21,7 @@ from mosvla_jax.errors import DataNotFoundError, InvalidInputError
 from tests.data.stream.small_rlds import episode, write_dataset
 
 LABS = ("lab_rot000_g10", "lab_rot090_g06")
+FIELDS = ("images", "tokens", "token_mask", "actions", "dataset_id", "proprio")
 
 
 @pytest.fixture(scope="module")
@@ -46,17 +48,17 @@ def test_batches_have_the_model_structure_and_follow_the_mixture(data_dir: Path,
     iterator = BatchIterator(mixture, PromptEncoder(tokenizer, 32))
     batches = [next(iterator) for _ in range(12)]
     b = batches[0]
-    assert b["images"].shape == (32, 32, 32, 3)
-    assert b["images"].dtype == np.uint8
-    assert b["tokens"].shape == (32, 32)
-    assert b["token_mask"][:, 0].all()
-    assert (b["tokens"][:, 0] == tokenizer.bos_id).all()
-    assert b["actions"].shape == (32, 7)
-    assert b["proprio"].shape == (32, 8)
-    ids = np.concatenate([x["dataset_id"] for x in batches])
+    assert b.images.shape == (32, 32, 32, 3)
+    assert b.images.dtype == np.uint8
+    assert b.tokens.shape == (32, 32)
+    assert b.token_mask[:, 0].all()
+    assert (b.tokens[:, 0] == tokenizer.bos_id).all()
+    assert b.actions.shape == (32, 7)
+    assert b.proprio.shape == (32, 8)
+    ids = np.concatenate([x.dataset_id for x in batches])
     share = np.mean(ids == 1)
     assert abs(share - mixture.probabilities[1]) < 0.1  # 384 draws: a 4-sigma band is ~0.09
-    actions = np.concatenate([x["actions"] for x in batches])
+    actions = np.concatenate([x.actions for x in batches])
     assert np.all(np.abs(actions[:, :6]) <= 1.0)
     assert set(np.unique(actions[:, 6])) <= {0.0, 1.0}
 
@@ -67,13 +69,13 @@ def test_same_seed_same_batches_other_seed_other_batches(data_dir: Path, tokeniz
         return next(BatchIterator(mixture, PromptEncoder(tokenizer, 32)))
 
     a, b, c = first(3), first(3), first(4)
-    for key in a:
-        np.testing.assert_array_equal(a[key], b[key])
-    assert not np.array_equal(a["actions"], c["actions"])
+    for field, other in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(field, other)
+    assert not np.array_equal(a.actions, c.actions)
     augmented = first(3, augment=True)
-    np.testing.assert_array_equal(augmented["actions"], a["actions"])  # same frames, other pixels
-    assert augmented["images"].shape == a["images"].shape
-    assert not np.array_equal(augmented["images"], a["images"])
+    np.testing.assert_array_equal(augmented.actions, a.actions)  # same frames, other pixels
+    assert augmented.images.shape == a.images.shape
+    assert not np.array_equal(augmented.images, a.images)
 
 
 @pytest.mark.parametrize("augment", [False, True])
@@ -88,8 +90,8 @@ def test_a_stream_started_at_a_batch_continues_the_uninterrupted_one(
     resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=3), PromptEncoder(tokenizer, 32))
     for want in expected:
         got = next(resumed)
-        for key in want:
-            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+        for key in FIELDS:
+            np.testing.assert_array_equal(getattr(got, key), getattr(want, key), err_msg=key)
 
 
 def test_with_skipping_a_stream_started_at_a_batch_skips_whole_batches(tmp_path: Path, tokenizer: Tokenizer) -> None:
@@ -101,14 +103,14 @@ def test_with_skipping_a_stream_started_at_a_batch_skips_whole_batches(tmp_path:
     resumed = BatchIterator(build_mixture(cfg, progress=False, start_batch=4), PromptEncoder(tokenizer, 32))
     for want in expected:
         got = next(resumed)
-        for key in want:
-            np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+        for key in FIELDS:
+            np.testing.assert_array_equal(getattr(got, key), getattr(want, key), err_msg=key)
 
 
 def test_val_split_is_read_once_in_order(data_dir: Path, tokenizer: Tokenizer) -> None:
     cfg = _config(data_dir, datasets=((LABS[0], 1.0),), batch_size=64)
     frames = sum(
-        len(b["actions"])
+        len(b.actions)
         for b in BatchIterator(build_mixture(cfg, split="val", progress=False), PromptEncoder(tokenizer, 32))
     )
     episodes = list(read_trajectories(data_dir, LABS[0], "val")[0].as_numpy_iterator())
@@ -197,7 +199,7 @@ def test_bad_data_is_skipped_and_counted(tmp_path: Path, tokenizer: Tokenizer) -
     assert mixture.statistics["lab_bad"]["num_trajectories"] == 1  # only the good episode
     iterator = BatchIterator(mixture, PromptEncoder(tokenizer, 32))
     batches = [next(iterator) for _ in range(20)]
-    assert all(np.isfinite(b["actions"]).all() for b in batches)
+    assert all(np.isfinite(b.actions).all() for b in batches)
     counts = mixture.skips.counts()
     assert counts[("lab_bad", "non-finite action")] >= 1
     assert counts[("lab_bad", "empty instruction")] >= 1
@@ -247,7 +249,7 @@ def test_streamed_buffers_equal_the_in_memory_ones(data_dir: Path, tokenizer: To
     np.testing.assert_array_equal(streamed_mask, mask)
     streamed = streamed_frames.batch(streamed_indices)
     for key in ("images", "tokens", "token_mask", "actions"):
-        np.testing.assert_array_equal(streamed[key][mask], expected[key][mask])
+        np.testing.assert_array_equal(getattr(streamed, key)[mask], getattr(expected, key)[mask])
     demo = one_shot_demonstration(cfg, LABS[0], 5, encoder, min_steps=10)
     steps = one_shot_indices(frames, 5, min_steps=10)
     np.testing.assert_array_equal(demo.actions, frames.actions[steps])
