@@ -1,6 +1,7 @@
 # Two commands on a fresh machine:
 #   make run    set up .venv, generate the default dataset, train MoS-VLA and the baseline, evaluate both
-#   make test   set up .venv, ruff check, run the test suite (make test-fast: the inner-loop tier)
+#   make test   set up .venv, lint (ruff check, ruff format, pyright), run the test suite (make test-fast: the
+#               inner-loop tier)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -54,21 +55,16 @@ seeds: data
 
 lint: venv-test
 	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/pyright
 
 test: lint
 	$(PY) -m pytest -q
 
-# the inner-loop tier (~6 of the suite's ~20 minutes on 2 cores): everything but the multi-process, sharding,
-# kill-and-resume, run-safety, mutation, end-to-end evaluation, benchmark, notebook and long training tests,
-# which make test runs
-SLOW_TESTS := tests/training/test_multihost.py tests/training/test_sharding.py tests/training/test_guard_and_resume.py \
-	tests/training/test_stream_training.py tests/training/test_warmup_tables.py tests/training/test_device_calibration.py \
-	tests/training/test_train_on_bridge.py tests/evaluation/test_eval.py tests/models/test_lora.py tests/test_notebooks.py \
-	tests/parity/test_converter.py tests/test_benchmark_backbone.py tests/test_benchmark_scale.py \
-	tests/test_benchmark_checkpoint.py tests/test_benchmark_data.py tests/training/test_run_safety.py \
-	tests/training/test_run_failures.py tests/test_mutations.py
+# the inner-loop tier (a few of the suite's ~20 minutes on 2 cores): every test not marked `slow` (parity,
+# multi-process, kill-and-resume, benchmark, notebook, mutation and long training tests), which make test runs
 test-fast: lint
-	$(PY) -m pytest -q $(foreach t,$(SLOW_TESTS),--ignore=$(t))
+	$(PY) -m pytest -q -m "not slow"
 
 clean:
 	rm -rf $(RUNS) data/generated

@@ -6,7 +6,11 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from benchmarks import checkpoint as benchmark
+
+pytestmark = pytest.mark.slow  # runs a benchmark
 
 
 def _positive(value: float) -> bool:

@@ -6,8 +6,12 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from benchmarks import data as benchmark
 from configs import tiny
+
+pytestmark = pytest.mark.slow  # runs a benchmark
 
 
 def _positive(value: float) -> bool:

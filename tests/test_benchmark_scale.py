@@ -6,7 +6,11 @@ import json
 import math
 from pathlib import Path
 
+import pytest
+
 from benchmarks import scale
+
+pytestmark = pytest.mark.slow  # runs a benchmark
 
 
 def _positive(value: float) -> bool:

@@ -14,6 +14,8 @@ from pathlib import Path
 
 import pytest
 
+pytestmark = pytest.mark.slow  # reruns tests on mutated copies of the code
+
 ROOT = Path(__file__).resolve().parents[1]
 COPIED = ("mosvla_jax", "configs", "tests", "pyproject.toml", "train.py", "eval.py")
 

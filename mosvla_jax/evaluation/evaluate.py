@@ -15,7 +15,7 @@ from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
 from mosvla_jax.evaluation.trained_run import TrainedRun, load_trained_run
-from mosvla_jax.training.config_checks import validate_eval_config
+from mosvla_jax.training.config_checks import validate_config
 
 CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
 
@@ -75,7 +75,7 @@ def evaluate_runs(
     runs = [load_trained_run(w, data_dir=data_dir) for w in workdirs]
     labels = run_labels([r.method for r in runs], workdirs)
     for run in runs:
-        validate_eval_config(run.config)
+        validate_config(run.config)
     data_config = runs[0].config.data
     names = datasets or lab_names(data_config)
     check_dataset_names(data_config, names)

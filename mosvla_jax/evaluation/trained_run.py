@@ -10,6 +10,7 @@ import jax
 import numpy as np
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.errors import CheckpointError
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.state import abstract_train_state
@@ -25,7 +26,7 @@ class TrainedRun:
     step: int
     datasets: list[str]
     coefficients: np.ndarray
-    basis: Callable[[dict], jax.Array]
+    basis: Callable[[Batch], jax.Array]
 
     @property
     def method(self) -> str:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any
 
@@ -83,8 +83,8 @@ def calibrate_table(
 
 def calibrate_table_across_processes(
     basis_fn: Callable[[jax.Array], jax.Array],
-    frame_sets: list[FrameSet | None],
-    buffers: list[tuple[np.ndarray, np.ndarray] | None],
+    frame_sets: Sequence[FrameSet | None],
+    buffers: Sequence[tuple[np.ndarray, np.ndarray] | None],
     batch_sharding: Any,
     *,
     solver: str,
@@ -112,7 +112,7 @@ def calibrate_table_across_processes(
     basis, targets, masks = [], [], []
     for slot in range(slots):
         d = hosted[slot] if slot < len(hosted) else hosted[0]
-        indices, mask = buffers[d]
+        indices, mask = buffer_or_fail(buffers, d)
         basis.append(evaluate_basis(basis_fn, frames_or_fail(frame_sets, d), indices, rows, place, local_rows))
         targets.append(frames_or_fail(frame_sets, d).actions[indices])
         masks.append(mask)
@@ -144,7 +144,15 @@ def _process_local_batch(batch: Batch, sharding: Any) -> Batch:
     return jax.tree.map(lambda v: jax.make_array_from_process_local_data(sharding, v), batch)
 
 
-def frames_or_fail(frame_sets: list[FrameSet | None], d: int) -> FrameSet:
+def buffer_or_fail(buffers: Sequence[tuple[np.ndarray, np.ndarray] | None], d: int) -> tuple[np.ndarray, np.ndarray]:
+    """buffers[d] = (indices, mask), which this process must hold (it calibrates dataset d)."""
+    buffer = buffers[d]
+    if buffer is None:
+        raise ValueError(f"this process holds no calibration buffer of dataset {d}, which it calibrates")
+    return buffer
+
+
+def frames_or_fail(frame_sets: Sequence[FrameSet | None], d: int) -> FrameSet:
     """frame_sets[d], which this process must hold (it calibrates dataset d)."""
     frames = frame_sets[d]
     if frames is None:

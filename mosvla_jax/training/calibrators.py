@@ -4,6 +4,7 @@ the device. Each is a `Calibrator`, so the training loop calls one `fit` whichev
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from functools import partial
 from typing import Any, Protocol
 
@@ -18,7 +19,7 @@ from mosvla_jax.training.calibration import calibrate_table, calibrate_table_acr
 from mosvla_jax.training.sharding import batch_sharding, replicated
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration
 
-Buffers = list[tuple[np.ndarray, np.ndarray] | None]  # per dataset: (indices (m,), mask (m,) bool)
+Buffers = Sequence[tuple[np.ndarray, np.ndarray] | None]  # per dataset: (indices (m,), mask (m,) bool)
 
 
 class Calibrator(Protocol):
@@ -39,7 +40,7 @@ class HostCalibrator:
     `calibration.warmup_dim_weights[d]`; after it, all by one (the paper's fit).
     """
 
-    def __init__(self, config: ConfigDict, basis_fn: Any, frame_sets: list[FrameSet | None], buffers: Buffers):
+    def __init__(self, config: ConfigDict, basis_fn: Any, frame_sets: Sequence[FrameSet | None], buffers: Buffers):
         self.basis_fn, self.frame_sets, self.buffers = basis_fn, frame_sets, buffers
         self.solver = config.calibration.solver
         self.batch_size = int(config.calibration.forward_batch)
@@ -70,7 +71,13 @@ class ProcessSplitCalibrator(HostCalibrator):
     forward batch is calibration.forward_batch / P), then every process gathers the whole table."""
 
     def __init__(
-        self, config: ConfigDict, basis_fn: Any, frame_sets: list, buffers: Buffers, sharding: Any, process_count: int
+        self,
+        config: ConfigDict,
+        basis_fn: Any,
+        frame_sets: Sequence[FrameSet | None],
+        buffers: Buffers,
+        sharding: Any,
+        process_count: int,
     ):
         super().__init__(config, basis_fn, frame_sets, buffers)
         self.sharding = sharding
@@ -97,7 +104,13 @@ class DeviceCalibrator:
     the mesh, from buffers copied to the devices once (the warm-up weights do not apply)."""
 
     def __init__(
-        self, config: ConfigDict, graphdef: Any, shardings: Any, mesh: Any, frame_sets: list, buffers: Buffers
+        self,
+        config: ConfigDict,
+        graphdef: Any,
+        shardings: Any,
+        mesh: Any,
+        frame_sets: Sequence[FrameSet | None],
+        buffers: Buffers,
     ):
         frames = [frames_or_fail(frame_sets, d) for d in range(len(frame_sets))]
         pairs = [b for b in buffers if b is not None]
@@ -127,7 +140,7 @@ def make_calibrator(
     graphdef: Any,
     shardings: Any,
     mesh: Any,
-    frame_sets: list[FrameSet | None],
+    frame_sets: Sequence[FrameSet | None],
     buffers: Buffers,
     process_count: int,
 ) -> Calibrator:

@@ -98,7 +98,7 @@ def check_resume_config(meta: dict[str, Any], config: ConfigDict, step: int) -> 
             f"the checkpoint at step {step} was trained with another config, and these fields cannot change on "
             f"resume: {_listing(incompatible)}. Use the original values, or a new --config.workdir for a new run"
         )
-    if not bool(config.train.get("allow_config_change", False)):
+    if not bool(config.train.allow_config_change):
         raise ConfigMismatchError(
             f"the checkpoint at step {step} was trained with another config: {_listing(changes)}. To resume with "
             "these changes, add --config.train.allow_config_change=True (they are then recorded in the "

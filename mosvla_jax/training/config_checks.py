@@ -1,7 +1,7 @@
 """Every config value checked before any data is read or any directory is written.
 
 `validate_config(config)` raises one InvalidInputError naming the first bad field, its value and what it
-accepts. train() calls it first thing; eval calls `validate_eval_config` on each run's stored config. Checks
+accepts. train() calls it first thing, and eval calls it on each run's stored config. Checks
 that need the devices (the batch against the mesh) are in `validate_against_devices`, which runs right after
 the distributed start-up, still before the data.
 """
@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, NoReturn, cast
+from typing import Any, NoReturn
 
 from ml_collections import ConfigDict
 
@@ -164,13 +164,13 @@ def _check_data(config: ConfigDict) -> None:
     labs = _lookup(config, "data.labs")
     if not isinstance(labs, ConfigDict) or not labs:
         _fail("data.labs", labs, "a non-empty mapping of dataset name to its settings")
-    training = [name for name, lab in labs.items() if not bool(cast(ConfigDict, lab).get("held_out", False))]
+    training = [name for name in labs if not _flag(config, f"data.labs.{name}.held_out")]
     if not training:
         raise InvalidInputError(
             "config.data.labs has no training dataset (every one is held_out); mark at least one with held_out=False"
         )
     for name in training:
-        weight = cast(ConfigDict, labs[name]).get("weight", None)
+        weight = _lookup(config, f"data.labs.{name}.weight")
         if not isinstance(weight, int | float) or isinstance(weight, bool) or not math.isfinite(weight) or weight <= 0:
             _fail(f"data.labs.{name}.weight", weight, "a finite number > 0 for a training dataset")
 
@@ -288,7 +288,7 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
             "config.calibration.warmup_dim_weights_steps is not supported with "
             "calibration.on_device; set one of them off"
         )
-    training = sum(not bool(lab.get("held_out", False)) for lab in config.data.labs.values())
+    training = sum(not bool(lab.held_out) for lab in config.data.labs.values())
     if method == "mos_vla" and one_hot and config.model.head.num_basis < training:
         raise InvalidInputError(
             f"config.calibration.one_hot_warmup_steps needs one basis function per training "

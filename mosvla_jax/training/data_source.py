@@ -13,6 +13,7 @@ datasets' statistics (the `TrainingData` protocol, which `train(config, data=...
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any, Protocol
 
 import numpy as np
@@ -38,10 +39,17 @@ class TrainingData(Protocol):
     (m,) bool); None for a dataset another process calibrates. batch(step): {key: (B_local, ...)} of step
     `step`: the global batch, or for a process-local source this process's rows."""
 
-    names: list[str]
-    statistics: dict[str, Any]
-    frame_sets: list[FrameSet | None]
-    buffers: list[tuple[np.ndarray, np.ndarray] | None]
+    @property
+    def names(self) -> list[str]: ...
+
+    @property
+    def statistics(self) -> dict[str, Any]: ...
+
+    @property
+    def frame_sets(self) -> Sequence[FrameSet | None]: ...
+
+    @property
+    def buffers(self) -> Sequence[tuple[np.ndarray, np.ndarray] | None]: ...
 
     def batch(self, step: int) -> Batch: ...
 
@@ -111,7 +119,8 @@ class StreamData:
             hosted = (
                 list(range(len(names))) if everywhere else hosted_datasets(len(names), process_index, process_count)
             )
-        self.frame_sets, self.buffers = [None] * len(names), [None] * len(names)
+        self.frame_sets: list[FrameSet | None] = [None] * len(names)
+        self.buffers: list[tuple[np.ndarray, np.ndarray] | None] = [None] * len(names)
         for d in hosted:  # a buffer samples its whole dataset, whichever process reads it
             self.frame_sets[d], self.buffers[d] = calibration_buffer(
                 pipeline.single(names[d]),

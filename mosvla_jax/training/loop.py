@@ -109,12 +109,14 @@ def _train_in_workdir(
         train_state, step = create_train_state(config, shardings), 0
 
     # ------------------------------------------------------------------ data, step function, calibration
-    data = data or make_training_data(config, process_index, process_count, start_step=restored_step or 0)
+    source: TrainingData = (
+        data if data is not None else make_training_data(config, process_index, process_count, restored_step or 0)
+    )
     meta = {
         "config": config.to_json(),
-        "datasets": data.names,
+        "datasets": source.names,
         "method": config.method,
-        "dataset_statistics": data.statistics,
+        "dataset_statistics": source.statistics,
         "config_history": config_history,
     }
     train_step = make_train_step(
@@ -130,13 +132,13 @@ def _train_in_workdir(
     table = None
     if uses_coefficients(config):
         calibrator = make_calibrator(
-            config, train_state.graphdef, shardings, mesh, data.frame_sets, data.buffers, process_count
+            config, train_state.graphdef, shardings, mesh, source.frame_sets, source.buffers, process_count
         )
         table = CoefficientTable(
-            config, calibrator, len(data.names), restored.coefficients if restored is not None else None
+            config, calibrator, len(source.names), restored.coefficients if restored is not None else None
         )
     coefficients = (
-        table.values if table is not None else np.ones((len(data.names), config.model.head.num_basis), np.float32)
+        table.values if table is not None else np.ones((len(source.names), config.model.head.num_basis), np.float32)
     )
     writer = tf.summary.create_file_writer(str(workdir / "tensorboard")) if lead else tf.summary.create_noop_writer()
 
@@ -165,9 +167,9 @@ def _train_in_workdir(
                 diagnostics = table.before_step(train_state.state, step)
                 if diagnostics is not None:
                     interval.add_calibration(time.time() - t0)
-                    _write_residuals(writer, step, data.names, diagnostics)
+                    _write_residuals(writer, step, source.names, diagnostics)
                 coefficients = table.values
-            batch = shard_batch(data.batch(step), mesh, process_local=getattr(data, "process_local", False))
+            batch = shard_batch(source.batch(step), mesh, process_local=getattr(source, "process_local", False))
             train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
             interval.add_step(metrics)
             guard.observe(metrics, step)

@@ -16,6 +16,7 @@ import jax
 from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.batch import Batch
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.training.distributed import global_array
 
@@ -86,8 +87,8 @@ def batch_sharding(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec(AXES))
 
 
-def shard_batch(batch: dict[str, Any], mesh: Mesh, *, process_local: bool = False) -> dict[str, jax.Array]:
-    """Place a host batch {name: (B, ...)} on the mesh, split along B over all devices.
+def shard_batch(batch: Batch, mesh: Mesh, *, process_local: bool = False) -> Batch:
+    """Place a host Batch of B samples on the mesh, split along B over all devices.
 
     Args:
       batch: on one process, the global batch. With several processes: the global batch, held in full by every
@@ -95,7 +96,7 @@ def shard_batch(batch: dict[str, Any], mesh: Mesh, *, process_local: bool = Fals
         share of B / process_count rows (a streamed batch), which becomes its devices' rows.
       mesh: from make_mesh.
     Returns:
-      {name: global jax.Array (B, ...)} sharded by `batch_sharding(mesh)`.
+      The Batch with every field a global jax.Array (B, ...) sharded by `batch_sharding(mesh)`.
     Raises:
       InvalidInputError if B is not divisible by the number of devices in `mesh`.
     """

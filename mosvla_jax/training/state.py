@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable
-from typing import Any, cast
+from typing import Any
 
 import jax
 import numpy as np
@@ -21,11 +21,10 @@ from mosvla_jax.training import distributed
 def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
     """Linear warm-up from 0 over `warmup_steps`, then constant `learning_rate` (the paper's schedule).
 
-    With `lr_decay_steps` > 0 (optional field, default 0) the rate then falls linearly to 0 over the last that
-    many of the run's `steps`.
+    With `lr_decay_steps` > 0 the rate then falls linearly to 0 over the last that many of the run's `steps`.
     """
     rate, warmup = train_config.learning_rate, max(train_config.warmup_steps, 1)
-    decay = int(cast(Any, train_config.get("lr_decay_steps", 0)))  # an optional field
+    decay = int(train_config.lr_decay_steps)
     if decay <= 0:
         return optax.join_schedules(
             [optax.linear_schedule(0.0, rate, warmup), optax.constant_schedule(rate)], boundaries=[warmup]
@@ -44,7 +43,7 @@ def learning_rate_schedule(train_config: ConfigDict) -> optax.Schedule:
 def make_optimizer(model: MoSVLA, config: ConfigDict) -> nnx.Optimizer:
     """Adam with the warm-up schedule over what `config.model.lora` makes trainable: every parameter without
     LoRA; the LoRA factors and the basis head with it (the base weights stay frozen)."""
-    wrt = trainable_filter(config.model.get("lora", {"rank": 0})["rank"])
+    wrt = trainable_filter(config.model.lora.rank)
     return nnx.Optimizer(model, optax.adam(learning_rate_schedule(config.train)), wrt=wrt)
 
 
@@ -67,7 +66,7 @@ def create_train_state(config: ConfigDict, shardings: Any = None) -> TrainState:
     Returns:
       the TrainState.
     """
-    pretrained = config.model.get("pretrained")
+    pretrained = config.model.pretrained
     if pretrained:
         check_architecture(config.model, read_pretrained_info(pretrained).model_config)
     place: Callable[[tuple[Any, ...], np.ndarray], jax.Array] | None = None

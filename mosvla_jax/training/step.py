@@ -59,7 +59,7 @@ def make_train_step(
     state_shardings: Any = None,
     batch_sharding: Any = None,
     replicated: Any = None,
-) -> Callable[[nnx.State, Batch, jax.Array], tuple[nnx.State, dict]]:
+) -> Callable[[nnx.State, Batch, Any], tuple[nnx.State, dict]]:
     """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
 
     For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error; over the next

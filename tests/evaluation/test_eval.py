@@ -10,6 +10,8 @@ from mosvla_jax.evaluation.adaptation import CalibrationSet
 from mosvla_jax.evaluation.evaluate import evaluate_runs
 from mosvla_jax.evaluation.report import COLUMNS, write_report
 
+pytestmark = pytest.mark.slow  # end-to-end evaluation of trained runs
+
 
 def test_mos_vla_beats_baseline_on_in_span_held_out_labs(trained_runs, tmp_path):
     workdirs = [trained_runs["mos_vla"]["workdir"], trained_runs["baseline"]["workdir"]]

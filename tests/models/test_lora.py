@@ -4,12 +4,15 @@ and the frozen base can be stored in bf16."""
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from configs.tiny import get_config
 from mosvla_jax.models import create_model
 from mosvla_jax.models.lora import LoRALinear, merge_lora
 from mosvla_jax.training.state import make_optimizer
+
+pytestmark = pytest.mark.slow  # trains with LoRA
 
 
 def _inputs(config):

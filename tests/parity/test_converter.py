@@ -20,6 +20,8 @@ from mosvla_jax.models.pretrained import load_pretrained, read_backbone_params
 from tests.convert.test_openvla_config import ATTENTION_POOL, FINAL_NORMS
 from tests.parity.conftest import VISION_HEADS, Parity
 
+pytestmark = pytest.mark.slow  # PyTorch reference models
+
 REPO = Path(__file__).resolve().parents[2]
 
 

@@ -5,6 +5,7 @@ it."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mosvla_jax.data.loading import load_split
 from mosvla_jax.data.samples import calibration_indices
@@ -17,6 +18,8 @@ from mosvla_jax.training.sharding import make_mesh, state_shardings
 from mosvla_jax.training.state import create_train_state
 from mosvla_jax.training.step import make_basis_fn
 from tests.conftest import small_config
+
+pytestmark = pytest.mark.slow  # trains with on-device calibration
 
 
 def test_on_device_calibration_matches_the_host_path(data_dir, tmp_path):

@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from mosvla_jax.data.loading import load_split
@@ -18,6 +19,8 @@ from mosvla_jax.evaluation.trained_run import load_trained_run
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_train_step
 from tests.conftest import small_config
+
+pytestmark = pytest.mark.slow  # runs killed and resumed
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -13,10 +13,13 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 from flax import nnx
 
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.state import abstract_train_state
+
+pytestmark = pytest.mark.slow  # two processes on localhost
 
 WORKER = Path(__file__).with_name("multihost_worker.py")
 REPO = Path(__file__).resolve().parents[2]

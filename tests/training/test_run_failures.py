@@ -18,6 +18,8 @@ from mosvla_jax.training.distributed import resolve_distributed
 from mosvla_jax.training.loop import train
 from tests.conftest import small_config
 
+pytestmark = pytest.mark.slow  # trains and resumes runs
+
 
 class NanFromStep(InMemoryData):
     """The in-memory training data, with NaN actions in the batches of `bad_steps`."""

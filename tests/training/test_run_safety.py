@@ -24,6 +24,8 @@ from mosvla_jax.training.config_changes import config_differences
 from mosvla_jax.training.workdir_lock import WorkdirLock
 from tests.test_cli_errors import assert_clear_error
 
+pytestmark = pytest.mark.slow  # trains and resumes runs
+
 ROOT = Path(__file__).resolve().parents[2]
 STEPS = 8
 

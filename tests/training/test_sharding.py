@@ -18,6 +18,8 @@ from mosvla_jax.training.sharding import array_spec, mesh_shape
 from tests.conftest import small_config
 from tests.training.test_training import logged_scalars
 
+pytestmark = pytest.mark.slow  # 8 simulated devices in subprocesses
+
 ROOT = Path(__file__).resolve().parents[2]
 
 # Run inside the child process: train through train.py's code path, then check that fsdp really split a weight.

@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import jax
 import numpy as np
+import pytest
 from flax import nnx
 
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.state import abstract_train_state
 from tests.conftest import small_config
+
+pytestmark = pytest.mark.slow  # trains from the streaming pipeline
 
 
 def _stream_config(data_dir, workdir, steps: int):

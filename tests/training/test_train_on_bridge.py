@@ -4,6 +4,7 @@ statistics of the shared pipeline, which are saved with the checkpoint."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mosvla_jax.data.world.generate import write_tokenizer
 from mosvla_jax.data.world.labs import lab
@@ -12,6 +13,8 @@ from mosvla_jax.training.loop import train
 from mosvla_jax.training.state import abstract_train_state
 from tests.conftest import small_config
 from tests.data.test_bridge_and_statistics import BRIDGE, needs_bridge
+
+pytestmark = pytest.mark.slow  # trains on the real Bridge sample
 
 
 @needs_bridge

@@ -20,6 +20,8 @@ from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_train_step
 from tests.conftest import small_config
 
+pytestmark = pytest.mark.slow  # trains several short runs
+
 STEPS = 4
 
 

@@ -7,7 +7,7 @@ train step cannot tell the sources apart.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -105,12 +105,12 @@ def build_mixture(
 def pad_proprio(per_dataset: list[tf.data.Dataset]) -> list[tf.data.Dataset]:
     """Zero-pad every dataset's proprio to the widest of the mixture (datasets differ: DROID 7, LIBERO 9), so
     their frames can be mixed."""
-    widths = [d.element_spec["proprio"].shape[-1] for d in per_dataset]
+    widths = [cast(Any, d.element_spec)["proprio"].shape[-1] for d in per_dataset]
     width = max((w for w in widths if w is not None), default=8)
 
     def pad(frame: dict) -> dict:
         proprio = frame["proprio"]
-        padded = tf.pad(proprio, [[0, tf.maximum(width - tf.shape(proprio)[-1], 0)]])
+        padded = tf.pad(proprio, cast(Any, [[0, tf.maximum(width - tf.shape(proprio)[-1], 0)]]))
         return dict(frame, proprio=tf.ensure_shape(padded, [width]))
 
     return [

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -36,9 +36,9 @@ def to_frames(trajectories: tf.data.Dataset, dataset_id: int) -> tf.data.Dataset
     keys = ("image", "action", "instruction", "proprio")
 
     def frames(t: dict) -> tf.data.Dataset:
-        steps = {k: t[k] for k in keys}
+        steps: dict[str, Any] = {k: t[k] for k in keys}
         steps["dataset_id"] = tf.fill(tf.shape(t["action"])[:1], tf.constant(dataset_id, tf.int32))
-        return tf.data.Dataset.from_tensor_slices(steps)
+        return tf.data.Dataset.from_tensor_slices(cast(Any, steps))
 
     return trajectories.flat_map(frames)
 
@@ -91,7 +91,7 @@ def augment_image(image: tf.Tensor, seed: tf.Tensor) -> tf.Tensor:
     saturation ([0.8, 1.2]) and hue (delta 0.05), in float [0, 1] clipped after every op. Returns uint8."""
     size = tf.shape(image)[0]
     x = tf.image.convert_image_dtype(image, tf.float32)
-    seeds = tf.random.experimental.stateless_split(tf.cast(seed, tf.int64), 6)
+    seeds = tf.random.experimental.stateless_split(tf.cast(seed, tf.int64), 6)  # pyright: ignore[reportAttributeAccessIssue] (missing from the stubs)
     side = math.sqrt(CROP_AREA)
     offset = tf.random.stateless_uniform((2,), seeds[0], 0.0, 1.0 - side)
     box = tf.concat([offset, offset + side], axis=0)[None]

@@ -8,7 +8,7 @@ from __future__ import annotations
 import dataclasses
 import inspect
 import json
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -88,7 +88,7 @@ def swap_exterior_views(trajectories: tf.data.Dataset, seed: int) -> tf.data.Dat
     def maybe_swap(t: dict, coin: tf.Tensor) -> dict:
         obs = dict(t["observation"])
         first, second = obs["exterior_image_1_left"], obs["exterior_image_2_left"]
-        swap = tf.equal(coin % 2, 1)
+        swap = tf.equal(tf.math.floormod(coin, 2), 1)
         obs["exterior_image_1_left"] = tf.where(swap, second, first)
         obs["exterior_image_2_left"] = tf.where(swap, first, second)
         return dict(t, observation=obs)
@@ -152,5 +152,5 @@ def declared_image_size(cfg: PipelineConfig, name: str, spec: Any = None) -> tup
     key = getattr(spec, "primary_image", None)
     if key is None or key not in image_features(builder):
         return None
-    shape = builder.info.features["steps"]["observation"][key].shape
+    shape = cast(Any, builder.info.features)["steps"]["observation"][key].shape
     return (int(shape[0]), int(shape[1])) if shape[0] and shape[1] else None
