@@ -188,9 +188,9 @@ def variant_config(name: str, steps: int, workdir: str):
     method, labs, overrides = VARIANTS[name]
     config = get_config(method)
     if labs is not None:
-        for lab in list(config.data.labs.keys()):
-            if lab not in labs and not config.data.labs[lab].held_out:
-                del config.data.labs[lab]
+        for lab in list(config.data.datasets.keys()):
+            if lab not in labs and not config.data.datasets[lab].held_out:
+                del config.data.datasets[lab]
     for key, value in {**BASE, **overrides}.items():
         node = config
         *path, leaf = key.split(".")

@@ -136,7 +136,7 @@ def _rollout_with_failures(
 
     rollouts = run_lab(
         name,
-        config.data.labs[name],
+        config.data.datasets[name],
         config.data.generator,
         config.data.image_size,
         {"model": recording},
@@ -184,7 +184,7 @@ def closed_loop_by_fit(
     for name in labs:
         train, val = (load_split(run.config, [name], split)[0] for split in ("train", "val"))
         lab = LabBasis.compute(run, train, val)
-        held_out = bool(run.config.data.labs[name].held_out)
+        held_out = bool(run.config.data.datasets[name].held_out)
         for fit, calibration in variants:
             draws = closed_loop_demo_draws(run.config) if calibration.demos else run.config.eval.sample_draws
             adapted = adapt(run, lab, calibration, fit, draws)

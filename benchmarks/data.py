@@ -88,7 +88,7 @@ def _relative(path: Path) -> str:
 
 def training_labs() -> list[str]:
     """Sorted names of configs/tiny.py's training labs (the held-out ones are not trained on)."""
-    labs = tiny.get_config("mos_vla").data.labs
+    labs = tiny.get_config("mos_vla").data.datasets
     return sorted(name for name, lab in labs.items() if not lab.held_out)
 
 

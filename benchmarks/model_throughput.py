@@ -70,7 +70,7 @@ def model_throughput(
 
 
 def _model_throughput(config: ConfigDict, batch_size: int, steps: int, seed: int) -> dict[str, Any]:
-    num_datasets = sum(not lab.held_out for lab in config.data.labs.values())
+    num_datasets = sum(not lab.held_out for lab in config.data.datasets.values())
     train_state = create_train_state(config)
     step_fn = make_train_step(train_state.graphdef, config.train.gram_weight, learning_rate_schedule(config.train))
     batch = jax.device_put(random_batch(config, batch_size, num_datasets, seed))

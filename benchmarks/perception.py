@@ -61,7 +61,7 @@ def lab_perception(run, name: str, samples: int, seed: int) -> dict:
 
 def main() -> None:
     """Score every chosen lab of one run; print the table and write the JSON."""
-    from mosvla_jax.data.loading import lab_names
+    from mosvla_jax.data.loading import dataset_names
     from mosvla_jax.evaluation.trained_run import load_trained_run
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -71,7 +71,7 @@ def main() -> None:
     parser.add_argument("--output", default=str(RESULTS_DIR / "perception.json"))
     args = parser.parse_args()
     run = load_trained_run(args.workdir)
-    names = comma_separated(args.labs) or lab_names(run.config.data)
+    names = comma_separated(args.labs) or dataset_names(run.config.data)
     results = {name: lab_perception(run, name, args.samples, run.config.seed) for name in names}
     print(f"{args.workdir} ({run.method}), coefficients from {args.samples} samples")
     print("| lab | val L1 | L1 x, y, z, gripper | travel xy L1 | direction error median / p90 (deg) |")

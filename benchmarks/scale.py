@@ -131,7 +131,7 @@ def abstract_inputs(config: ConfigDict, mesh: jax.sharding.Mesh) -> tuple[Any, A
         actions=jax.ShapeDtypeStruct((B, config.model.action_dim), jnp.float32, sharding=split),
         dataset_id=jax.ShapeDtypeStruct((B,), jnp.int32, sharding=split),
     )
-    num_datasets = sum(not lab.held_out for lab in config.data.labs.values())
+    num_datasets = sum(not lab.held_out for lab in config.data.datasets.values())
     coefficients = jax.ShapeDtypeStruct(
         (num_datasets, config.model.head.num_basis), jnp.float32, sharding=replicated(mesh)
     )

@@ -35,12 +35,12 @@ def get_config(arg: str = "mos_vla") -> ConfigDict:
     c.workdir = f"runs/oxe/{method}"
     c.data.data_dir = "data/oxe"  # a TFDS data_dir holding the datasets as <name>/<version>/ (see DATASETS.md)
     c.data.mixture = mixture  # for the record; the labs below are built from it
-    c.data.labs = ConfigDict(
+    c.data.datasets = ConfigDict(
         {name: ConfigDict(dict(held_out=False, weight=float(weight))) for name, weight in MIXTURES[mixture]}
     )
     for name in HELD_OUT:
         assert name in SPECS, name
-        c.data.labs[name] = ConfigDict(dict(held_out=True, weight=0.0))
+        c.data.datasets[name] = ConfigDict(dict(held_out=True, weight=0.0))
     c.data.generator = ConfigDict()  # real data: nothing to generate
     c.data.tokenizer = "checkpoints/openvla-7b/tokenizer.model"  # the converted checkpoint's Llama-2 tokenizer
     c.data.source = "stream"

@@ -49,8 +49,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.on_bad_data = "error"  # NaN/inf actions, empty instructions, mis-sized images: "error" or "skip"
     c.data.num_parallel_reads = 4  # RLDS files read (interleaved) at once per dataset
     c.data.tokenizer_vocab_size = 384  # vocabulary of the generated tokenizer (<= model.llm.vocab_size)
-    # Lab settings (contexts). Each entry is one RLDS dataset; see mosvla_jax/data/world/labs.py for the fields.
-    c.data.labs = default_labs()
+    # The datasets (the paper's lab settings), by name: one RLDS dataset each. The generated world's datasets
+    # ("labs") and their fields: mosvla_jax/data/world/labs.py.
+    c.data.datasets = default_labs()
     c.data.generator = ConfigDict()
     c.data.generator.seed = 1234  # the generated dataset is a pure function of this seed and the labs
     # episodes per lab in the train split: enough that 800 steps of batch 64 see each frame ~3.5 times (with 48,

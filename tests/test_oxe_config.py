@@ -4,7 +4,7 @@ settings as OpenVLA's."""
 import pytest
 
 from configs import oxe_magic_soup
-from mosvla_jax.data.loading import lab_names
+from mosvla_jax.data.loading import dataset_names
 from mosvla_jax.data.oxe import MIXTURES, spec_for
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.world.generate import generate_default_dataset
@@ -13,18 +13,18 @@ from mosvla_jax.errors import InvalidInputError
 
 def test_magic_soup_plus_config():
     config = oxe_magic_soup.get_config("mos_vla")
-    training = lab_names(config.data, held_out=False)
+    training = dataset_names(config.data, held_out=False)
     assert len(training) == 27
-    assert len(lab_names(config.data, held_out=True)) == len(oxe_magic_soup.HELD_OUT)
-    assert {n: config.data.labs[n].weight for n in training} == dict(MIXTURES["oxe_magic_soup_plus"])
-    for name in lab_names(config.data):
+    assert len(dataset_names(config.data, held_out=True)) == len(oxe_magic_soup.HELD_OUT)
+    assert {n: config.data.datasets[n].weight for n in training} == dict(MIXTURES["oxe_magic_soup_plus"])
+    for name in dataset_names(config.data):
         assert spec_for(name).name == name
     cfg = PipelineConfig.from_config(config, training, process_index=1, process_count=4)
     assert cfg.batch_size == 80
     assert cfg.shuffle_buffer == 256_000
     assert cfg.process_index == 1
     minus = oxe_magic_soup.get_config("baseline,oxe_magic_soup_plus_minus")
-    assert len(lab_names(minus.data, held_out=False)) == 25
+    assert len(dataset_names(minus.data, held_out=False)) == 25
     assert minus.model.head.num_basis == 1
     with pytest.raises(ValueError, match="unknown mixture"):
         oxe_magic_soup.get_config("mos_vla,no_such_mix")

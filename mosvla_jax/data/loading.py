@@ -16,14 +16,14 @@ from mosvla_jax.data.rlds import GENERATE_HINT, require_data_dir
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
 
 
-def lab_names(data_config: ConfigDict, held_out: bool | None = None) -> list[str]:
+def dataset_names(data_config: ConfigDict, held_out: bool | None = None) -> list[str]:
     """Sorted lab names of the config; `held_out` True/False selects held-out/training labs, None all."""
-    return sorted(n for n, lab in data_config.labs.items() if held_out is None or bool(lab.held_out) == held_out)
+    return sorted(n for n, lab in data_config.datasets.items() if held_out is None or bool(lab.held_out) == held_out)
 
 
 def check_dataset_names(data_config: ConfigDict, names: Sequence[str]) -> None:
     """Raise UnknownDatasetError listing the known labs if any of `names` is not a lab of the config."""
-    known = lab_names(data_config)
+    known = dataset_names(data_config)
     unknown = [n for n in names if n not in known]
     if unknown:
         raise UnknownDatasetError(f"unknown dataset(s) {unknown}; the config's labs are {known}")

@@ -134,7 +134,7 @@ def closed_loop_for_lab(
     Returns:
       ClosedLoopRows (one per method and task) and the rollouts by method label.
     """
-    lab = config.data.labs[lab_name]
+    lab = config.data.datasets[lab_name]
     episodes, seed = int(config.eval.closed_loop_episodes), int(config.seed) + 2
     batch = episodes * len(TASKS)
     rng = np.random.default_rng([seed, 11])

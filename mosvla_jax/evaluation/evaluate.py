@@ -8,7 +8,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mosvla_jax.data.frame_set import FrameSet
-from mosvla_jax.data.loading import check_dataset_names, lab_names, load_split, load_tokenizer
+from mosvla_jax.data.loading import check_dataset_names, dataset_names, load_split, load_tokenizer
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
@@ -77,7 +77,7 @@ def evaluate_runs(
     for run in runs:
         validate_config(run.config)
     data_config = runs[0].config.data
-    names = datasets or lab_names(data_config)
+    names = datasets or dataset_names(data_config)
     check_dataset_names(data_config, names)
     cache: dict[tuple, FrameSet] = {}
 
@@ -95,7 +95,7 @@ def evaluate_runs(
     tokenizer = load_tokenizer(loop_config) if closed_loop else None
     rows, loop_rows, recorded = [], [], {}
     for name in tqdm(names, desc="evaluate", unit="dataset"):
-        held_out = bool(data_config.labs[name].held_out)
+        held_out = bool(data_config.datasets[name].held_out)
         adapted, mos_lab = {}, None
         for run, label in zip(runs, labels, strict=True):
             lab = LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))

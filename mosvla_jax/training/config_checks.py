@@ -161,18 +161,19 @@ def _check_data(config: ConfigDict) -> None:
     _integer(config, "data.shuffle_buffer", 1)
     _choice(config, "data.on_bad_data", BAD_DATA_POLICIES)
     _integer(config, "data.num_parallel_reads", 1)
-    labs = _lookup(config, "data.labs")
-    if not isinstance(labs, ConfigDict) or not labs:
-        _fail("data.labs", labs, "a non-empty mapping of dataset name to its settings")
-    training = [name for name in labs if not _flag(config, f"data.labs.{name}.held_out")]
+    datasets = _lookup(config, "data.datasets")
+    if not isinstance(datasets, ConfigDict) or not datasets:
+        _fail("data.datasets", datasets, "a non-empty mapping of dataset name to its settings")
+    training = [name for name in datasets if not _flag(config, f"data.datasets.{name}.held_out")]
     if not training:
         raise InvalidInputError(
-            "config.data.labs has no training dataset (every one is held_out); mark at least one with held_out=False"
+            "config.data.datasets has no training dataset (every one is held_out); mark at least one "
+            "with held_out=False"
         )
     for name in training:
-        weight = _lookup(config, f"data.labs.{name}.weight")
+        weight = _lookup(config, f"data.datasets.{name}.weight")
         if not isinstance(weight, int | float) or isinstance(weight, bool) or not math.isfinite(weight) or weight <= 0:
-            _fail(f"data.labs.{name}.weight", weight, "a finite number > 0 for a training dataset")
+            _fail(f"data.datasets.{name}.weight", weight, "a finite number > 0 for a training dataset")
 
 
 def validate_model_config(config: ConfigDict) -> None:
@@ -288,7 +289,7 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
             "config.calibration.warmup_dim_weights_steps is not supported with "
             "calibration.on_device; set one of them off"
         )
-    training = sum(not bool(lab.held_out) for lab in config.data.labs.values())
+    training = sum(not bool(lab.held_out) for lab in config.data.datasets.values())
     if method == "mos_vla" and one_hot and config.model.head.num_basis < training:
         raise InvalidInputError(
             f"config.calibration.one_hot_warmup_steps needs one basis function per training "
@@ -335,11 +336,11 @@ def validate_generator_config(config: ConfigDict) -> None:
         )
     ):
         _fail("data.generator.tints", tints, "a non-empty tuple of RGB multipliers (3 finite numbers >= 0 each)")
-    labs = _lookup(config, "data.labs")
-    if not isinstance(labs, ConfigDict) or not labs:
-        _fail("data.labs", labs, "a non-empty mapping of dataset name to its settings")
-    for name in labs:
-        prefix = f"data.labs.{name}"
+    datasets = _lookup(config, "data.datasets")
+    if not isinstance(datasets, ConfigDict) or not datasets:
+        _fail("data.datasets", datasets, "a non-empty mapping of dataset name to its settings")
+    for name in datasets:
+        prefix = f"data.datasets.{name}"
         _number(config, f"{prefix}.rotation_deg", -math.inf)
         _number(config, f"{prefix}.gain", 0.0, strictly_above=True)
         _number(config, f"{prefix}.action_noise", 0.0)

@@ -22,7 +22,7 @@ from tqdm import tqdm
 
 from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.frame_set import FrameSet
-from mosvla_jax.data.loading import dataset_statistics_for, lab_names, load_split, prompt_encoder
+from mosvla_jax.data.loading import dataset_names, dataset_statistics_for, load_split, prompt_encoder
 from mosvla_jax.data.mixture import MixtureSampler
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.frames import augment_images
@@ -64,7 +64,7 @@ class InMemoryData:
         self.statistics = dataset_statistics_for(config, names)  # saved with checkpoints, normalised or not
         self.frame_sets = load_split(config, names, "train", self.statistics)
         self.sampler = MixtureSampler(
-            self.frame_sets, [config.data.labs[n].weight for n in names], config.train.batch_size, config.seed
+            self.frame_sets, [config.data.datasets[n].weight for n in names], config.train.batch_size, config.seed
         )
         self.buffers = [calibration_indices(f, config.calibration.buffer_size, config.seed) for f in self.frame_sets]
         self.augment = bool(config.data.augment)
@@ -152,7 +152,7 @@ def make_training_data(
     source = config.data.source
     if source not in SOURCES:
         raise InvalidInputError(f"config.data.source={source!r}; use one of {SOURCES}")
-    names = lab_names(config.data, held_out=False)
+    names = dataset_names(config.data, held_out=False)
     if source == "memory":
         return InMemoryData(config, names)
     return StreamData(config, names, process_index, process_count, start_step=start_step)

@@ -74,7 +74,7 @@ def test_load_split_passes_on_bad_data_from_the_config(data_dir: Path, tmp_path:
     _nan_lab(tmp_path)
     shutil.copy(data_dir / "tokenizer.model", tmp_path / "tokenizer.model")
     config = small_config("mos_vla", tmp_path, tmp_path / "run")
-    config.data.labs = {"lab_nan": dict(held_out=False, weight=1.0)}
+    config.data.datasets = {"lab_nan": dict(held_out=False, weight=1.0)}
     config.model.image_size = 8
     with pytest.raises(InvalidInputError, match="on_bad_data='skip'"):
         load_split(config, ["lab_nan"], "train")

@@ -11,7 +11,7 @@ from tests.conftest import small_config
 
 def _config(root):
     config = small_config("mos_vla", root, root)
-    labs = config.data.labs
+    labs = config.data.datasets
     keep = ["lab_rot000_g10", "heldout_mirror"]
     for name in list(labs.keys()):
         if name not in keep:
@@ -24,7 +24,7 @@ def test_generation_is_deterministic(tmp_path):
     config = _config(tmp_path / "a")
     generate_default_dataset(config.data)
     generate_default_dataset(config.data, tmp_path / "b")
-    for name in config.data.labs:
+    for name in config.data.datasets:
         for split in ("train", "val"):
             files_a = sorted(dataset_path(tmp_path / "a", name).glob(f"*-{split}.tfrecord*"))
             files_b = sorted(dataset_path(tmp_path / "b", name).glob(f"*-{split}.tfrecord*"))
@@ -39,7 +39,7 @@ def test_round_trip_through_rlds_reader(tmp_path):
     info = json.loads((dataset_path(tmp_path, "heldout_mirror") / "dataset_info.json").read_text())
     assert {s["name"] for s in info["splits"]} == {"train", "val"}
     expected = lab_episodes(
-        "heldout_mirror", config.data.labs.heldout_mirror, config.data.generator, config.data.image_size, "val"
+        "heldout_mirror", config.data.datasets.heldout_mirror, config.data.generator, config.data.image_size, "val"
     )
     episodes = read_episodes(builder, "val")
     assert len(episodes) == len(expected) == 2
@@ -54,9 +54,9 @@ def test_round_trip_through_rlds_reader(tmp_path):
 
 def test_regenerates_only_changed_labs(tmp_path):
     config = _config(tmp_path)
-    assert sorted(generate_default_dataset(config.data)) == sorted(config.data.labs)
+    assert sorted(generate_default_dataset(config.data)) == sorted(config.data.datasets)
     assert generate_default_dataset(config.data) == []
-    config.data.labs.heldout_mirror.gain = 0.5
+    config.data.datasets.heldout_mirror.gain = 0.5
     assert generate_default_dataset(config.data) == ["heldout_mirror"]
     actions = read_episodes(open_builder(tmp_path, "heldout_mirror"), "train")[0]["action"]
     assert np.abs(actions[:, :3]).max() <= 0.5 + 0.3  # gain applied (noise std 0.05)

@@ -22,7 +22,7 @@ def test_mos_vla_beats_baseline_on_in_span_held_out_labs(trained_runs, tmp_path)
         records = list(csv.DictReader(handle))
     assert tuple(records[0]) == COLUMNS
     config = trained_runs["mos_vla"]["config"]
-    labs = config.data.labs
+    labs = config.data.datasets
     fits = len(dict.fromkeys((config.eval.fit, *config.eval.ablation_fits)))
     # per lab: (2 demo sets + 2 sample sets) x fits for MoS-VLA, one baseline row
     assert len(records) == (4 * fits + 1) * len(labs)

@@ -24,7 +24,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from mosvla_jax.data.batch import Batch  # noqa: E402
-from mosvla_jax.data.loading import lab_names  # noqa: E402
+from mosvla_jax.data.loading import dataset_names  # noqa: E402
 from mosvla_jax.training.data_source import StreamData  # noqa: E402
 from mosvla_jax.training.loop import train  # noqa: E402
 from tests.conftest import small_config  # noqa: E402
@@ -47,7 +47,7 @@ class Shares:
     process-local; all of them (the one-process reference) make the global batch."""
 
     def __init__(self, config, shares):
-        self.names = lab_names(config.data, held_out=False)
+        self.names = dataset_names(config.data, held_out=False)
         self.shares = {p: StreamData(config, self.names, p, SHARES) for p in shares}
         self.process_local = len(shares) < SHARES
         self.statistics = next(iter(self.shares.values())).statistics

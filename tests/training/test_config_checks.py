@@ -124,7 +124,7 @@ def test_garbage_in_any_field_is_refused_or_accepted_never_a_crash(field, value)
     assert "config." in message
 
 
-GENERATOR_FIELDS = sorted(f for f in FIELDS if f.startswith(("data.generator.", "data.labs.", "data.image_size")))
+GENERATOR_FIELDS = sorted(f for f in FIELDS if f.startswith(("data.generator.", "data.datasets.", "data.image_size")))
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -149,7 +149,7 @@ def test_garbage_for_the_generator_is_refused_or_accepted_never_a_crash(field, v
     [
         ("data.generator.train_episodes", 0),
         ("data.generator.distractors", 3),
-        ("data.labs.lab_rot000_g10.gain", 0.0),
+        ("data.datasets.lab_rot000_g10.gain", 0.0),
         ("data.generator.camera", "side"),
         ("data.generator.execution_noise", -0.1),
         ("data.generator.camera_height", float("nan")),

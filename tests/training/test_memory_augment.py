@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mosvla_jax.data.loading import lab_names
+from mosvla_jax.data.loading import dataset_names
 from mosvla_jax.data.pipeline.frames import augment_image, augment_images
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.training.data_source import InMemoryData
@@ -25,7 +25,7 @@ def test_batch_augmentation_is_the_per_image_op() -> None:
 
 def test_memory_source_augments_reproducibly_and_only_the_pixels(data_dir, tmp_path) -> None:
     config = small_config("mos_vla", data_dir, tmp_path)
-    names = lab_names(config.data, held_out=False)
+    names = dataset_names(config.data, held_out=False)
     config.data.augment = False
     plain = InMemoryData(config, names)
     config.data.augment = True

@@ -9,7 +9,7 @@ import jax
 import numpy as np
 import pytest
 
-from mosvla_jax.data.loading import lab_names
+from mosvla_jax.data.loading import dataset_names
 from mosvla_jax.errors import TrainingDivergedError
 from mosvla_jax.evaluation.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
@@ -25,7 +25,7 @@ class NanFromStep(InMemoryData):
     """The in-memory training data, with NaN actions in the batches of `bad_steps`."""
 
     def __init__(self, config, bad_steps):
-        super().__init__(config, lab_names(config.data, held_out=False))
+        super().__init__(config, dataset_names(config.data, held_out=False))
         self.bad_steps = set(bad_steps)
 
     def batch(self, step):

@@ -22,7 +22,7 @@ def test_tiny_model_trains_and_calibrates_on_real_bridge(tmp_path):
     config = small_config("mos_vla", BRIDGE, tmp_path / "run")
     write_tokenizer(tmp_path, config.data.tokenizer_vocab_size)
     config.data.tokenizer = str(tmp_path / "tokenizer.model")
-    config.data.labs = {"bridge_dataset": lab()}
+    config.data.datasets = {"bridge_dataset": lab()}
     config.data.max_prompt_tokens = 160
     config.data.normalize_actions = True
     config.data.statistics_cache = str(tmp_path / "statistics")  # never write into shared/data

@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from mosvla_jax.data.loading import lab_names
+from mosvla_jax.data.loading import dataset_names
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.training.calibration import calibrate_table
 from mosvla_jax.training.data_source import InMemoryData
@@ -35,7 +35,7 @@ def _config(data_dir, workdir):
 
 def _replay(config, tables) -> list[float]:
     """The L1 of each step when step s trains with tables(s, state, data) (D, k), as the loop should."""
-    names = lab_names(config.data, held_out=False)
+    names = dataset_names(config.data, held_out=False)
     data = InMemoryData(config, names)
     train_state = create_train_state(config)
     step_fn = make_train_step(train_state.graphdef, config.train.gram_weight, learning_rate_schedule(config.train))

@@ -40,13 +40,13 @@ class PipelineConfig:
     ) -> PipelineConfig:
         """The pipeline over datasets `names` of a run config (`config.data`, `config.model.image_size`,
         `config.seed`); the batch per process is config.train.batch_size / process_count, and a dataset's
-        weight is its `config.data.labs[name].weight` (0 for a name the config does not list)."""
+        weight is its `config.data.datasets[name].weight` (0 for a name the config does not list)."""
         data = config.data
         if config.train.batch_size % process_count:
             raise InvalidInputError(
                 f"config.train.batch_size={config.train.batch_size} does not split over {process_count} processes"
             )
-        weights = {name: float(entry.weight) for name, entry in data.labs.items()}
+        weights = {name: float(entry.weight) for name, entry in data.datasets.items()}
         return cls(
             data_dir=str(data.data_dir),
             datasets=tuple((name, weights.get(name, 0.0)) for name in names),

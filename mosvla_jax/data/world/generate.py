@@ -157,7 +157,7 @@ def is_generated(data_dir: Path, name: str, fingerprint: str) -> bool:
 
 
 def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | None = None) -> list[str]:
-    """Generate every lab of `data_config.labs` that is missing or stale under `data_dir`.
+    """Generate every lab of `data_config.datasets` that is missing or stale under `data_dir`.
 
     Args:
       data_config: `config.data` (labs, generator, image_size, data_dir).
@@ -167,16 +167,16 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
     Returns:
       The names of the labs that were (re)written; empty when everything was up to date.
     """
-    real = sorted(n for n, lab in data_config.labs.items() if "rotation_deg" not in lab)
+    real = sorted(n for n, lab in data_config.datasets.items() if "rotation_deg" not in lab)
     if real:
         raise InvalidInputError(
-            f"config.data.labs names datasets that are not generated labs ({real[:4]}...): they "
+            f"config.data.datasets names datasets that are not generated labs ({real[:4]}...): they "
             "are real RLDS datasets; point config.data.data_dir at their TFDS data_dir instead"
         )
     root = Path(data_dir or data_config.data_dir)
     root.mkdir(parents=True, exist_ok=True)
     todo = []
-    for name, lab in sorted(data_config.labs.items()):
+    for name, lab in sorted(data_config.datasets.items()):
         fingerprint = lab_fingerprint(name, lab, data_config.generator, data_config.image_size)
         if not is_generated(root, name, fingerprint):
             todo.append((name, lab, fingerprint))

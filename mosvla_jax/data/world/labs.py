@@ -18,7 +18,7 @@ Fields of one lab (all required):
   camera_shift:      extra (dx, dy) pixels (of 64) on top of the episode's camera shift.
   action_noise:      std of Gaussian noise added to the reported xyz action (expert imperfection).
 
-Add a lab by adding an entry here or in your own config (`config.data.labs.my_lab = lab(...)`).
+Add a lab by adding an entry here or in your own config (`config.data.datasets.my_lab = lab(...)`).
 """
 
 from ml_collections import ConfigDict
