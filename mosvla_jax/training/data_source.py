@@ -1,14 +1,15 @@
-"""Where training batches and calibration buffers come from: datasets held in memory, or the streaming pipeline.
+"""Where training batches and calibration buffers come from: the data pipeline, cached in memory or streamed.
 
 config.data.source:
-  "memory"  every training split is loaded into RAM (small data: the generated labs, the Bridge sample); the
-            batch of step t is a pure function of (seed, t), so a resumed run sees exactly the same batches.
-  "stream"  the tf.data pipeline of mosvla_jax.data.pipeline (Open X-Embodiment scale): frames are mixed,
-            shuffled, decoded and augmented on the fly. The stream is deterministic for a seed, so a resumed
-            run starts it at the restored step (the frames before are read and shuffled again, but their
-            images are not decoded) and then sees exactly the batches an uninterrupted run would.
-Both give batches with the keys of FrameSet.batch, calibration buffers as (FrameSet, (indices, mask)), and the
-datasets' statistics (the `TrainingData` protocol, which `train(config, data=...)` also accepts from elsewhere).
+  "memory"  every training split is materialised from the pipeline into RAM (small data: the generated labs,
+            the Bridge sample); the batch of step t is a pure function of (seed, t), so a resumed run sees
+            exactly the same batches.
+  "stream"  the pipeline's batches as they come (Open X-Embodiment scale): frames are mixed, shuffled, decoded
+            and augmented on the fly. The stream is deterministic for a seed, so a resumed run starts it at the
+            restored step (the frames before are read and shuffled again, but their images are not decoded)
+            and then sees exactly the batches an uninterrupted run would.
+Both give Batches, calibration buffers as (FrameSet, (indices, mask)), and the datasets' statistics (the
+`TrainingData` protocol, which `train(config, data=...)` also accepts from elsewhere).
 """
 
 from __future__ import annotations

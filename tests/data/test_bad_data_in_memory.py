@@ -16,7 +16,7 @@ from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.prompts import PromptEncoder, Tokenizer
 from mosvla_jax.errors import InvalidInputError
 from tests.conftest import small_config
-from tests.data.stream.small_rlds import episode, write_dataset
+from tests.data.pipeline.small_rlds import episode, write_dataset
 
 GOOD = np.tile(np.array([[0.1, -0.1, 0.0, 0.0, 0.0, 0.0, 1.0]], np.float32), (5, 1))
 

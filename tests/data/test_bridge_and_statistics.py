@@ -113,7 +113,7 @@ def test_bounds_q99_forward_by_hand():
 
 
 def test_pipeline_normalises_actions_and_proprio_by_hand():
-    """The tf.data path (stream.pipeline.normalize) gives the hand values for actions (gripper excluded) and for
+    """The tf.data path (pipeline.trajectories.normalize) gives the hand values for actions (gripper excluded) and for
     proprio (every dim normalised)."""
     import tensorflow as tf
 

@@ -99,7 +99,7 @@ def swap_exterior_views(trajectories: tf.data.Dataset, seed: int) -> tf.data.Dat
 def dataset_statistics(
     cfg: PipelineConfig, name: str, *, counter: SkipCounter | None = None, spec: Any = None, progress: bool = True
 ) -> dict[str, Any]:
-    """Statistics of dataset `name` over all its splits after standardisation (cached; see stream.statistics).
+    """Statistics of dataset `name` over all its splits after standardisation (cached; see pipeline.statistics).
     The returned dict also holds "action"["mask"] (normalised dims: all but the gripper)."""
     spec = spec or spec_for(name, cfg.data_dir)
     counter = counter or SkipCounter()

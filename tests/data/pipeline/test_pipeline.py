@@ -18,7 +18,7 @@ from mosvla_jax.data.pipeline.reader import read_trajectories
 from mosvla_jax.data.pipeline.trajectories import dataset_statistics
 from mosvla_jax.data.prompts import PromptEncoder, Tokenizer
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError
-from tests.data.stream.small_rlds import episode, write_dataset
+from tests.data.pipeline.small_rlds import episode, write_dataset
 
 LABS = ("lab_rot000_g10", "lab_rot090_g06")
 FIELDS = ("images", "tokens", "token_mask", "actions", "dataset_id", "proprio")
