@@ -10,7 +10,6 @@ the canonical expert action is a function of the image and the instruction alone
 from __future__ import annotations
 
 import dataclasses
-from typing import Any, cast
 
 import numpy as np
 from ml_collections import ConfigDict
@@ -217,18 +216,18 @@ class View:
 def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict) -> View:
     """Per-episode look: a tint from `generator.tints` and a shift within +-`generator.max_camera_shift`, drawn
     the same way for every lab (so the look never identifies the lab), times / plus the lab's own fixed offset."""
-    camera = str(generator.get("camera", "top_down"))
+    camera = str(generator.camera)
     if camera not in CAMERAS:
         raise InvalidInputError(f"config.data.generator.camera={camera!r} is not a camera; choose one of {CAMERAS}")
     tint = np.asarray(generator.tints[int(rng.integers(len(generator.tints)))], np.float32)
     shift = rng.integers(-generator.max_camera_shift, generator.max_camera_shift + 1, size=2)
-    distractors = int(cast(Any, generator.get("distractors", 2)))
+    distractors = int(generator.distractors)
     if not 0 <= distractors <= 2:
         raise InvalidInputError(
             f"config.data.generator.distractors={distractors} must be 0, 1 or 2 (blocks "
             "besides the target that the camera shows)"
         )
-    camera_height = float(cast(Any, generator.get("camera_height", 0.0)))
+    camera_height = float(generator.camera_height)
     if not (np.isfinite(camera_height) and camera_height >= 0):
         raise InvalidInputError(
             f"config.data.generator.camera_height={camera_height} must be a finite number >= 0 "
@@ -239,7 +238,7 @@ def sample_view(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict
         camera_shift=shift + np.asarray(lab.camera_shift),
         camera=camera,
         distractors=distractors,
-        block_size=float(cast(Any, generator.get("block_size", 3.0))),
+        block_size=float(generator.block_size),
         camera_height=camera_height,
     )
 
@@ -354,7 +353,7 @@ def rollout(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, im
     """
     world = sample_world(rng)
     view = sample_view(rng, lab, generator)
-    execution_noise = float(cast(Any, generator.get("execution_noise", 0.0)))
+    execution_noise = float(generator.execution_noise)
     expert = corrective_expert_action if execution_noise > 0 else expert_action
     images, states, actions = [], [], []
     for _ in range(generator.max_episode_steps):
