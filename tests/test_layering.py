@@ -1,0 +1,70 @@
+"""The package's layers import downwards only: the data pipeline knows nothing of the consumers that hold its
+frames in memory, of training or of evaluation; models/ and skills/ know nothing of data/ or training/."""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+PACKAGE = Path(__file__).resolve().parents[1] / "mosvla_jax"
+
+# what each layer may import from the package (prefixes of module names)
+ALLOWED = {
+    "mosvla_jax.data.pipeline": (
+        "mosvla_jax.data.pipeline",
+        "mosvla_jax.data.oxe",
+        "mosvla_jax.data.batch",
+        "mosvla_jax.data.damaged_files",
+        "mosvla_jax.data.prompts",
+        "mosvla_jax.data.rlds",
+        "mosvla_jax.data.tf_setup",
+        "mosvla_jax.errors",
+    ),
+    "mosvla_jax.data.oxe": ("mosvla_jax.data.oxe", "mosvla_jax.data.tf_setup", "mosvla_jax.errors"),
+    "mosvla_jax.skills": ("mosvla_jax.skills", "mosvla_jax.errors"),
+    "mosvla_jax.data.batch": (),
+}
+# models/ is used by training and conversion; only its command-line entry point reads a run config
+MODELS_ALLOWED = ("mosvla_jax.models", "mosvla_jax.errors")
+
+
+def imports_of(path: Path, top_level_only: bool) -> set[str]:
+    """The mosvla_jax modules `path` imports (module level only, or anywhere in the file)."""
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    found = set()
+    for node in nodes:
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("mosvla_jax"):
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith("mosvla_jax"))
+    return found
+
+
+def module_name(path: Path) -> str:
+    """mosvla_jax.a.b for PACKAGE/a/b.py."""
+    return ".".join(("mosvla_jax", *path.relative_to(PACKAGE).with_suffix("").parts))
+
+
+@pytest.mark.parametrize("layer", sorted(ALLOWED))
+def test_a_layer_imports_only_what_is_below_it(layer: str) -> None:
+    files = [p for p in PACKAGE.rglob("*.py") if module_name(p) == layer or module_name(p).startswith(layer + ".")]
+    assert files, layer
+    for path in files:
+        for imported in imports_of(path, top_level_only=False):
+            assert imported.startswith(ALLOWED[layer]) or imported == "mosvla_jax", (module_name(path), imported)
+
+
+def test_models_import_neither_data_nor_training_at_module_level() -> None:
+    for path in (PACKAGE / "models").rglob("*.py"):
+        for imported in imports_of(path, top_level_only=True):
+            assert imported.startswith(MODELS_ALLOWED), (module_name(path), imported)
+
+
+def test_the_checker_sees_a_forbidden_import(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.py"
+    bad.write_text("def f():\n    from mosvla_jax.training.loop import train\n")
+    assert imports_of(bad, top_level_only=False) == {"mosvla_jax.training.loop"}
+    assert imports_of(bad, top_level_only=True) == set()
