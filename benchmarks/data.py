@@ -55,6 +55,7 @@ from typing import Any
 if not __package__:
     import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
+import jax
 import numpy as np
 from absl import logging as absl_logging
 from ml_collections import ConfigDict
@@ -227,7 +228,7 @@ def resume_cost(
         )
     )
     start_batch_s = time.perf_counter() - start
-    if not all(np.array_equal(read[k], started[k]) for k in read):
+    if not all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(read), jax.tree.leaves(started), strict=True)):
         raise AssertionError(f"the stream started at batch {resume_batches} differs from the one read up to it")
     return {
         "resume_batches": resume_batches,

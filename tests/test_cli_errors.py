@@ -8,6 +8,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+pytestmark = pytest.mark.slow  # each case runs a CLI in a subprocess
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -128,6 +128,7 @@ def test_causal_mask_hides_future_tokens(llama):
     assert not np.allclose(np.asarray(out[:, 5:]), np.asarray(changed[:, 5:]), atol=1e-4)
 
 
+@pytest.mark.slow  # compiles the decoder twice more
 def test_remat_and_bfloat16_run(llama):
     tokens, positions, mask = _inputs()
     state = nnx.state(llama)

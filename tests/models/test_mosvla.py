@@ -127,6 +127,7 @@ def test_sequence_layout_and_mask():
 # The eager tests below share shapes (B, L) so that they reuse the op compilations of the first one.
 
 
+@pytest.mark.slow  # runs the whole model eagerly
 def test_jit_equals_eager(model, forward):
     images, tokens, mask = _batch(seed=1)
     eager = np.asarray(model(images, tokens, mask))

@@ -20,6 +20,8 @@ from mosvla_jax.models.pretrained import load_pretrained
 from tests.parity.conftest import Parity
 from tests.parity.torch_setup import torch
 
+pytestmark = pytest.mark.slow  # PyTorch reference models
+
 MODULE_TOL = 2e-5
 MODEL_TOL = 1e-4
 

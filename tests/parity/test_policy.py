@@ -11,6 +11,8 @@ from mosvla_jax.evaluation.pretrained_policy import PretrainedPolicy
 from tests.parity.conftest import Parity
 from tests.parity.torch_setup import torch
 
+pytestmark = pytest.mark.slow  # PyTorch reference models
+
 INSTRUCTIONS = ["Pick up the red block", "touch the blue block"]
 
 

@@ -1,6 +1,7 @@
 """Checkpoint retention: the last K plus every P-th step survive."""
 
 import numpy as np
+import pytest
 from ml_collections import ConfigDict
 
 from mosvla_jax.training import checkpoints
@@ -19,6 +20,7 @@ def test_keeps_last_k_and_every_pth(tmp_path):
     assert meta["step"] == 4
 
 
+@pytest.mark.slow  # writes and restores a real orbax checkpoint
 def test_a_restore_gives_back_exactly_what_was_saved(tmp_path):
     """Every array of a real train state (parameters, Adam moments, step count), the coefficient table and the
     metadata come back bit for bit, compared with the in-memory values at save time."""

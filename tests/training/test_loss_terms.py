@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import nnx
 
 from mosvla_jax.data.batch import Batch
@@ -66,6 +67,7 @@ def test_gram_term_adds_with_its_weight():
     np.testing.assert_allclose(loss, 0.75 + 0.45, rtol=1e-6)
 
 
+@pytest.mark.slow  # compiles and runs the real train step for several steps
 def test_train_step_switches_from_squared_to_l1_at_the_warmup_step(data_dir, tmp_path):
     config = small_config("mos_vla", data_dir, tmp_path)
     train_state = create_train_state(config)

@@ -4,6 +4,7 @@ batches of the memory source, reproducible from (seed, step)."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from mosvla_jax.data.loading import dataset_names
 from mosvla_jax.data.pipeline.frames import augment_image, augment_images
@@ -23,6 +24,7 @@ def test_batch_augmentation_is_the_per_image_op() -> None:
     assert not np.array_equal(batch, images)
 
 
+@pytest.mark.slow  # loads the labs and augments in TensorFlow
 def test_memory_source_augments_reproducibly_and_only_the_pixels(data_dir, tmp_path) -> None:
     config = small_config("mos_vla", data_dir, tmp_path)
     names = dataset_names(config.data, held_out=False)

@@ -3,6 +3,7 @@
 from pathlib import Path
 
 import numpy as np
+import pytest
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from tensorboard.util import tensor_util
 
@@ -12,6 +13,8 @@ from mosvla_jax.training import checkpoints
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.state import create_train_state
 from mosvla_jax.training.step import make_basis_fn
+
+pytestmark = pytest.mark.slow  # trains both methods (the session fixture)
 
 
 def logged_scalars(workdir: str, tag: str) -> list[float]:
