@@ -15,7 +15,12 @@ from ml_collections import ConfigDict
 
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.training import distributed
-from mosvla_jax.training.calibration import calibrate_table, calibrate_table_across_processes, frames_or_fail
+from mosvla_jax.training.calibration import (
+    buffer_or_fail,
+    calibrate_table,
+    calibrate_table_across_processes,
+    frames_or_fail,
+)
 from mosvla_jax.training.sharding import batch_sharding, replicated
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration
 
@@ -58,7 +63,7 @@ class HostCalibrator:
         return calibrate_table(
             lambda batch: self.basis_fn(state, batch),
             [frames_or_fail(self.frame_sets, d) for d in range(len(self.frame_sets))],
-            [b for b in self.buffers if b is not None],
+            [buffer_or_fail(self.buffers, d) for d in range(len(self.buffers))],
             solver=self.solver,
             batch_size=self.batch_size,
             warm_start=warm_start,
@@ -113,7 +118,7 @@ class DeviceCalibrator:
         buffers: Buffers,
     ):
         frames = [frames_or_fail(frame_sets, d) for d in range(len(frame_sets))]
-        pairs = [b for b in buffers if b is not None]
+        pairs = [buffer_or_fail(buffers, d) for d in range(len(buffers))]
         size = len(pairs[0][0])
         chunk = math.gcd(size, int(config.calibration.forward_batch))
         self.fn = make_device_calibration(graphdef, chunk, state_shardings=shardings, replicated=replicated(mesh))
