@@ -7,6 +7,7 @@ from collections.abc import Callable
 from ml_collections import ConfigDict
 
 from configs import tiny
+from configs.common import vit_config
 
 
 def tiny_config() -> ConfigDict:
@@ -28,7 +29,7 @@ def small_config() -> ConfigDict:
     c.data.image_size = 64
     c.model.image_size = 64
     dino, siglip = c.model.vision.dino, c.model.vision.siglip
-    c.model.vision.dino = tiny._vit(
+    c.model.vision.dino = vit_config(
         width=128,
         depth=4,
         heads=4,
@@ -39,7 +40,7 @@ def small_config() -> ConfigDict:
         mean=dino.mean,
         std=dino.std,
     )
-    c.model.vision.siglip = tiny._vit(
+    c.model.vision.siglip = vit_config(
         width=128,
         depth=4,
         heads=4,

@@ -73,7 +73,7 @@ def _shape(shapes: dict[str, Any], name: str) -> tuple[int, ...]:
 
 
 def vision_config(shapes: dict[str, Any], prefix: str, timm_id: str, heads: int | None) -> ConfigDict:
-    """One featurizer's config (the fields of configs/tiny.py `_vit`) from the tensors under `prefix`."""
+    """One featurizer's config (the fields of configs/common.py `vit_config`) from the tensors under `prefix`."""
     width = _shape(shapes, f"{prefix}.pos_embed")[-1]
     patch = _shape(shapes, f"{prefix}.patch_embed.proj.weight")[-1]
     registers = _shape(shapes, f"{prefix}.reg_token")[1] if f"{prefix}.reg_token" in shapes else 0
