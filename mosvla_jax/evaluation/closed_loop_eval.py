@@ -13,7 +13,7 @@ from ml_collections import ConfigDict
 
 from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.pipeline.frames import resize_images
-from mosvla_jax.data.prompts import Tokenizer, tokenize_prompts
+from mosvla_jax.data.prompts import PromptEncoder, Tokenizer
 from mosvla_jax.data.world.scene import TASKS, WorldState
 from mosvla_jax.evaluation.closed_loop import (
     ClosedLoopRow,
@@ -40,12 +40,12 @@ def model_policy(run: TrainedRun, tokenizer: Tokenizer, alphas: dict[int, np.nda
       actions in the lab's convention: alpha . g(s).
     """
     size = run.config.model.image_size
-    max_tokens = run.config.data.max_prompt_tokens
+    encoder = PromptEncoder(tokenizer, run.config.data.max_prompt_tokens)  # each prompt encoded once per run
 
     def policy(images: np.ndarray, instructions: list[str], worlds: list[WorldState]) -> np.ndarray:
         count = len(images)
         prompts = sorted(set(instructions))
-        tokens, mask = tokenize_prompts(prompts, tokenizer, max_tokens)
+        tokens, mask = encoder(prompts)
         rows = np.array([prompts.index(i) for i in instructions] + [0] * (batch - count))
         pixels = resize_images(np.concatenate([images, np.repeat(images[:1], batch - count, axis=0)]), size)
         targets = np.zeros((batch, run.config.model.action_dim), np.float32)  # not read by the basis forward
