@@ -13,8 +13,11 @@ per dataset. Per model (benchmarks/model_configs.py), on random inputs and the p
 - device calibration (`calibration.on_device`): forward and irls solve as one jitted computation
   (`make_device_calibration`).
 
-calibration share = calibration / (calibration + every x step). One process only: the multi-process gather is
-not measured here. Prints a table and writes JSON (issue 15's measurement; its cheaper schemes come later).
+- the multi-process gather (`--processes` local processes, benchmarks/calibration_gather.py): each solves its
+  own datasets and all-gathers the table, as `training.calibration.fit_table_across_processes` does.
+
+calibration share = calibration / (calibration + every x step). Prints a table and writes JSON (issue 15's
+measurement; the cheaper schemes are compared in benchmarks/calibration_schemes.py).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ if not __package__:
 import jax
 import numpy as np
 
+from benchmarks.calibration_gather import gather_cost
 from benchmarks.common import RESULTS_DIR, comma_separated, machine_info, write_json
 from benchmarks.model_configs import MODELS
 from benchmarks.random_inputs import random_batch, random_coefficients
@@ -51,11 +55,19 @@ def best_of(call: Callable[[], Any], repeats: int) -> float:
 
 
 def calibration_cost(
-    model: str, datasets: int, buffer_size: int, every: int, solver: str, repeats: int, seed: int = 0
+    model: str,
+    datasets: int,
+    buffer_size: int,
+    every: int,
+    solver: str,
+    repeats: int,
+    processes: int = 0,
+    seed: int = 0,
 ) -> dict[str, Any]:
     """Seconds per train step, per host calibration (forwards and solve) and per device calibration of
     `model` with `datasets` buffers of `buffer_size` samples, and the calibration share at one refit every
-    `every` steps. Returns a dict of those figures and the settings."""
+    `every` steps; with `processes` >= 2, also the gather of a refit split over that many local processes.
+    Returns a dict of those figures and the settings."""
     config = MODELS[model]()
     batch_size, forward_batch = int(config.train.batch_size), int(config.calibration.forward_batch)
     num_basis = int(config.model.head.num_basis)
@@ -96,6 +108,7 @@ def calibration_cost(
 
     host_s = forward_s + solve_s
     training_s = every * step_s
+    split = gather_cost(processes, datasets, buffer_size, num_basis, repeats) if processes >= 2 else None
     return {
         "model": model,
         "datasets": datasets,
@@ -114,6 +127,10 @@ def calibration_cost(
         "solve_share": solve_s / (host_s + training_s),
         "device_share": device_s / (device_s + training_s),
         "buffer_forwards_per_training_sample": rows / (every * batch_size),
+        "processes": processes if split else 1,
+        "gather_s": split["gather_s"] if split else float("nan"),
+        "split_fit_s": split["split_fit_s"] if split else float("nan"),
+        "gather_share": split["gather_s"] / (host_s + training_s) if split else float("nan"),
     }
 
 
@@ -121,14 +138,15 @@ def print_table(rows: list[dict[str, Any]]) -> None:
     """One line per model: times and shares."""
     print(
         "| model | D x m | every | step s | forwards s | solve s | host share (forward / solve) | device s | "
-        "device share | buffer forwards per training sample |"
+        "device share | gather s (processes) | gather share | buffer forwards per training sample |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
             f"| {r['model']} | {r['datasets']} x {r['buffer_size']} | {r['every']} | {r['step_s']:.3f} | "
             f"{r['forward_s']:.3f} | {r['solve_s']:.3f} | {r['host_share']:.0%} ({r['forward_share']:.0%} / "
             f"{r['solve_share']:.0%}) | {r['device_calibration_s']:.3f} | {r['device_share']:.0%} | "
+            f"{r['gather_s']:.4f} ({r['processes']}) | {r['gather_share']:.2%} | "
             f"{r['buffer_forwards_per_training_sample']:.1f} |"
         )
 
@@ -142,6 +160,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--every", type=int, default=16, help="train steps between refits (paper: 16)")
     parser.add_argument("--solver", default="highs", help="host solver (mosvla_jax.skills.SOLVERS)")
     parser.add_argument("--repeats", type=int, default=3, help="timed calls per figure (the fastest is kept)")
+    parser.add_argument("--processes", type=int, default=2, help="local processes for the gather (0: skip it)")
     parser.add_argument("--output", default=str(RESULTS_DIR / "calibration_cost.json"))
     args = parser.parse_args(argv)
     models = comma_separated(args.models)
@@ -151,7 +170,12 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             f"--models from {sorted(MODELS)} (got {models}); --datasets, --buffer_size, --every and "
             "--repeats at least 1"
         )
-    rows = [calibration_cost(m, args.datasets, args.buffer_size, args.every, args.solver, args.repeats) for m in models]
+    if args.processes == 1 or args.processes < 0 or (args.processes and args.datasets < args.processes):
+        parser.error(f"--processes 0 (no gather) or 2 to --datasets (got {args.processes})")
+    rows = [
+        calibration_cost(m, args.datasets, args.buffer_size, args.every, args.solver, args.repeats, args.processes)
+        for m in models
+    ]
     print_table(rows)
     result = {"machine": machine_info(), "models": {r["model"]: r for r in rows}}
     write_json(args.output, result)

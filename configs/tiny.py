@@ -187,6 +187,15 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.calibration.buffer_size = 256  # fixed training samples per dataset used for each recalibration; paper: 512
     c.calibration.solver = "highs"  # least-absolute-error solver: highs (exact), cvxpy (paper), irls, lstsq
     c.calibration.forward_batch = 512  # samples per forward pass when evaluating the basis on buffers
+    # Where a fit's samples come from. "buffers": each dataset's buffer_size fixed training samples, forwarded
+    # through the current basis at every fit (the paper's). "recent": the basis outputs that the training steps'
+    # own forwards computed over the last max_age steps, the latest buffer_size per dataset (no forward of its
+    # own; a dataset with fewer than buffer_size / 4 of them is fitted on its fixed buffer).
+    c.calibration.samples = "buffers"
+    c.calibration.max_age = 64  # "recent": pairs older than this many steps are not fitted on
+    # Each fit every `every` steps refits one in `stagger` of the datasets, in turn, so each is refitted every
+    # stagger * every steps at 1 / stagger of the cost per fit (1: all at each fit, the paper's).
+    c.calibration.stagger = 1
     # With solver "irls": run the buffers' forward and the solve as one jitted computation on the mesh (buffers
     # stay on the devices, no host round trip) instead of forwarding, copying to the host and solving there.
     c.calibration.on_device = False

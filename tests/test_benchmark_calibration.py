@@ -17,6 +17,7 @@ pytestmark = pytest.mark.slow  # runs a benchmark
 def test_calibration_cost_figures_and_shares(tmp_path: Path) -> None:
     output = tmp_path / "calibration_cost.json"
     args = ["--models", "tiny", "--datasets", "2", "--buffer_size", "32", "--every", "4", "--repeats", "1"]
+    args += ["--processes", "2"]
     calibration.main([*args, "--output", str(output)])
     row = json.loads(output.read_text())["models"]["tiny"]
     for key in ("step_s", "forward_s", "solve_s", "host_calibration_s", "device_calibration_s"):
@@ -27,6 +28,11 @@ def test_calibration_cost_figures_and_shares(tmp_path: Path) -> None:
     assert row["forward_share"] + row["solve_share"] == pytest.approx(row["host_share"])
     assert 0 < row["device_share"] < 1
     assert row["buffer_forwards_per_training_sample"] == pytest.approx(2 * 32 / (4 * row["batch_size"]))
+    # two local processes: a split fit (solve + gather) and the gather alone were timed
+    assert row["processes"] == 2
+    assert row["gather_s"] > 0
+    assert row["split_fit_s"] > 0
+    assert row["gather_share"] == pytest.approx(row["gather_s"] / (row["host_calibration_s"] + training))
 
 
 def test_bad_flags_are_refused(tmp_path: Path) -> None:

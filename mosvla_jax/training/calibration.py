@@ -1,4 +1,10 @@
-"""Coefficient calibration: evaluate the basis on fixed samples of each dataset and solve one L1 fit each."""
+"""Coefficient calibration: the basis outputs of each dataset's calibration samples, and one L1 fit each.
+
+A fit reads its samples through a `RowsOf` function, dataset index -> (basis (m, k, d_a), targets (m, d_a),
+mask (m,)): `buffer_rows` forwards the dataset's fixed buffer (the paper's scheme); the "recent" scheme reads the
+pairs the training steps computed (training/recent_pairs.py). `fit_table` and `fit_table_across_processes` refit
+some or all rows of the table from them.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +18,10 @@ import numpy as np
 from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.skills import solve_coefficients
+
+Rows = tuple[np.ndarray, np.ndarray, np.ndarray]  # basis (m, k, d_a), targets (m, d_a), mask (m,) bool
+RowsOf = Callable[[int], Rows]  # dataset index -> its calibration rows
+Diagnostics = dict[str, np.ndarray]  # "objective", "relative_residual": (D,) each, NaN for rows not refitted
 
 
 def evaluate_basis(
@@ -37,6 +47,25 @@ def evaluate_basis(
     return np.concatenate(outputs)
 
 
+def buffer_rows(
+    basis_fn: Callable[[Any], jax.Array],
+    frame_sets: Sequence[FrameSet | None],
+    buffers: Sequence[tuple[np.ndarray, np.ndarray] | None],
+    batch_size: int,
+    place: Callable[[Batch], Batch] | None = None,
+    read: Callable[[jax.Array], np.ndarray] = np.asarray,
+) -> RowsOf:
+    """The paper's calibration rows: dataset d's fixed buffer (indices, mask) forwarded through `basis_fn`
+    `batch_size` samples at a time (see evaluate_basis for `place` and `read`), with its actions as targets."""
+
+    def rows(d: int) -> Rows:
+        indices, mask = buffer_or_fail(buffers, d)
+        frames = frames_or_fail(frame_sets, d)
+        return evaluate_basis(basis_fn, frames, indices, batch_size, place, read), frames.actions[indices], mask
+
+    return rows
+
+
 def weight_dimensions(
     basis: np.ndarray, targets: np.ndarray, dim_weights: np.ndarray | None
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -51,8 +80,111 @@ def weight_dimensions(
     return basis * weights, targets * weights
 
 
+def _solve(
+    rows: list[Rows], *, solver: str, warm_start: np.ndarray | None, dim_weights: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One fit per entry of `rows` (same m each): (coefficients (n, k) float32, objective (n,), relative residual
+    (n,))."""
+    basis, targets = weight_dimensions(np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]), dim_weights)
+    result = solve_coefficients(basis, targets, np.stack([r[2] for r in rows]), solver=solver, warm_start=warm_start)
+    return (
+        np.asarray(result.coefficients, np.float32),
+        np.asarray(result.objective),
+        np.asarray(result.relative_residual),
+    )
+
+
+def _start(previous: np.ndarray | None, datasets: Sequence[int], num_datasets: int) -> np.ndarray | None:
+    """The previous table, checked: a fit of only some of the datasets keeps the others' rows from it."""
+    if previous is None and sorted(datasets) != list(range(num_datasets)):
+        raise ValueError(f"refitting only datasets {list(datasets)} of {num_datasets} needs the previous table")
+    return None if previous is None else np.asarray(previous, np.float32)
+
+
+def _merged(
+    previous: np.ndarray | None, num_datasets: int, fitted: dict[int, tuple[np.ndarray, float, float]]
+) -> tuple[np.ndarray, Diagnostics]:
+    """The table with the rows in `fitted` ({d: (coefficients (k,), objective, residual)}) replaced."""
+    k = len(next(iter(fitted.values()))[0])
+    table = np.zeros((num_datasets, k), np.float32) if previous is None else previous.copy()
+    objective, residual = np.full(num_datasets, np.nan), np.full(num_datasets, np.nan)
+    for d, (alpha, obj, rel) in fitted.items():
+        table[d], objective[d], residual[d] = alpha, obj, rel
+    return table, {"objective": objective, "relative_residual": residual}
+
+
+def fit_table(
+    rows_of: RowsOf,
+    datasets: Sequence[int],
+    previous: np.ndarray | None,
+    num_datasets: int,
+    *,
+    solver: str,
+    dim_weights: np.ndarray | None = None,
+) -> tuple[np.ndarray, Diagnostics]:
+    """Refit the rows `datasets` of the (num_datasets, k) coefficient table, one least-absolute-error fit each.
+
+    Args:
+      rows_of: dataset -> its calibration rows (basis (m, k, d_a), targets (m, d_a), mask (m,)), same m for all.
+      datasets: the rows to refit; every other row keeps `previous` (which may be None only when all are refit).
+      previous: (num_datasets, k) table in use; the on-device "irls" solver warm-starts from it.
+      solver: a name in mosvla_jax.skills.SOLVERS; dim_weights: optional (d_a,) >= 0 (see weight_dimensions).
+    Returns:
+      the table (num_datasets, k) float32 and diagnostics (num_datasets,) each (NaN where not refitted).
+    """
+    start = _start(previous, datasets, num_datasets)
+    coefficients, objective, residual = _solve(
+        [rows_of(d) for d in datasets],
+        solver=solver,
+        warm_start=None if start is None else start[list(datasets)],
+        dim_weights=dim_weights,
+    )
+    fitted = {d: (coefficients[i], objective[i], residual[i]) for i, d in enumerate(datasets)}
+    return _merged(start, num_datasets, fitted)
+
+
+def fit_table_across_processes(
+    rows_of: RowsOf,
+    datasets: Sequence[int],
+    previous: np.ndarray | None,
+    num_datasets: int,
+    *,
+    solver: str,
+    dim_weights: np.ndarray | None = None,
+) -> tuple[np.ndarray, Diagnostics]:
+    """`fit_table` split over the processes of a multi-host run, as the paper does: process p reads the rows of
+    and solves only the datasets in `datasets` that it hosts (d % process_count == p), then every process
+    gathers the refitted rows, so that all hold the same table.
+
+    Every process calls `rows_of` the same number of times (a process with fewer of `datasets` repeats one of
+    its own and discards it): a forward through the model is one SPMD computation of all processes.
+    """
+    from mosvla_jax.training.distributed import allgather, hosted_datasets
+
+    count, index = jax.process_count(), jax.process_index()
+    start = _start(previous, datasets, num_datasets)
+    wanted = set(datasets)
+    hosted = [[d for d in hosted_datasets(num_datasets, p, count) if d in wanted] for p in range(count)]
+    mine, slots = hosted[index], max(len(h) for h in hosted)
+    spare = mine[0] if mine else hosted_datasets(num_datasets, index, count)[0]
+    chosen = [mine[s] if s < len(mine) else spare for s in range(slots)]
+    coefficients, objective, residual = _solve(
+        [rows_of(d) for d in chosen],
+        solver=solver,
+        warm_start=None if start is None else start[chosen],
+        dim_weights=dim_weights,
+    )
+    gathered = [allgather(v) for v in (coefficients, objective, residual)]  # (P, slots, ...)
+    fitted = {
+        d: (gathered[0][p, s], gathered[1][p, s], gathered[2][p, s])
+        for p in range(count)
+        for s, d in enumerate(hosted[p])
+    }
+    return _merged(start, num_datasets, fitted)
+
+
 def calibrate_table(
-    basis_fn: Callable[[dict], jax.Array],
+    basis_fn: Callable[[Any], jax.Array],
     frame_sets: list[FrameSet],
     buffers: list[tuple[np.ndarray, np.ndarray]],
     *,
@@ -60,83 +192,33 @@ def calibrate_table(
     batch_size: int,
     warm_start: np.ndarray | None = None,
     dim_weights: np.ndarray | None = None,
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """Recompute the coefficient table: one least-absolute-error fit per dataset on its buffer.
+) -> tuple[np.ndarray, Diagnostics]:
+    """The paper's recalibration on one process: every dataset's buffer (indices (m,), mask (m,)) forwarded
+    through basis_fn (batch -> (B, k, d_a)), `batch_size` samples at a time, and one L1 fit each.
 
-    Args:
-      basis_fn: batch -> basis (B, k, d_a); frame_sets: D datasets; buffers: per dataset (indices (m,), mask (m,)).
-      solver: a name in mosvla_jax.skills.SOLVERS; batch_size: samples per forward pass.
-      warm_start: (D, k) previous table; the on-device "irls" solver starts from it, the others ignore it.
-      dim_weights: optional (d_a,) >= 0; the fit minimises sum_d w_d |residual_d| (None: all ones, the paper's).
-    Returns:
-      coefficients (D, k) float32 and diagnostics (each (D,)): "objective", "relative_residual".
+    Returns the table (D, k) float32 and diagnostics (D,) each; `warm_start` (D, k) is the previous table.
     """
-    pairs = list(zip(frame_sets, buffers, strict=True))
-    basis = np.stack([evaluate_basis(basis_fn, f, idx, batch_size) for f, (idx, _) in pairs])
-    targets = np.stack([f.actions[idx] for f, (idx, _) in pairs])
-    mask = np.stack([m for _, m in buffers])
-    basis, targets = weight_dimensions(basis, targets, dim_weights)
-    result = solve_coefficients(basis, targets, mask, solver=solver, warm_start=warm_start)
-    diagnostics = {"objective": np.asarray(result.objective), "relative_residual": np.asarray(result.relative_residual)}
-    return np.asarray(result.coefficients, np.float32), diagnostics
+    rows_of = buffer_rows(basis_fn, frame_sets, buffers, batch_size)
+    datasets = range(len(frame_sets))
+    return fit_table(rows_of, datasets, warm_start, len(frame_sets), solver=solver, dim_weights=dim_weights)
 
 
-def calibrate_table_across_processes(
-    basis_fn: Callable[[jax.Array], jax.Array],
+def process_split_rows(
+    basis_fn: Callable[[Any], jax.Array],
     frame_sets: Sequence[FrameSet | None],
     buffers: Sequence[tuple[np.ndarray, np.ndarray] | None],
     batch_sharding: Any,
-    *,
-    solver: str,
     batch_size: int,
-    warm_start: np.ndarray | None = None,
-    dim_weights: np.ndarray | None = None,
-) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """`calibrate_table` split over the processes of a multi-host run, as the paper does: process p forwards
-    and solves only the datasets d with d % process_count == p, then the table is gathered so that every
-    process holds the same (D, k) one.
+) -> RowsOf:
+    """`buffer_rows` of a multi-process run: each call places `batch_size` rows of this process's dataset on
+    its devices (over `batch_sharding`; rounded to a multiple of its local devices) and reads back the rows its
+    devices computed; `basis_fn` takes the global batch."""
+    from mosvla_jax.training.distributed import local_rows
 
-    The forward stays one SPMD computation: every call, each process contributes rows of its own datasets
-    (jax.make_array_from_process_local_data over `batch_sharding`) and reads back the rows its devices
-    computed. Every process makes the same number of calls (a process with fewer datasets repeats one and
-    discards it). `basis_fn` takes the global batch; `batch_size` is the samples per call per process.
-    """
-    from mosvla_jax.training.distributed import allgather, hosted_datasets, local_rows
-
-    count, index = jax.process_count(), jax.process_index()
-    hosted = hosted_datasets(len(frame_sets), index, count)
-    slots = -(-len(frame_sets) // count)
     local_devices = len(batch_sharding.mesh.local_devices)
     rows = max(local_devices, batch_size // local_devices * local_devices)
     place = partial(_process_local_batch, sharding=batch_sharding)
-    basis, targets, masks = [], [], []
-    for slot in range(slots):
-        d = hosted[slot] if slot < len(hosted) else hosted[0]
-        indices, mask = buffer_or_fail(buffers, d)
-        basis.append(evaluate_basis(basis_fn, frames_or_fail(frame_sets, d), indices, rows, place, local_rows))
-        targets.append(frames_or_fail(frame_sets, d).actions[indices])
-        masks.append(mask)
-    start_table = (
-        None if warm_start is None else np.asarray(warm_start)[[hosted[min(s, len(hosted) - 1)] for s in range(slots)]]
-    )
-    weighted_basis, weighted_targets = weight_dimensions(np.stack(basis), np.stack(targets), dim_weights)
-    result = solve_coefficients(
-        weighted_basis, weighted_targets, np.stack(masks), solver=solver, warm_start=start_table
-    )
-    gathered = {
-        name: allgather(np.asarray(value))
-        for name, value in (
-            ("coefficients", result.coefficients),
-            ("objective", result.objective),
-            ("relative_residual", result.relative_residual),
-        )
-    }
-
-    def table(name: str) -> np.ndarray:
-        return np.stack([gathered[name][d % count, d // count] for d in range(len(frame_sets))])
-
-    diagnostics = {"objective": table("objective"), "relative_residual": table("relative_residual")}
-    return table("coefficients").astype(np.float32), diagnostics
+    return buffer_rows(basis_fn, frame_sets, buffers, rows, place, local_rows)
 
 
 def _process_local_batch(batch: Batch, sharding: Any) -> Batch:

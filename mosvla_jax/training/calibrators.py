@@ -16,11 +16,15 @@ from ml_collections import ConfigDict
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.training import distributed
 from mosvla_jax.training.calibration import (
+    Diagnostics,
     buffer_or_fail,
-    calibrate_table,
-    calibrate_table_across_processes,
+    buffer_rows,
+    fit_table,
+    fit_table_across_processes,
     frames_or_fail,
+    process_split_rows,
 )
+from mosvla_jax.training.recent_pairs import RecentPairs
 from mosvla_jax.training.sharding import batch_sharding, replicated
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration
 
@@ -28,18 +32,19 @@ Buffers = Sequence[tuple[np.ndarray, np.ndarray] | None]  # per dataset: (indice
 
 
 class Calibrator(Protocol):
-    """Refits the (D, k) coefficient table of the D training datasets for the current parameters."""
+    """Refits rows of the (D, k) coefficient table of the D training datasets for the current parameters."""
 
     def fit(
-        self, state: nnx.State, warm_start: np.ndarray | None, step: int
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """Returns coefficients (D, k) float32 and diagnostics {"objective", "relative_residual"}, each (D,).
-        `warm_start` is the previous table (None before the first fit); `step` selects warm-up weights."""
+        self, state: nnx.State, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """Refit the rows `datasets` (the others keep `previous`, the table in use: None before the first fit,
+        which refits all). Returns the table (D, k) float32 and diagnostics {"objective", "relative_residual"},
+        each (D,) and NaN for the rows not refitted; `step` selects warm-up weights and recent samples."""
         ...
 
 
 class HostCalibrator:
-    """One process: forward every buffer (calibration.forward_batch samples at a time), solve on the host.
+    """One process: forward the buffers (calibration.forward_batch samples at a time), solve on the host.
 
     Before step `calibration.warmup_dim_weights_steps` the fit weighs action dimension d by
     `calibration.warmup_dim_weights[d]`; after it, all by one (the paper's fit).
@@ -56,19 +61,20 @@ class HostCalibrator:
         """The per-dimension weights (d_a,) of the fit at `step`, None for the unweighted fit."""
         return self.weights if step < self.weighted_steps else None
 
-    def fit(
-        self, state: nnx.State, warm_start: np.ndarray | None, step: int
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """See Calibrator.fit."""
-        return calibrate_table(
-            lambda batch: self.basis_fn(state, batch),
-            [frames_or_fail(self.frame_sets, d) for d in range(len(self.frame_sets))],
-            [buffer_or_fail(self.buffers, d) for d in range(len(self.buffers))],
-            solver=self.solver,
-            batch_size=self.batch_size,
-            warm_start=warm_start,
-            dim_weights=self.dim_weights(step),
+    def fit_rows(
+        self, rows_of: Any, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """Refit `datasets` from `rows_of` (dataset -> rows, see training.calibration.RowsOf) on this host."""
+        return fit_table(
+            rows_of, datasets, previous, len(self.frame_sets), solver=self.solver, dim_weights=self.dim_weights(step)
         )
+
+    def fit(
+        self, state: nnx.State, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """See Calibrator.fit."""
+        rows_of = buffer_rows(lambda batch: self.basis_fn(state, batch), self.frame_sets, self.buffers, self.batch_size)
+        return self.fit_rows(rows_of, previous, step, datasets)
 
 
 class ProcessSplitCalibrator(HostCalibrator):
@@ -88,25 +94,69 @@ class ProcessSplitCalibrator(HostCalibrator):
         self.sharding = sharding
         self.batch_size = int(config.calibration.forward_batch) // process_count
 
-    def fit(
-        self, state: nnx.State, warm_start: np.ndarray | None, step: int
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """See Calibrator.fit."""
-        return calibrate_table_across_processes(
-            lambda batch: self.basis_fn(state, batch),
-            self.frame_sets,
-            self.buffers,
-            self.sharding,
-            solver=self.solver,
-            batch_size=self.batch_size,
-            warm_start=warm_start,
-            dim_weights=self.dim_weights(step),
+    def fit_rows(
+        self, rows_of: Any, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """Refit `datasets` from `rows_of`, each process its own of them, then gather the table."""
+        return fit_table_across_processes(
+            rows_of, datasets, previous, len(self.frame_sets), solver=self.solver, dim_weights=self.dim_weights(step)
         )
+
+    def fit(
+        self, state: nnx.State, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """See Calibrator.fit."""
+        basis_fn = lambda batch: self.basis_fn(state, batch)  # noqa: E731 - the state is bound per fit
+        rows_of = process_split_rows(basis_fn, self.frame_sets, self.buffers, self.sharding, self.batch_size)
+        return self.fit_rows(rows_of, previous, step, datasets)
+
+
+class RecentCalibrator:
+    """calibration.samples = "recent": fit each dataset on the pairs its training batches computed over the last
+    calibration.max_age steps (no forward pass), keeping its latest calibration.buffer_size of them.
+
+    A dataset with fewer than a quarter of buffer_size such pairs (the first fit, a resumed run of another
+    scheme, a dataset of small mixture weight) is fitted on its fixed buffer instead, as `buffers` does.
+    """
+
+    def __init__(self, config: ConfigDict, buffers: HostCalibrator, num_datasets: int):
+        self.buffers = buffers
+        self.min_pairs = max(1, int(config.calibration.buffer_size) // 4)
+        self.pairs = RecentPairs(
+            num_datasets,
+            int(config.calibration.buffer_size),
+            int(config.model.head.num_basis),
+            int(config.model.action_dim),
+            int(config.calibration.max_age),
+        )
+
+    def fit(
+        self, state: nnx.State, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """See Calibrator.fit."""
+        counts = self.pairs.count(step)
+        short = [d for d in datasets if previous is None or counts[d] < self.min_pairs]
+        ready = [d for d in datasets if d not in short]
+        if not ready:
+            return self.buffers.fit(state, previous, step, short)
+        if not short:
+            return self.buffers.fit_rows(lambda d: self.pairs.rows(d, step), previous, step, ready)
+        table, from_buffers = self.buffers.fit(state, previous, step, short)
+        table, diagnostics = self.buffers.fit_rows(lambda d: self.pairs.rows(d, step), table, step, ready)
+        return table, {k: np.where(np.isnan(v), from_buffers[k], v) for k, v in diagnostics.items()}
+
+    def state(self) -> dict[str, np.ndarray]:
+        """The recent pairs, for a checkpoint."""
+        return self.pairs.state()
+
+    def load(self, state: dict[str, np.ndarray]) -> bool:
+        """Restore the recent pairs from a checkpoint (False: it holds none of this shape)."""
+        return self.pairs.load(state)
 
 
 class DeviceCalibrator:
     """calibration.on_device: the forward over every buffer and the "irls" solve as one jitted computation on
-    the mesh, from buffers copied to the devices once (the warm-up weights do not apply)."""
+    the mesh, from buffers copied to the devices once (the warm-up weights and staggering do not apply)."""
 
     def __init__(
         self,
@@ -127,12 +177,13 @@ class DeviceCalibrator:
         mask = np.stack([m for _, m in pairs])
         put = partial(distributed.global_array, sharding=replicated(mesh))
         self.inputs = (jax.tree.map(put, stacked), put(mask))
+        self.num_datasets = len(frames)
 
     def fit(
-        self, state: nnx.State, warm_start: np.ndarray | None, step: int
-    ) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-        """See Calibrator.fit."""
-        result = self.fn(state, *self.inputs, None if warm_start is None else np.asarray(warm_start))
+        self, state: nnx.State, previous: np.ndarray | None, step: int, datasets: Sequence[int]
+    ) -> tuple[np.ndarray, Diagnostics]:
+        """See Calibrator.fit (every dataset is refitted, whatever `datasets` asks)."""
+        result = self.fn(state, *self.inputs, None if previous is None else np.asarray(previous))
         diagnostics = {
             "objective": distributed.local_rows(result.objective),
             "relative_residual": distributed.local_rows(result.relative_residual),
@@ -150,7 +201,8 @@ def make_calibrator(
     process_count: int,
 ) -> Calibrator:
     """The run's calibrator: on the device when `calibration.on_device`, else on the host, split over the
-    processes when there are several."""
+    processes when there are several; with `calibration.samples = "recent"`, fitted on the training steps'
+    own pairs (the train loop must then `add` every step's outputs to its `pairs`)."""
     if config.calibration.on_device:
         return DeviceCalibrator(config, graphdef, shardings, mesh, frame_sets, buffers)
     # one process: calibration batches (calibration.forward_batch) need not divide the device count, so they are
@@ -158,17 +210,30 @@ def make_calibrator(
     sharding = replicated(mesh) if process_count == 1 else batch_sharding(mesh)
     basis_fn = make_basis_fn(graphdef, state_shardings=shardings, batch_sharding=sharding)
     if process_count == 1:
-        return HostCalibrator(config, basis_fn, frame_sets, buffers)
-    return ProcessSplitCalibrator(config, basis_fn, frame_sets, buffers, sharding, process_count)
+        host = HostCalibrator(config, basis_fn, frame_sets, buffers)
+    else:
+        host = ProcessSplitCalibrator(config, basis_fn, frame_sets, buffers, sharding, process_count)
+    if config.calibration.samples == "recent":
+        return RecentCalibrator(config, host, len(frame_sets))
+    return host
+
+
+def stagger_group(num_datasets: int, stagger: int, group: int) -> list[int]:
+    """The datasets that staggered fit number `group` refits: the `group % stagger`-th of `stagger` contiguous
+    blocks of the datasets. Processes host datasets round robin (d % process_count), so a block holds nearly as
+    many of each process's datasets and every process does about the same share of each fit."""
+    return [d for d in range(num_datasets) if d * stagger // num_datasets == group % stagger]
 
 
 class CoefficientTable:
     """The (D, k) coefficient table the train step reads, refitted by a Calibrator on the run's schedule:
 
     - during the first `calibration.one_hot_warmup_steps` steps, the identity (dataset d trains basis d);
-    - then a fit at the first step after the warm-up, every `calibration.every` steps, at the end of the
-      dimension-weighted warm-up, and at the first step of a run (of a resumed one only with
-      `calibration.on_restore`: the saved table is the one in use, so resuming is exact).
+    - then a fit of every dataset at the first step after the warm-up, at the end of the dimension-weighted
+      warm-up and at the first step of a run (of a resumed one only with `calibration.on_restore`: the saved
+      table is the one in use, so resuming is exact);
+    - and every `calibration.every` steps a fit of one in `calibration.stagger` of the datasets, in turn (all of
+      them with stagger 1, the paper's schedule), chosen by the step so that a resumed run picks the same.
 
     `values` starts as the restored table (or ones), and a restored table warm-starts the first fit.
     """
@@ -182,6 +247,7 @@ class CoefficientTable:
         self.one_hot_steps = int(config.calibration.one_hot_warmup_steps)
         self.weighted_steps = int(config.calibration.warmup_dim_weights_steps)
         self.every = int(config.calibration.every)
+        self.stagger = int(config.calibration.stagger)
 
     def before_step(self, state: nnx.State, step: int) -> dict[str, np.ndarray] | None:
         """Update the table for training step `step`; returns the fit's diagnostics when it refitted."""
@@ -189,13 +255,35 @@ class CoefficientTable:
             self.values = np.eye(len(self.values), self.num_basis, dtype=np.float32)
             self.due = True
             return None
-        if self.due or step % self.every == 0 or step == self.weighted_steps:
+        if self.due or not self.fitted or step == self.weighted_steps:
             self.due = False
             return self.refit(state, step)
+        if step % self.every == 0:
+            group = stagger_group(len(self.values), self.stagger, step // self.every)
+            return self.refit(state, step, group) if group else None
         return None
 
-    def refit(self, state: nnx.State, step: int) -> dict[str, np.ndarray]:
-        """Fit the table to the current parameters now; returns the diagnostics."""
-        self.values, diagnostics = self.calibrator.fit(state, self.values if self.fitted else None, step)
+    def refit(self, state: nnx.State, step: int, datasets: Sequence[int] | None = None) -> dict[str, np.ndarray]:
+        """Fit rows `datasets` (default: all) of the table to the current parameters now; returns the
+        diagnostics (NaN for the rows not refitted)."""
+        datasets = range(len(self.values)) if datasets is None else datasets
+        self.values, diagnostics = self.calibrator.fit(
+            state, self.values if self.fitted else None, step, list(datasets)
+        )
         self.fitted = True
         return diagnostics
+
+    def add_pairs(self, step: int, basis: Any, actions: Any, dataset_id: Any) -> None:
+        """Give the "recent" calibrator train step `step`'s outputs (see RecentPairs.add). Pairs of the one-hot
+        warm-up are not kept: the first fit after it forwards the buffers, in a fresh run as in one resumed from
+        a warm-up checkpoint, so the two fit on the same samples."""
+        if step >= self.one_hot_steps and isinstance(self.calibrator, RecentCalibrator):
+            self.calibrator.pairs.add(step, basis, actions, dataset_id)
+
+    def state(self) -> dict[str, np.ndarray]:
+        """What the calibrator keeps between fits (the recent pairs), for a checkpoint; {} for the others."""
+        return self.calibrator.state() if isinstance(self.calibrator, RecentCalibrator) else {}
+
+    def load(self, state: dict[str, np.ndarray]) -> bool:
+        """Restore the calibrator's checkpointed state (see `state`); False when there is none to restore."""
+        return self.calibrator.load(state) if isinstance(self.calibrator, RecentCalibrator) else False

@@ -55,19 +55,28 @@ def make_manager(
 
 
 def save(
-    manager: ocp.CheckpointManager, step: int, state: nnx.State, coefficients: np.ndarray, meta: dict[str, Any]
+    manager: ocp.CheckpointManager,
+    step: int,
+    state: nnx.State,
+    coefficients: np.ndarray,
+    meta: dict[str, Any],
+    calibration_state: dict[str, np.ndarray] | None = None,
 ) -> None:
     """Save one checkpoint (asynchronously; call `finish_saves` before exiting).
 
     meta holds JSON-serialisable facts of the run: the config, dataset names, method, step, config history.
-    Raises CheckpointError (one line) if the save cannot start, or the previous asynchronous one failed.
+    calibration_state: arrays the calibrator keeps between fits (the "recent" scheme's pairs), saved beside the
+    table. Raises CheckpointError (one line) if the save cannot start, or the previous asynchronous one failed.
     """
+    arrays = {key: np.asarray(value) for key, value in (calibration_state or {}).items()}
+    if "table" in arrays:
+        raise ValueError("calibration_state may not use the key 'table' (the coefficient table's)")
     try:
         manager.save(
             step,
             args=ocp.args.Composite(
                 state=ocp.args.StandardSave(state),
-                coefficients=ocp.args.StandardSave({"table": np.asarray(coefficients)}),
+                coefficients=ocp.args.StandardSave({"table": np.asarray(coefficients), **arrays}),
                 meta=ocp.args.JsonSave(meta),
             ),
         )
@@ -107,6 +116,14 @@ def restore(
     Leaves of `abstract_state` (jax.ShapeDtypeStruct) that carry a sharding are restored with it; the others
     land on the first local device, whatever mesh the checkpoint was written from.
     """
+    return restore_with_calibration_state(manager, step, abstract_state)[:3]
+
+
+def restore_with_calibration_state(
+    manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
+) -> tuple[nnx.State, np.ndarray, dict[str, Any], dict[str, np.ndarray]]:
+    """`restore` (see there for the shardings), and the calibrator's arrays that `save` was given as
+    calibration_state ({} if none)."""
     local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract_state = jax.tree.map(
         lambda x: (
@@ -122,19 +139,21 @@ def restore(
             meta=ocp.args.JsonRestore(),
         ),
     )
-    return restored["state"], np.asarray(restored["coefficients"]["table"]), restored["meta"]
+    arrays = {key: np.asarray(value) for key, value in restored["coefficients"].items()}
+    return restored["state"], arrays.pop("table"), restored["meta"], arrays
 
 
 @dataclasses.dataclass
 class Restored:
-    """A checkpoint that restored: its step, state, coefficient table (D, k), meta, and the newer steps that
-    did not restore, as {step: reason}."""
+    """A checkpoint that restored: its step, state, coefficient table (D, k), meta, the newer steps that did
+    not restore, as {step: reason}, and the calibrator's saved arrays ({} if none)."""
 
     step: int
     state: nnx.State
     coefficients: np.ndarray
     meta: dict[str, Any]
     skipped: dict[int, str]
+    calibration_state: dict[str, np.ndarray] = dataclasses.field(default_factory=dict)
 
 
 def _reason(error: BaseException) -> str:
@@ -193,7 +212,9 @@ def restore_newest_intact(
         try:
             with _native_stderr_held() as held:
                 try:
-                    state, coefficients, meta = restore(manager, step, abstract_state)
+                    state, coefficients, meta, calibration_state = restore_with_calibration_state(
+                        manager, step, abstract_state
+                    )
                 except Exception:
                     held.discard()
                     raise
@@ -202,7 +223,7 @@ def restore_newest_intact(
             on_skip(step, skipped[step])
             continue
         manager.close()
-        return Restored(step, state, coefficients, meta, skipped)
+        return Restored(step, state, coefficients, meta, skipped, calibration_state)
     manager.close()
     raise CheckpointError(
         f"no checkpoint in {str(checkpoint_dir(workdir))!r} restores: "

@@ -21,6 +21,7 @@ METHODS = ("mos_vla", "baseline")
 DTYPES = ("float32", "bfloat16")
 SOURCES = ("memory", "stream")
 BAD_DATA_POLICIES = ("error", "skip")
+CALIBRATION_SAMPLES = ("buffers", "recent")
 
 
 def _fail(field: str, value: Any, wants: str) -> NoReturn:
@@ -280,6 +281,15 @@ def _check_calibration(config: ConfigDict, method: str) -> None:
         _numbers(config, "calibration.warmup_dim_weights", config.model.action_dim, 0.0)
     _flag(config, "calibration.on_restore")
     on_device = _flag(config, "calibration.on_device")
+    samples = _choice(config, "calibration.samples", CALIBRATION_SAMPLES)
+    _integer(config, "calibration.max_age", 1)
+    stagger = _integer(config, "calibration.stagger", 1)
+    if on_device and (samples != "buffers" or stagger != 1):
+        raise InvalidInputError(
+            "config.calibration.on_device forwards and refits every dataset's fixed buffer at once; it needs "
+            f"calibration.samples='buffers' and calibration.stagger=1 (got {samples!r} and {stagger}); "
+            "set on_device off for the cheaper schemes"
+        )
     if on_device and solver != "irls":
         raise InvalidInputError(
             f"config.calibration.on_device needs calibration.solver='irls' (the on-device solver), not {solver!r}"

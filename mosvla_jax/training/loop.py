@@ -45,7 +45,8 @@ def train(
 
     Returns:
       {"workdir", "step", "final_metrics" (last logged metrics), "checkpoint_dir", "calibration_seconds",
-       "total_seconds"}, and "already_complete": True when the workdir's checkpoint had reached
+       "total_seconds", "loop_seconds" (the train loop's, without set-up)},
+      and "already_complete": True when the workdir's checkpoint had reached
       config.train.steps (nothing trained); "resumed_from": the restored step (None for a fresh run).
     Raises:
       InvalidInputError for a bad config value or an unwritable workdir; WorkdirLockedError while another run
@@ -119,6 +120,7 @@ def _train_in_workdir(
         "dataset_statistics": source.statistics,
         "config_history": config_history,
     }
+    recent = uses_coefficients(config) and config.calibration.samples == "recent"
     train_step = make_train_step(
         train_state.graphdef,
         config.train.gram_weight,
@@ -128,6 +130,7 @@ def _train_in_workdir(
         state_shardings=shardings,
         batch_sharding=batch_sharding(mesh),
         replicated=replicated(mesh),
+        return_recent=recent,
     )
     table = None
     if uses_coefficients(config):
@@ -137,6 +140,8 @@ def _train_in_workdir(
         table = CoefficientTable(
             config, calibrator, len(source.names), restored.coefficients if restored is not None else None
         )
+        if restored is not None and recent and not table.load(restored.calibration_state):
+            say("the checkpoint holds no recent calibration pairs: the next fit forwards the fixed buffers")
     coefficients = (
         table.values if table is not None else np.ones((len(source.names), config.model.head.num_basis), np.float32)
     )
@@ -160,6 +165,7 @@ def _train_in_workdir(
         disable=not lead,
         dynamic_ncols=True,
     )
+    loop_start = time.time()
     try:  # the bar ends its line before any error is printed
         while step < config.train.steps:
             if table is not None:
@@ -170,7 +176,11 @@ def _train_in_workdir(
                     _write_residuals(writer, step, source.names, diagnostics)
                 coefficients = table.values
             batch = shard_batch(source.batch(step), mesh, process_local=getattr(source, "process_local", False))
-            train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
+            if table is not None and recent:
+                train_state.state, metrics, pairs = train_step(train_state.state, batch, np.asarray(coefficients))
+                table.add_pairs(step, *pairs)
+            else:
+                train_state.state, metrics = train_step(train_state.state, batch, np.asarray(coefficients))
             interval.add_step(metrics)
             guard.observe(metrics, step)
             step += 1
@@ -186,7 +196,10 @@ def _train_in_workdir(
                 table.refit(train_state.state, step)  # the saved table then matches the saved parameters
                 coefficients = table.values
             if step % config.train.checkpoint_every == 0 or step == config.train.steps:
-                checkpoints.save(manager, step, train_state.state, coefficients, {**meta, "step": step})
+                calibration_state = table.state() if table is not None else {}
+                checkpoints.save(
+                    manager, step, train_state.state, coefficients, {**meta, "step": step}, calibration_state
+                )
                 save_pending = True
             if save_pending:  # only while a save is in flight: the step loop stays free of checkpoint work
                 save_pending = not checkpoints.raise_if_save_failed(manager, workdir)
@@ -194,7 +207,9 @@ def _train_in_workdir(
         bar.close()
     checkpoints.finish_saves(manager, workdir)
     writer.flush()
-    return _summary(workdir, step, logged, restored_step, interval.calibration_total, start_time)
+    return _summary(
+        workdir, step, logged, restored_step, interval.calibration_total, start_time, time.time() - loop_start
+    )
 
 
 def _restore(
@@ -243,6 +258,7 @@ def _summary(
     restored_step: int | None,
     calibration_seconds: float,
     start_time: float,
+    loop_seconds: float = 0.0,
     already_complete: bool = False,
 ) -> dict[str, Any]:
     """What train() returns (see its docstring)."""
@@ -255,4 +271,5 @@ def _summary(
         "checkpoint_dir": str(checkpoints.checkpoint_dir(workdir)),
         "calibration_seconds": calibration_seconds,
         "total_seconds": time.time() - start_time,
+        "loop_seconds": loop_seconds,
     }

@@ -39,6 +39,18 @@ def loss_terms(
     Returns:
       (total loss, {"loss", "l1", "gram"}) scalars.
     """
+    loss, (metrics, _) = loss_terms_and_basis(model, batch, coefficients, gram_weight, squared_weight)
+    return loss, metrics
+
+
+def loss_terms_and_basis(
+    model: MoSVLA,
+    batch: Batch,
+    coefficients: jax.Array,
+    gram_weight: float,
+    squared_weight: jax.Array | float = 0.0,
+) -> tuple[jax.Array, tuple[dict[str, jax.Array], jax.Array]]:
+    """`loss_terms`, with the basis outputs (B, k, d_a) it computed: (loss, (metrics, basis))."""
     basis = model(*model_inputs(batch))
     alpha = jax.lax.stop_gradient(coefficients)[batch.dataset_id]
     error = combine(alpha, basis) - batch.actions
@@ -46,7 +58,7 @@ def loss_terms(
     action_loss = squared_weight * jnp.mean(jnp.square(error)) + (1.0 - squared_weight) * l1
     gram = gram_loss(basis) if gram_weight else jnp.zeros(())
     loss = action_loss + gram_weight * gram
-    return loss, {"loss": loss, "l1": l1, "gram": gram}
+    return loss, ({"loss": loss, "l1": l1, "gram": gram}, basis)
 
 
 def make_train_step(
@@ -59,8 +71,11 @@ def make_train_step(
     state_shardings: Any = None,
     batch_sharding: Any = None,
     replicated: Any = None,
-) -> Callable[[nnx.State, Batch, Any], tuple[nnx.State, dict]]:
-    """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated.
+    return_recent: bool = False,
+) -> Callable[..., Any]:
+    """Return jit(step)(state, batch, coefficients) -> (new state, metrics); `state` is donated. With
+    `return_recent`, a third output (basis (B, k, d_a), actions (B, d_a), dataset ids (B,)) of the whole batch,
+    replicated: the pairs the "recent" calibration keeps (training/recent_pairs.py).
 
     For the first `l2_warmup_steps` optimizer steps the action term is the mean squared error; over the next
     `l2_blend_steps` it moves linearly to the mean L1 (the method's loss), which it is from then on. A sudden
@@ -80,29 +95,33 @@ def make_train_step(
         previous = jax.tree.map(lambda x: x, state)  # own copy: merge shares Variables that update mutates
         model, optimizer = nnx.merge(graphdef, state)
         # gradients only of what the optimizer trains (with LoRA: the factors and the head, not the frozen base)
-        grad_fn = nnx.value_and_grad(loss_terms, argnums=nnx.DiffState(0, optimizer.wrt), has_aux=True)
+        grad_fn = nnx.value_and_grad(loss_terms_and_basis, argnums=nnx.DiffState(0, optimizer.wrt), has_aux=True)
         with activation_sharding(batch_sharding):  # keep activations split by batch (see models.sharding_hints)
             count = optimizer.step.value
             if l2_blend_steps > 0:
                 squared = jnp.clip((l2_warmup_steps + l2_blend_steps - count) / l2_blend_steps, 0.0, 1.0)
             else:
                 squared = (count < l2_warmup_steps).astype(jnp.float32)
-            (loss, metrics), grads = grad_fn(model, batch, coefficients, gram_weight, squared)
+            (loss, (metrics, basis)), grads = grad_fn(model, batch, coefficients, gram_weight, squared)
         metrics["grad_norm"] = optax.global_norm(grads)
         metrics["learning_rate"] = schedule(optimizer.step.value)
         finite = jnp.isfinite(loss) & jnp.isfinite(metrics["grad_norm"])
         optimizer.update(model, grads)
         updated = nnx.state((model, optimizer))
         metrics["skipped"] = (~finite).astype(jnp.float32)
-        return jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, previous), metrics
+        kept = jax.tree.map(lambda new, old: jnp.where(finite, new, old), updated, previous)
+        if return_recent:
+            return kept, metrics, (basis, batch.actions, batch.dataset_id)
+        return kept, metrics
 
     if state_shardings is None:
         return jax.jit(step, donate_argnums=0)
+    outputs = (state_shardings, replicated) + ((replicated,) if return_recent else ())
     return jax.jit(
         step,
         donate_argnums=0,
         in_shardings=(state_shardings, batch_sharding, replicated),
-        out_shardings=(state_shardings, replicated),
+        out_shardings=outputs,
     )
 
 

@@ -31,6 +31,9 @@ BAD_VALUES = [
     ("train.keep_checkpoints", 0),
     ("data.source", "bogus"),
     ("calibration.solver", "simplex"),
+    ("calibration.samples", "latest"),
+    ("calibration.max_age", 0),
+    ("calibration.stagger", 0),
     ("train.learning_rate", float("nan")),
     ("train.learning_rate", 0.0),
     ("model.llm.heads", 3),
@@ -62,6 +65,15 @@ def test_a_bad_value_is_named(field, value):
 @pytest.mark.parametrize("make", [get_config, lambda: get_config("baseline"), openvla_config, oxe_config])
 def test_the_shipped_configs_pass(make):
     validate_config(make())
+
+
+@pytest.mark.parametrize(("field", "value"), [("calibration.samples", "recent"), ("calibration.stagger", 2)])
+def test_the_on_device_calibration_refuses_the_cheaper_schemes(field, value):
+    config = get_config()
+    config.calibration.solver, config.calibration.on_device = "irls", True
+    _set(config, field, value)
+    with pytest.raises(InvalidInputError, match="set on_device off for the cheaper schemes"):
+        validate_config(config)
 
 
 def test_checks_come_before_data_and_directories(tmp_path):

@@ -30,7 +30,7 @@ def test_on_device_calibration_matches_the_host_path(data_dir, tmp_path):
     mesh = make_mesh(config)
     shardings = state_shardings(state.state, mesh, config.mesh.min_shard_size)
     device = DeviceCalibrator(config, state.graphdef, shardings, mesh, data.frame_sets, data.buffers)
-    coefficients, diagnostics = device.fit(state.state, None, step=0)  # first fit: no warm start
+    coefficients, diagnostics = device.fit(state.state, None, 0, [0, 1, 2])  # first fit: no warm start
     basis_fn = make_basis_fn(state.graphdef)
     host, host_diagnostics = calibrate_table(
         lambda b: basis_fn(state.state, b),
