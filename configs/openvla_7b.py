@@ -80,6 +80,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.train.l2_blend_steps = 0
     c.calibration.every = 16
     c.calibration.buffer_size = 512
+    c.calibration.samples, c.calibration.stagger = "buffers", 1  # the cheaper schemes: benchmarks/README.md
     c.calibration.one_hot_warmup_steps = 0
     for vit in (c.model.vision.dino, c.model.vision.siglip):
         vit.pos_embed_init_std = 0.02

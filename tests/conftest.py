@@ -51,6 +51,9 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     config.train.l2_blend_steps = 0
     config.calibration.every = 16
     config.calibration.one_hot_warmup_steps = 0  # the paper's schedule; the warm-up has test_warmup_tables.py
+    # the paper's fits (every dataset's fixed buffer at each fit); the cheaper schemes have their own tests
+    # (tests/training/test_recent_training.py, test_calibration_schemes.py, test_multihost.py)
+    config.calibration.samples, config.calibration.stagger = "buffers", 1
     config.train.gram_weight = 1e-2 if method == "mos_vla" else 0.0
     config.train.checkpoint_every = 40
     config.calibration.buffer_size = 128

@@ -238,10 +238,11 @@ def _restore(
 
 
 def _write_residuals(writer: Any, step: int, names: list[str], diagnostics: dict[str, np.ndarray]) -> None:
-    """TensorBoard: each dataset's relative calibration residual at `step`."""
+    """TensorBoard: the relative calibration residual at `step` of each dataset the fit refitted."""
     with writer.as_default(step=step):
         for name, residual in zip(names, diagnostics["relative_residual"], strict=True):
-            tf.summary.scalar(f"calibration_residual/{name}", float(residual))
+            if np.isfinite(residual):  # NaN: not refitted at this step (staggered fits)
+                tf.summary.scalar(f"calibration_residual/{name}", float(residual))
 
 
 def _write_scalars(writer: Any, step: int, logged: dict[str, float]) -> None:

@@ -78,9 +78,11 @@ class RecentPairs:
         return self.basis[d], self.actions[d], self.fresh(step)[d]
 
     def state(self) -> dict[str, np.ndarray]:
-        """The rings as arrays for a checkpoint (keys STATE_KEYS)."""
+        """Copies of the rings for a checkpoint (keys STATE_KEYS): an asynchronous save may still be reading
+        them while the next steps write into the rings."""
         self.flush()
-        return dict(zip(STATE_KEYS, (self.basis, self.actions, self.steps, self.written), strict=True))
+        arrays = (self.basis, self.actions, self.steps, self.written)
+        return {key: array.copy() for key, array in zip(STATE_KEYS, arrays, strict=True)}
 
     def load(self, state: dict[str, np.ndarray]) -> bool:
         """Restore the rings from a checkpoint's `state()`; returns False (and keeps them empty) when the

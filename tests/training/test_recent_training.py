@@ -58,10 +58,10 @@ def test_a_run_resumed_from_a_periodic_checkpoint_ends_like_the_uninterrupted_on
 
 
 def test_the_recent_pairs_are_the_basis_of_the_frames_they_were_computed_on(data_dir, tmp_path):
-    """The last step's pairs, against the saved parameters' basis on the same frames: the step's forward ran
-    on the parameters before its own update, so run one more step with the learning rate at zero."""
+    """Each pair, against the saved parameters' basis on the frame it came from: with a learning rate of
+    1e-12 the parameters barely move, so every step's pairs are the final basis's outputs (to float rounding)."""
     config = _config(data_dir, tmp_path)
-    config.train.steps, config.train.learning_rate = 8, 0.0  # the basis never moves: every pair is current
+    config.train.steps, config.train.learning_rate = 8, 1e-12
     config.data.augment = False  # the pairs' frames can then be forwarded again exactly
     train(config)
     state = _calibration_state(tmp_path, 8)
