@@ -11,7 +11,9 @@ per dataset. Per model (benchmarks/model_configs.py), on random inputs and the p
   samples per call, as `training.calibration.calibrate_table` makes them) and the solve (`solve_coefficients`
   with `--solver` over the D x buffer_size samples);
 - device calibration (`calibration.on_device`): forward and irls solve as one jitted computation
-  (`make_device_calibration`).
+  (`make_device_calibration`);
+- what `calibration.samples = "recent"` adds to a train step: returning the batch's basis outputs and keeping
+  them on the host (`RecentPairs`), seconds per step against the plain step;
 
 - the multi-process gather (`--processes` local processes, benchmarks/calibration_gather.py): each solves its
   own datasets and all-gathers the table, as `training.calibration.fit_table_across_processes` does.
@@ -39,6 +41,7 @@ from benchmarks.common import RESULTS_DIR, comma_separated, machine_info, write_
 from benchmarks.model_configs import MODELS
 from benchmarks.random_inputs import random_batch, random_coefficients
 from mosvla_jax.skills import solve_coefficients
+from mosvla_jax.training.recent_pairs import RecentPairs
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_basis_fn, make_device_calibration, make_train_step
 
@@ -84,6 +87,21 @@ def calibration_cost(
 
     step_s = best_of(train_step, repeats)
 
+    # calibration.samples = "recent": the step also returns its (basis, action, dataset) pairs, which the host
+    # keeps; timed per step over 8 steps and one copy into the rings (training copies every 64 steps)
+    recent_fn = make_train_step(
+        graphdef, config.train.gram_weight, learning_rate_schedule(config.train), return_recent=True
+    )
+    pairs = RecentPairs(datasets, buffer_size, num_basis, int(config.model.action_dim), max_age=64, flush_after=8)
+
+    def recent_steps() -> Any:
+        for i in range(pairs.flush_after):
+            state["now"], metrics, outputs = recent_fn(state["now"], batch, coefficients)
+            pairs.add(i, *outputs)
+        return metrics["loss"]
+
+    recent_step_s = best_of(recent_steps, repeats) / pairs.flush_after
+
     basis_fn = make_basis_fn(graphdef)
     rows = datasets * buffer_size
     chunks = math.ceil(rows / forward_batch)
@@ -118,6 +136,8 @@ def calibration_cost(
         "forward_batch": forward_batch,
         "solver": solver,
         "step_s": step_s,
+        "recent_step_s": recent_step_s,
+        "recent_step_overhead": recent_step_s / step_s - 1.0,
         "forward_s": forward_s,
         "solve_s": solve_s,
         "host_calibration_s": host_s,
@@ -137,13 +157,14 @@ def calibration_cost(
 def print_table(rows: list[dict[str, Any]]) -> None:
     """One line per model: times and shares."""
     print(
-        "| model | D x m | every | step s | forwards s | solve s | host share (forward / solve) | device s | "
+        "| model | D x m | every | step s (recent) | forwards s | solve s | host share (forward / solve) | device s | "
         "device share | gather s (processes) | gather share | buffer forwards per training sample |"
     )
     print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
         print(
-            f"| {r['model']} | {r['datasets']} x {r['buffer_size']} | {r['every']} | {r['step_s']:.3f} | "
+            f"| {r['model']} | {r['datasets']} x {r['buffer_size']} | {r['every']} | {r['step_s']:.3f} "
+            f"({r['recent_step_s']:.3f}) | "
             f"{r['forward_s']:.3f} | {r['solve_s']:.3f} | {r['host_share']:.0%} ({r['forward_share']:.0%} / "
             f"{r['solve_share']:.0%}) | {r['device_calibration_s']:.3f} | {r['device_share']:.0%} | "
             f"{r['gather_s']:.4f} ({r['processes']}) | {r['gather_share']:.2%} | "

@@ -35,11 +35,17 @@ from benchmarks.common import RESULTS_DIR, comma_separated, display_path, machin
 from configs.tiny import get_config
 
 REFERENCE = "paper"
-PAPER = {"calibration.every": 16, "calibration.buffer_size": 512}
+PAPER = {
+    "calibration.every": 16,
+    "calibration.buffer_size": 512,
+    "calibration.samples": "buffers",
+    "calibration.stagger": 1,
+    "calibration.solver": "highs",
+}
 # name -> config overrides on configs/tiny.py (mos_vla); each is described in SCHEME_NOTES
 SCHEMES: dict[str, dict[str, Any]] = {
     "paper": PAPER,
-    "tiny_default": {"calibration.every": 32, "calibration.buffer_size": 256},
+    "every32_buffer256": {**PAPER, "calibration.every": 32, "calibration.buffer_size": 256},
     "every64": {**PAPER, "calibration.every": 64},
     "stagger4": {**PAPER, "calibration.stagger": 4},
     "stagger8": {**PAPER, "calibration.stagger": 8},
@@ -51,7 +57,7 @@ SCHEMES: dict[str, dict[str, Any]] = {
 }
 SCHEME_NOTES = {
     "paper": "every dataset's 512 fixed samples forwarded and refitted every 16 steps",
-    "tiny_default": "256 fixed samples, every 32 steps (make run's schedule before issue 15)",
+    "every32_buffer256": "256 fixed samples, every 32 steps (make run's schedule before issue 15)",
     "every64": "the paper's fit, every 64 steps",
     "stagger4": "every 16 steps, a quarter of the datasets in turn (each every 64)",
     "stagger8": "every 16 steps, an eighth of the datasets in turn (each every 128)",
@@ -117,8 +123,8 @@ def run_scheme(name: str, warmup: Path, root: Path, seed: int, warmup_seconds: f
     workdir = root / name
     record = workdir / "scheme.json"
     config = scheme_config(SCHEMES[name], workdir, seed)
-    if record.exists() and checkpoints.latest_step(workdir) == config.train.steps:
-        return json.loads(record.read_text())
+    if record.exists() and checkpoints.latest_step(workdir) == config.train.steps:  # measured before
+        return {**json.loads(record.read_text()), "overrides": SCHEMES[name], "note": SCHEME_NOTES[name]}
     if workdir.exists():
         shutil.rmtree(workdir)
     shutil.copytree(checkpoints.checkpoint_dir(warmup), checkpoints.checkpoint_dir(workdir))

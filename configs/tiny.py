@@ -182,20 +182,23 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
 
     # ---------------------------------------------------------------- coefficient calibration
     c.calibration = ConfigDict()
-    c.calibration.every = 32  # recompute the coefficient table every N gradient steps (and at step 0); paper: 16
+    c.calibration.every = 16  # refit the coefficient table every N gradient steps (and at the first); paper: 16
     c.calibration.on_restore = False  # re-fit the table when resuming (False: reuse the saved one, exact resume)
-    c.calibration.buffer_size = 256  # fixed training samples per dataset used for each recalibration; paper: 512
+    c.calibration.buffer_size = 512  # training samples per dataset of each fit; paper: 512
     c.calibration.solver = "highs"  # least-absolute-error solver: highs (exact), cvxpy (paper), irls, lstsq
     c.calibration.forward_batch = 512  # samples per forward pass when evaluating the basis on buffers
     # Where a fit's samples come from. "buffers": each dataset's buffer_size fixed training samples, forwarded
     # through the current basis at every fit (the paper's). "recent": the basis outputs that the training steps'
     # own forwards computed over the last max_age steps, the latest buffer_size per dataset (no forward of its
     # own; a dataset with fewer than buffer_size / 4 of them is fitted on its fixed buffer).
-    c.calibration.samples = "buffers"
-    c.calibration.max_age = 64  # "recent": pairs older than this many steps are not fitted on
     # Each fit every `every` steps refits one in `stagger` of the datasets, in turn, so each is refitted every
     # stagger * every steps at 1 / stagger of the cost per fit (1: all at each fit, the paper's).
-    c.calibration.stagger = 1
+    # "recent" with stagger 4: 7% of the calibrated steps' time instead of the paper's 39-40%, at the paper's L1
+    # on the training and held-out labs within +-3% over seeds 0 and 1 (benchmarks/README.md, "Cheaper
+    # calibration schemes"); configs/openvla_7b.py keeps the paper's.
+    c.calibration.samples = "recent"
+    c.calibration.max_age = 64  # "recent": pairs older than this many steps are not fitted on
+    c.calibration.stagger = 4
     # With solver "irls": run the buffers' forward and the solve as one jitted computation on the mesh (buffers
     # stay on the devices, no host round trip) instead of forwarding, copying to the host and solving there.
     c.calibration.on_device = False

@@ -20,13 +20,14 @@ def test_calibration_cost_figures_and_shares(tmp_path: Path) -> None:
     args += ["--processes", "2"]
     calibration.main([*args, "--output", str(output)])
     row = json.loads(output.read_text())["models"]["tiny"]
-    for key in ("step_s", "forward_s", "solve_s", "host_calibration_s", "device_calibration_s"):
+    for key in ("step_s", "recent_step_s", "forward_s", "solve_s", "host_calibration_s", "device_calibration_s"):
         assert math.isfinite(row[key])
         assert row[key] > 0, key
     training = row["every"] * row["step_s"]
     assert row["host_share"] == pytest.approx(row["host_calibration_s"] / (row["host_calibration_s"] + training))
     assert row["forward_share"] + row["solve_share"] == pytest.approx(row["host_share"])
     assert 0 < row["device_share"] < 1
+    assert row["recent_step_overhead"] == pytest.approx(row["recent_step_s"] / row["step_s"] - 1.0)
     assert row["buffer_forwards_per_training_sample"] == pytest.approx(2 * 32 / (4 * row["batch_size"]))
     # two local processes: a split fit (solve + gather) and the gather alone were timed
     assert row["processes"] == 2
