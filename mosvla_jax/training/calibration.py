@@ -156,8 +156,8 @@ def fit_table_across_processes(
     and solves only the datasets in `datasets` that it hosts (d % process_count == p), then every process
     gathers the refitted rows, so that all hold the same table.
 
-    Every process calls `rows_of` the same number of times (a process with fewer of `datasets` repeats one of
-    its own and discards it): a forward through the model is one SPMD computation of all processes.
+    Every process calls `rows_of` the same number of times (a process with fewer of `datasets` reads one of its
+    own again and discards it unsolved): a forward through the model is one SPMD computation of all processes.
     """
     from mosvla_jax.training.distributed import allgather, hosted_datasets
 
@@ -167,13 +167,22 @@ def fit_table_across_processes(
     hosted = [[d for d in hosted_datasets(num_datasets, p, count) if d in wanted] for p in range(count)]
     mine, slots = hosted[index], max(len(h) for h in hosted)
     spare = mine[0] if mine else hosted_datasets(num_datasets, index, count)[0]
-    chosen = [mine[s] if s < len(mine) else spare for s in range(slots)]
-    coefficients, objective, residual = _solve(
-        [rows_of(d) for d in chosen],
-        solver=solver,
-        warm_start=None if start is None else start[chosen],
-        dim_weights=dim_weights,
+    rows = [rows_of(mine[s] if s < len(mine) else spare) for s in range(slots)]
+    k = rows[0][0].shape[1]
+    coefficients, objective, residual = (
+        np.full((slots, k), np.nan, np.float32),
+        np.full(slots, np.nan),
+        np.full(slots, np.nan),
     )
+    if mine:  # the spare slots are padding of the gathered arrays, not fits (their rows may hold no sample)
+        solved = _solve(
+            rows[: len(mine)],
+            solver=solver,
+            warm_start=None if start is None else start[mine],
+            dim_weights=dim_weights,
+        )
+        for padded, values in zip((coefficients, objective, residual), solved, strict=True):
+            padded[: len(mine)] = values
     gathered = [allgather(v) for v in (coefficients, objective, residual)]  # (P, slots, ...)
     fitted = {
         d: (gathered[0][p, s], gathered[1][p, s], gathered[2][p, s])

@@ -81,8 +81,10 @@ for source in sources:
     # apart after 8 steps (loss 6.5e-4 relative; at 32 tokens the rounding happened to agree). The least-squares
     # solution is unique and moves with its inputs, so the runs compare what the processes do.
     config.calibration.solver = "lstsq"
-    if source == "memory":  # the cheaper schemes' multi-process path; the streamed run keeps the paper's
-        config.calibration.samples, config.calibration.stagger, config.calibration.max_age = "recent", 2, 8
+    # the cheaper schemes' multi-process path; the streamed run keeps the paper's. Stagger 8 refits one dataset
+    # at step 4, which one process hosts: the other pads the gather without solving
+    if source == "memory":
+        config.calibration.samples, config.calibration.stagger, config.calibration.max_age = "recent", 8, 8
     config.data.source = source
     config.data.shuffle_buffer = 256
     config.data.statistics_cache = str(Path(workdir) / source / "statistics")

@@ -1,9 +1,9 @@
 """Two processes on localhost (jax.distributed, gloo CPU collectives, 2 fake devices each) train exactly as one
 process with 4 devices: same losses, same parameters, same coefficient table, with each process calibrating
 only its own datasets (d % 2 == its id) and the table gathered. Both data sources: in memory (every process
-computes the global batch; calibrated with the "recent" pairs and staggered fits, so the replicated pairs and
-the buffer fallback are split too) and streamed (each process streams its own share of the files; the
-one-process reference concatenates the two shares; the paper's fixed buffers)."""
+computes the global batch; calibrated with the "recent" pairs and staggered fits, so the replicated pairs, the
+buffer fallback and a fit of one process's dataset alone are split too) and streamed (each process streams its
+own share of the files; the one-process reference concatenates the two shares; the paper's fixed buffers)."""
 
 from __future__ import annotations
 
