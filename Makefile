@@ -56,7 +56,7 @@ seeds: data
 lint: venv-test
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
-	$(VENV)/bin/pyright
+	$(VENV)/bin/pyright -p .  # this folder's pyproject.toml, not a pyrightconfig.json of a folder above
 
 test: lint
 	$(PY) -m pytest -q

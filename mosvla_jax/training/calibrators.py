@@ -273,6 +273,18 @@ class CoefficientTable:
         self.fitted = True
         return diagnostics
 
+    def final_refit(self, state: nnx.State, step: int) -> dict[str, np.ndarray]:
+        """The fit of every dataset at the end of a run, on the fixed buffers forwarded through the final
+        parameters whatever the scheme: the saved table is what evaluation and adaptation start from (its rows
+        span one-shot fits), and recent pairs were computed by older parameters."""
+        if isinstance(self.calibrator, RecentCalibrator):
+            self.values, diagnostics = self.calibrator.buffers.fit(
+                state, self.values if self.fitted else None, step, list(range(len(self.values)))
+            )
+            self.fitted = True
+            return diagnostics
+        return self.refit(state, step)
+
     def add_pairs(self, step: int, basis: Any, actions: Any, dataset_id: Any) -> None:
         """Give the "recent" calibrator train step `step`'s outputs (see RecentPairs.add). Pairs of the one-hot
         warm-up are not kept: the first fit after it forwards the buffers, in a fresh run as in one resumed from

@@ -193,7 +193,7 @@ def _train_in_workdir(
                     log_callback(step, logged)
                 say(f"step {step:6d} | " + " | ".join(f"{k} {v:.4g}" for k, v in logged.items()))
             if step == config.train.steps and table is not None:
-                table.refit(train_state.state, step)  # the saved table then matches the saved parameters
+                table.final_refit(train_state.state, step)  # the saved table then fits the saved parameters
                 coefficients = table.values
             if step % config.train.checkpoint_every == 0 or step == config.train.steps:
                 calibration_state = table.state() if table is not None else {}

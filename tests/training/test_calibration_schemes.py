@@ -85,7 +85,7 @@ def test_the_schedule_refits_all_after_the_warm_up_then_one_group_per_fit():
         (12, [6, 7], True),
         (16, [0, 1], True),
     ]
-    table.refit(None, 20)  # the end of a run: every dataset, so the saved table fits the saved parameters
+    table.final_refit(None, 20)  # the end of a run: every dataset, so the saved table fits the saved parameters
     assert recorder.fits[-1] == (20, list(range(8)), True)
 
 
@@ -141,3 +141,23 @@ def test_recent_fits_datasets_with_enough_young_pairs_on_them_and_the_others_on_
     assert stub.row_fits == [[0, 2]]
     np.testing.assert_allclose(table[[0, 2]], np.stack([alpha, alpha]), atol=1e-4)  # the pairs' exact fit
     assert np.isfinite(diagnostics["objective"]).all()  # both kinds of fit report their rows
+
+
+def test_the_final_refit_of_recent_forwards_the_buffers_whatever_the_pairs():
+    config = get_config("mos_vla")
+    config.model.head.num_basis, config.model.action_dim = K, D_A
+    config.calibration.buffer_size, config.calibration.max_age = 16, 10
+    stub = BufferStub()
+    recent = RecentCalibrator(config, stub, 4)  # type: ignore[arg-type]
+    rng = np.random.default_rng(4)
+    for step in range(10):  # every dataset has plenty of recent pairs
+        ids = np.repeat(np.arange(4), 4)
+        basis = rng.normal(size=(len(ids), K, D_A)).astype(np.float32)
+        recent.pairs.add(step, basis, rng.normal(size=(len(ids), D_A)).astype(np.float32), ids)
+    config.calibration.one_hot_warmup_steps, config.calibration.stagger = 0, 1
+    table = CoefficientTable(config, recent, 4, restored=np.zeros((4, K), np.float32))
+    table.before_step(None, 16)  # a scheduled fit reads the pairs ...
+    assert stub.row_fits == [[0, 1, 2, 3]]
+    assert stub.buffer_fits == []
+    table.final_refit(None, 20)  # ... the end of the run fits the final parameters' buffers
+    assert stub.buffer_fits == [[0, 1, 2, 3]]
