@@ -193,9 +193,9 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # own; a dataset with fewer than buffer_size / 4 of them is fitted on its fixed buffer).
     # Each fit every `every` steps refits one in `stagger` of the datasets, in turn, so each is refitted every
     # stagger * every steps at 1 / stagger of the cost per fit (1: all at each fit, the paper's).
-    # "recent" with stagger 4: 7% of the calibrated steps' time instead of the paper's 39-40%, at the paper's L1
-    # on the training and held-out labs within +-3% over seeds 0 and 1 (benchmarks/README.md, "Cheaper
-    # calibration schemes"); configs/openvla_7b.py keeps the paper's.
+    # "recent" with stagger 4: 5-7% of the calibrated steps' time instead of the paper's 39-40%, at held-out L1
+    # 3-7% below the paper's over seeds 0 and 1 (benchmarks/README.md, "Cheaper calibration schemes");
+    # configs/openvla_7b.py keeps the paper's.
     c.calibration.samples = "recent"
     c.calibration.max_age = 64  # "recent": pairs older than this many steps are not fitted on
     c.calibration.stagger = 4

@@ -64,6 +64,9 @@ OVERRIDES = {
     "train.l2_blend_steps": 0,
     "train.gram_weight": 1e-2,  # small_config's recipe
     "calibration.one_hot_warmup_steps": 0,
+    # small_config's calibration (the paper's): the child starts from configs/tiny.py, whose scheme is cheaper
+    "calibration.samples": "buffers",
+    "calibration.stagger": 1,
     # timm's position init: with the tiny default's std 1.0 the float differences of the 8-device and 1-device
     # programs grow to 1.7e-3 (relative loss) by step 20 (measured), more than the 1e-4 this comparison asks
     "model.vision.dino.pos_embed_init_std": 0.02,
