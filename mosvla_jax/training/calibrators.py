@@ -177,7 +177,6 @@ class DeviceCalibrator:
         mask = np.stack([m for _, m in pairs])
         put = partial(distributed.global_array, sharding=replicated(mesh))
         self.inputs = (jax.tree.map(put, stacked), put(mask))
-        self.num_datasets = len(frames)
 
     def fit(
         self, state: nnx.State, previous: np.ndarray | None, step: int, datasets: Sequence[int]
@@ -263,11 +262,13 @@ class CoefficientTable:
             return self.refit(state, step, group) if group else None
         return None
 
-    def refit(self, state: nnx.State, step: int, datasets: Sequence[int] | None = None) -> dict[str, np.ndarray]:
-        """Fit rows `datasets` (default: all) of the table to the current parameters now; returns the
-        diagnostics (NaN for the rows not refitted)."""
+    def refit(
+        self, state: nnx.State, step: int, datasets: Sequence[int] | None = None, calibrator: Calibrator | None = None
+    ) -> dict[str, np.ndarray]:
+        """Fit rows `datasets` (default: all) of the table to the current parameters now, with `calibrator`
+        (default: the run's); returns the diagnostics (NaN for the rows not refitted)."""
         datasets = range(len(self.values)) if datasets is None else datasets
-        self.values, diagnostics = self.calibrator.fit(
+        self.values, diagnostics = (calibrator or self.calibrator).fit(
             state, self.values if self.fitted else None, step, list(datasets)
         )
         self.fitted = True
@@ -277,13 +278,10 @@ class CoefficientTable:
         """The fit of every dataset at the end of a run, on the fixed buffers forwarded through the final
         parameters whatever the scheme: the saved table is what evaluation and adaptation start from (its rows
         span one-shot fits), and recent pairs were computed by older parameters."""
-        if isinstance(self.calibrator, RecentCalibrator):
-            self.values, diagnostics = self.calibrator.buffers.fit(
-                state, self.values if self.fitted else None, step, list(range(len(self.values)))
-            )
-            self.fitted = True
-            return diagnostics
-        return self.refit(state, step)
+        calibrator = self.calibrator
+        return self.refit(
+            state, step, calibrator=calibrator.buffers if isinstance(calibrator, RecentCalibrator) else None
+        )
 
     def add_pairs(self, step: int, basis: Any, actions: Any, dataset_id: Any) -> None:
         """Give the "recent" calibrator train step `step`'s outputs (see RecentPairs.add). Pairs of the one-hot

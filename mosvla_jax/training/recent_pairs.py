@@ -63,10 +63,12 @@ class RecentPairs:
                 self.written[d] += len(rows)
         self.pending = []
 
-    def fresh(self, step: int) -> np.ndarray:
-        """(D, capacity) bool: the slots holding a pair young enough for a fit at `step`."""
+    def fresh(self, step: int, d: int | None = None) -> np.ndarray:
+        """(D, capacity) bool, or dataset d's row (capacity,): the slots holding a pair young enough for a fit
+        at `step`."""
         self.flush()
-        return (self.steps >= 0) & (self.steps >= step - self.max_age) & (self.steps < step)
+        steps = self.steps if d is None else self.steps[d]
+        return (steps >= 0) & (steps >= step - self.max_age) & (steps < step)
 
     def count(self, step: int) -> np.ndarray:
         """(D,) the number of pairs per dataset a fit at `step` would use."""
@@ -75,7 +77,7 @@ class RecentPairs:
     def rows(self, d: int, step: int) -> Rows:
         """Dataset d's calibration rows for a fit at `step`: basis (capacity, k, d_a), targets (capacity, d_a),
         mask (capacity,) (False for empty or too old slots)."""
-        return self.basis[d], self.actions[d], self.fresh(step)[d]
+        return self.basis[d], self.actions[d], self.fresh(step, d)
 
     def state(self) -> dict[str, np.ndarray]:
         """Copies of the rings for a checkpoint (keys STATE_KEYS): an asynchronous save may still be reading
