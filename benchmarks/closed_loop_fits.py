@@ -27,7 +27,7 @@ if not __package__:
 import numpy as np
 
 from benchmarks.common import IN_SPAN, RESULTS_DIR, comma_separated, write_json
-from mosvla_jax.data.loading import load_split, load_tokenizer
+from mosvla_jax.data.loading import load_split
 from mosvla_jax.data.world.scene import (
     GRASP_HEIGHT_TOLERANCE,
     GRASP_RADIUS,
@@ -40,7 +40,7 @@ from mosvla_jax.data.world.scene import (
     WorldState,
     task_name,
 )
-from mosvla_jax.evaluation.adaptation import FITS, CalibrationSet
+from mosvla_jax.evaluation.adaptation import CalibrationSet
 from mosvla_jax.evaluation.closed_loop_eval import (
     closed_loop_demo_draws,
     closed_loop_for_lab,
@@ -49,7 +49,8 @@ from mosvla_jax.evaluation.closed_loop_eval import (
     run_lab,
 )
 from mosvla_jax.evaluation.l1_table import LabBasis, adapt
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy import MoSVLAPolicy
+from mosvla_jax.skills.fits import FITS
 
 DEFAULT_VARIANTS = (
     "lad:one_shot",
@@ -116,7 +117,7 @@ def failure_mode(task: int, states: list[tuple[np.ndarray, int, np.ndarray]], ta
 
 
 def _rollout_with_failures(
-    run, tokenizer, name: str, one_shot: tuple[np.ndarray, list]
+    run: MoSVLAPolicy, name: str, one_shot: tuple[np.ndarray, list]
 ) -> tuple[dict[str, float], dict[str, dict[str, int]]]:
     """Roll out the run with the draws in `one_shot` as eval.py does; returns each task's success rate and the
     counts of its failure modes."""
@@ -124,7 +125,7 @@ def _rollout_with_failures(
     episodes, seed = int(config.eval.closed_loop_episodes), int(config.seed) + 2  # eval.py's scenes
     per_task = episode_alphas(*one_shot, episodes)
     lookup: dict[int, np.ndarray] = {}
-    acting = model_policy(run, tokenizer, lookup, episodes * len(TASKS))
+    acting = model_policy(run, lookup, episodes * len(TASKS))
     history: dict[int, list] = {}
     worlds_seen: dict[int, WorldState] = {}
 
@@ -174,12 +175,11 @@ def closed_loop_by_fit(
     Returns {lab: {"<fit>/<calibration name>": {"success": {task: rate}, "mean_success": float,
     "val_l1": median val L1 of the variant's draws, and with `failures` "failures": {task: {mode: count}}}}}.
     """
-    run = load_trained_run(workdir)
+    run = MoSVLAPolicy.load(workdir)
     if run.method != "mos_vla":
         raise SystemExit(f"error: {workdir} is a {run.method} run; closed_loop_fits fits MoS-VLA coefficients")
     if prior_weight is not None:
         run.config.eval.prior_weight = float(prior_weight)
-    tokenizer = load_tokenizer(run.config)
     results: dict[str, dict[str, dict]] = {}
     for name in labs:
         train, val = (load_split(run.config, [name], split)[0] for split in ("train", "val"))
@@ -195,11 +195,9 @@ def closed_loop_by_fit(
                 one_shot = (np.repeat(adapted.alphas[:1], len(tasks), axis=0), tasks)
             modes = None
             if failures:  # one rollout that records the states gives both
-                success, modes = _rollout_with_failures(run, tokenizer, name, one_shot)
+                success, modes = _rollout_with_failures(run, name, one_shot)
             else:
-                rows, _ = closed_loop_for_lab(
-                    name, held_out, run.config, run, None, tokenizer, one_shot, None, record=False
-                )
+                rows, _ = closed_loop_for_lab(name, held_out, run.config, run, None, one_shot, None, record=False)
                 success = {r.task: r.success_rate for r in rows if r.method == "mos_vla"}
             result = {
                 "success": success,

@@ -62,7 +62,7 @@ def lab_perception(run, name: str, samples: int, seed: int) -> dict:
 def main() -> None:
     """Score every chosen lab of one run; print the table and write the JSON."""
     from mosvla_jax.data.loading import dataset_names
-    from mosvla_jax.evaluation.trained_run import load_trained_run
+    from mosvla_jax.policy import MoSVLAPolicy
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", required=True, help="a trained run (MoS-VLA or baseline)")
@@ -70,7 +70,7 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=512, help="training samples for the coefficient fit")
     parser.add_argument("--output", default=str(RESULTS_DIR / "perception.json"))
     args = parser.parse_args()
-    run = load_trained_run(args.workdir)
+    run = MoSVLAPolicy.load(args.workdir)
     names = comma_separated(args.labs) or dataset_names(run.config.data)
     results = {name: lab_perception(run, name, args.samples, run.config.seed) for name in names}
     print(f"{args.workdir} ({run.method}), coefficients from {args.samples} samples")

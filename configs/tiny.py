@@ -223,7 +223,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.eval.sample_counts = (64, 512)
     c.eval.draws = 10  # draws of each demonstration set per lab (cycling through the tasks); median and quartiles
     c.eval.sample_draws = 3  # draws of each sample set per lab
-    # The fit of the reported rows (see mosvla_jax/evaluation/adaptation.py): "lad" (the paper's), "lad_prior"
+    # The fit of the reported rows (see mosvla_jax/skills/fits.py): "lad" (the paper's), "lad_prior"
     # (+ prior_weight * ||alpha - mean of the training table||_1), "lad_span" (alpha in the table's affine span),
     # "lad_span_prior" (both), "lstsq". The ablation fits are computed too and reported beside it.
     # lad_span: with 16 unknowns and one ~17-step demonstration, the plain LAD fit follows the demonstration off

@@ -11,9 +11,6 @@ from __future__ import annotations
 import numpy as np
 from ml_collections import ConfigDict
 
-from mosvla_jax.data.batch import Batch
-from mosvla_jax.data.pipeline.frames import resize_images
-from mosvla_jax.data.prompts import PromptEncoder, Tokenizer
 from mosvla_jax.data.world.scene import TASKS, WorldState
 from mosvla_jax.evaluation.closed_loop import (
     ClosedLoopRow,
@@ -24,34 +21,25 @@ from mosvla_jax.evaluation.closed_loop import (
     sample_scenes,
     task_name,
 )
-from mosvla_jax.evaluation.trained_run import TrainedRun
-from mosvla_jax.skills import combine
+from mosvla_jax.policy import MoSVLAPolicy
 
 
-def model_policy(run: TrainedRun, tokenizer: Tokenizer, alphas: dict[int, np.ndarray], batch: int) -> Policy:
+def model_policy(run: MoSVLAPolicy, alphas: dict[int, np.ndarray], batch: int) -> Policy:
     """A trained run as a closed-loop policy.
 
     Args:
-      run: the trained run; tokenizer: its prompt tokenizer; alphas: {id(world): alpha (k,)}, the coefficients
-        each episode acts with (the lockstep rollout hands the policy the running episodes' worlds, whose
-        identity names the episode); batch: forward batch (inputs are padded to it, so one shape compiles).
+      run: the trained policy; alphas: {id(world): alpha (k,)}, the coefficients each episode acts with (the
+        lockstep rollout hands the policy the running episodes' worlds, whose identity names the episode);
+        batch: forward batch (inputs are padded to it, so one shape compiles).
     Returns:
       policy(images (B, S, S, 3) uint8 at the data resolution, instructions (B,), worlds (B,)) -> (B, 7)
-      actions in the lab's convention: alpha . g(s).
+      actions in the lab's convention: alpha . g(s) (the lab's statistics are not known to the run, so a run
+      trained on normalised actions acts in normalised units here, as its L1 rows are scored).
     """
-    size = run.config.model.image_size
-    encoder = PromptEncoder(tokenizer, run.config.data.max_prompt_tokens)  # each prompt encoded once per run
 
     def policy(images: np.ndarray, instructions: list[str], worlds: list[WorldState]) -> np.ndarray:
-        count = len(images)
-        prompts = sorted(set(instructions))
-        tokens, mask = encoder(prompts)
-        rows = np.array([prompts.index(i) for i in instructions] + [0] * (batch - count))
-        pixels = resize_images(np.concatenate([images, np.repeat(images[:1], batch - count, axis=0)]), size)
-        targets = np.zeros((batch, run.config.model.action_dim), np.float32)  # not read by the basis forward
-        inputs = Batch(pixels, tokens[rows], mask[rows], actions=targets, dataset_id=np.zeros(batch, np.int32))
-        basis = np.asarray(run.basis(inputs))[:count]
-        return np.asarray(combine(np.stack([alphas[id(w)] for w in worlds]), basis))
+        coefficients = np.stack([alphas[id(w)] for w in worlds])
+        return run.act_with_coefficients(images, instructions, coefficients, pad_to=batch)
 
     return policy
 
@@ -118,9 +106,8 @@ def closed_loop_for_lab(
     lab_name: str,
     held_out: bool,
     config: ConfigDict,
-    mos: TrainedRun | None,
-    baseline: TrainedRun | None,
-    tokenizer: Tokenizer,
+    mos: MoSVLAPolicy | None,
+    baseline: MoSVLAPolicy | None,
     one_shot: tuple[np.ndarray, list],
     samples: tuple[str, np.ndarray] | None,
     record: bool,
@@ -142,9 +129,9 @@ def closed_loop_for_lab(
     alphas: dict[str, tuple[dict[int, np.ndarray], list[np.ndarray]]] = {}
     methods = {"expert": ("expert", "none")}
 
-    def add(label: str, run: TrainedRun, per_task: list[np.ndarray], method: str, calibration: str) -> None:
+    def add(label: str, run: MoSVLAPolicy, per_task: list[np.ndarray], method: str, calibration: str) -> None:
         lookup: dict[int, np.ndarray] = {}  # run_lab fills it with each episode's coefficients
-        policies[label] = model_policy(run, tokenizer, lookup, batch)
+        policies[label] = model_policy(run, lookup, batch)
         alphas[label], methods[label] = (lookup, per_task), (method, calibration)
 
     if baseline is not None:

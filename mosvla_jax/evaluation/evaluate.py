@@ -8,14 +8,13 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mosvla_jax.data.frame_set import FrameSet
-from mosvla_jax.data.loading import check_dataset_names, dataset_names, load_split, load_tokenizer
+from mosvla_jax.data.loading import check_dataset_names, dataset_names, load_split
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
-from mosvla_jax.evaluation.trained_run import TrainedRun, load_trained_run
-from mosvla_jax.training.config_checks import validate_config
+from mosvla_jax.policy import MoSVLAPolicy
 
 CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
 
@@ -72,16 +71,14 @@ def evaluate_runs(
             "closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
             "(--calibration both or one_shot)"
         )
-    runs = [load_trained_run(w, data_dir=data_dir) for w in workdirs]
+    runs = [MoSVLAPolicy.load(w, data_dir=data_dir) for w in workdirs]
     labels = run_labels([r.method for r in runs], workdirs)
-    for run in runs:
-        validate_config(run.config)
     data_config = runs[0].config.data
     names = datasets or dataset_names(data_config)
     check_dataset_names(data_config, names)
     cache: dict[tuple, FrameSet] = {}
 
-    def frames(run: TrainedRun, name: str, split: str) -> FrameSet:
+    def frames(run: MoSVLAPolicy, name: str, split: str) -> FrameSet:
         key = (run.config.data.data_dir, name, split, run.config.model.image_size, run.config.data.max_prompt_tokens)
         if key not in cache:
             cache[key] = load_split(run.config, [name], split)[0]
@@ -92,7 +89,6 @@ def evaluate_runs(
     loop_run = mos or baseline
     assert loop_run is not None  # runs is not empty (runs[0] was read above)
     loop_config = loop_run.config
-    tokenizer = load_tokenizer(loop_config) if closed_loop else None
     rows, loop_rows, recorded = [], [], {}
     for name in tqdm(names, desc="evaluate", unit="dataset"):
         held_out = bool(data_config.datasets[name].held_out)
@@ -117,10 +113,9 @@ def evaluate_runs(
                     if fit == ev.fit and run is mos:
                         adapted[calibration.name] = result
         if closed_loop and "one_shot" in adapted:
-            # adapted is filled only by the MoS-VLA run, and tokenizer is loaded when closed_loop is set
+            # adapted is filled only by the MoS-VLA run
             assert mos is not None
             assert mos_lab is not None
-            assert tokenizer is not None
             largest = max(
                 (a for a in adapted.values() if a.calibration.samples),
                 default=None,
@@ -136,7 +131,6 @@ def evaluate_runs(
                 loop_config,
                 mos,
                 baseline,
-                tokenizer,
                 (demos.alphas, demos.tasks),
                 samples,
                 record=held_out,

@@ -14,16 +14,10 @@ import numpy as np
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.data.world.scene import task_family
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.evaluation.adaptation import (
-    CalibrationSet,
-    draw_calibration,
-    episode_tasks,
-    fit_alpha,
-    unexplained_share,
-)
-from mosvla_jax.evaluation.trained_run import TrainedRun
+from mosvla_jax.evaluation.adaptation import CalibrationSet, draw_calibration, episode_tasks
+from mosvla_jax.policy import MoSVLAPolicy
 from mosvla_jax.skills import combine
-from mosvla_jax.training.calibration import evaluate_basis
+from mosvla_jax.skills.fits import fit_alpha, unexplained_share
 
 
 @dataclasses.dataclass
@@ -41,7 +35,7 @@ class ResultRow:
     draws: int = 1
     fit: str = "none"
     relative_residual: float = float("nan")
-    unexplained: float = float("nan")  # median over the draws of adaptation.unexplained_share
+    unexplained: float = float("nan")  # median over the draws of skills.fits.unexplained_share
     run: str = ""  # which evaluated run: its method, or "method:workdir" when several runs share a method
 
 
@@ -63,18 +57,17 @@ class LabBasis:
     val_tasks: np.ndarray  # (V,) task of each scored val frame
 
     @classmethod
-    def compute(cls, run: TrainedRun, train: FrameSet, val: FrameSet) -> LabBasis:
-        """Forward the run's basis over both splits (batches of `eval.batch_size`)."""
-        size = run.config.eval.batch_size
+    def compute(cls, run: MoSVLAPolicy, train: FrameSet, val: FrameSet) -> LabBasis:
+        """Forward the run's basis over both splits (batches of the policy's forward_batch, `eval.batch_size`)."""
         scored = np.arange(len(val))
         if len(val) > run.config.eval.max_val_samples:
             rng = np.random.default_rng([run.config.seed + 1, 7])
             scored = np.sort(rng.choice(len(val), run.config.eval.max_val_samples, replace=False))
         return cls(
             train=train,
-            train_basis=evaluate_basis(run.basis, train, np.arange(len(train)), size),
+            train_basis=run.frame_basis(train, np.arange(len(train))),
             train_tasks=episode_tasks(train.episode_ids, list(frame_tasks(train))),
-            val_basis=evaluate_basis(run.basis, val, scored, size),
+            val_basis=run.frame_basis(val, scored),
             val_actions=val.actions[scored],
             val_tasks=frame_tasks(val)[scored],
         )
@@ -105,7 +98,7 @@ class Adapted:
     num_calib: int
 
 
-def adapt(run: TrainedRun, lab: LabBasis, calibration: CalibrationSet, fit: str, draws: int) -> Adapted:
+def adapt(run: MoSVLAPolicy, lab: LabBasis, calibration: CalibrationSet, fit: str, draws: int) -> Adapted:
     """Fit `draws` draws of one calibration set with `fit` and score each on the val split."""
     seed = run.config.seed + 1  # a different draw from the training buffers
     alphas, tasks, l1s, residuals, unexplained, used = [], [], [], [], [], []
@@ -165,7 +158,7 @@ def result_row(name: str, held_out: bool, method: str, adapted: Adapted) -> Resu
     )
 
 
-def baseline_row(run: TrainedRun, name: str, held_out: bool, lab: LabBasis) -> ResultRow:
+def baseline_row(run: MoSVLAPolicy, name: str, held_out: bool, lab: LabBasis) -> ResultRow:
     """The single-head baseline has no coefficients (alpha = [1]): one row, scored on the whole val split."""
     l1 = lab.val_l1(np.ones(run.coefficients.shape[1], np.float32))
     return ResultRow(

@@ -53,7 +53,7 @@ def main_rows(rows: list[ResultRow], fit: str) -> list[ResultRow]:
 def write_csv(rows: list[ResultRow], path: Path) -> None:
     """results.csv: one line per (dataset, method, calibration, fit) with the columns of COLUMNS; l1 is the median
     over the draws, l1_q25 / l1_q75 its quartiles, relative_residual the median of the fits' sum|residual| /
-    sum|y|, unexplained the median of their unexplained shares (adaptation.unexplained_share)."""
+    sum|y|, unexplained the median of their unexplained shares (skills.fits.unexplained_share)."""
     with path.open("w", newline="") as handle:
         writer: csv.DictWriter[str] = csv.DictWriter(handle, fieldnames=COLUMNS)
         writer.writeheader()
@@ -75,7 +75,7 @@ def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None =
     """A markdown table: one line per dataset, one column per method variant (only the `calibrations` given,
     None for all), median L1 (lower is better), then the span diagnostics (medians over the draws): the relative
     residual sum|r| / sum|y| of the one-shot fits, and the unexplained share sum|r| / sum|y - median(y)| of the
-    one-shot fits and of the largest sample set's (adaptation.unexplained_share: high when a lab does not lie
+    one-shot fits and of the largest sample set's (skills.fits.unexplained_share: high when a lab does not lie
     in the learned span; one straight demonstration cannot show a reflection, many samples can)."""
     if calibrations is not None:
         rows = [r for r in rows if r.calibration in calibrations]

@@ -372,7 +372,7 @@ def validate_eval_config(config: ConfigDict) -> None:
     Raises:
       InvalidInputError naming the first bad field.
     """
-    from mosvla_jax.evaluation.adaptation import FITS
+    from mosvla_jax.skills.fits import FITS
 
     for field in ("demo_counts", "sample_counts"):
         _counts(config, f"eval.{field}")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mosvla_jax.evaluation.adaptation import _pad_rows, fit_alpha
 from mosvla_jax.skills import solve_coefficients
+from mosvla_jax.skills.fits import _pad_rows, fit_alpha
 
 
 @pytest.mark.parametrize("n", [5, 16, 37])

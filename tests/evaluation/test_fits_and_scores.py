@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 
 from mosvla_jax.data.frame_set import FrameSet
-from mosvla_jax.evaluation.adaptation import fit_alpha, unexplained_share
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow
 from mosvla_jax.evaluation.report import markdown_table
+from mosvla_jax.skills.fits import fit_alpha, unexplained_share
 
 RNG = np.random.default_rng(5)
 BASIS = RNG.normal(size=(60, 3, 2)).astype(np.float32)  # n = 60 samples, k = 3, d_a = 2

@@ -1,10 +1,10 @@
-"""adaptation.unexplained_share, the span diagnostic: hand-worked values and the invariances it is chosen for."""
+"""skills.fits.unexplained_share, the span diagnostic: hand-worked values and the invariances it is chosen for."""
 
 import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mosvla_jax.evaluation.adaptation import unexplained_share
+from mosvla_jax.skills.fits import unexplained_share
 
 
 def test_hand_worked_share():

@@ -7,7 +7,7 @@ import pytest
 from PIL import Image
 
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.evaluation.pretrained_policy import PretrainedPolicy
+from mosvla_jax.policy.openvla import PretrainedPolicy
 from tests.parity.conftest import Parity
 from tests.parity.torch_setup import torch
 

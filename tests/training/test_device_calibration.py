@@ -9,7 +9,7 @@ import pytest
 
 from mosvla_jax.data.loading import load_split
 from mosvla_jax.data.samples import calibration_indices
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training.calibration import calibrate_table
 from mosvla_jax.training.calibrators import DeviceCalibrator
 from mosvla_jax.training.data_source import InMemoryData

@@ -15,7 +15,7 @@ import pytest
 from flax import nnx
 
 from mosvla_jax.data.loading import load_split
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training.state import create_train_state, learning_rate_schedule
 from mosvla_jax.training.step import make_train_step
 from tests.conftest import small_config

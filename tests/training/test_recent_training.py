@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from mosvla_jax.data.loading import load_split
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.recent_pairs import STATE_KEYS

@@ -11,7 +11,7 @@ import pytest
 
 from mosvla_jax.data.loading import dataset_names
 from mosvla_jax.errors import TrainingDivergedError
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.data_source import InMemoryData
 from mosvla_jax.training.distributed import resolve_distributed

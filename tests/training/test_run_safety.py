@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from mosvla_jax.errors import WorkdirLockedError
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.config_changes import config_differences
 from mosvla_jax.training.workdir_lock import WorkdirLock

@@ -12,7 +12,7 @@ from ml_collections import ConfigDict
 
 from mosvla_jax.data.loading import load_split
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.sharding import array_spec, mesh_shape
 from tests.conftest import small_config

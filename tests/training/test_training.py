@@ -8,7 +8,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.util import tensor_util
 
 from mosvla_jax.data.loading import load_split
-from mosvla_jax.evaluation.trained_run import load_trained_run
+from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.loop import train
 from mosvla_jax.training.state import create_train_state

@@ -28,19 +28,7 @@ from mosvla_jax.models.action_tokenizer import ActionTokenizer
 from mosvla_jax.models.mosvla import MoSVLA
 from mosvla_jax.models.pretrained import PretrainedInfo, load_pretrained
 from mosvla_jax.models.token_actions import predict_actions
-
-
-def check_instructions(instructions: list[str]) -> None:
-    """Raise InvalidInputError unless `instructions` is a non-empty list (or tuple) of strings."""
-    if isinstance(instructions, str | bytes):
-        raise InvalidInputError(
-            f"instructions must be a list of strings, one per image, got the bare string "
-            f"{instructions!r}; wrap it: [{instructions!r}]"
-        )
-    if not isinstance(instructions, list | tuple) or not all(isinstance(i, str) for i in instructions):
-        raise InvalidInputError(f"instructions must be a list of strings, got {type(instructions).__name__}")
-    if not instructions:
-        raise InvalidInputError("the batch is empty: pass at least one instruction")
+from mosvla_jax.policy.inputs import check_instructions
 
 
 def preprocess_images(images: np.ndarray, size: int) -> np.ndarray:

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.evaluation.pretrained_policy import check_instructions, preprocess_images
+from mosvla_jax.policy.inputs import check_instructions
+from mosvla_jax.policy.openvla import preprocess_images
 
 
 @pytest.mark.parametrize(

@@ -1,10 +1,12 @@
-"""A trained run restored from its checkpoint directory, ready to evaluate."""
+"""A trained run restored from its checkpoint directory: config, basis forward, coefficient table, statistics."""
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import jax
 import numpy as np
@@ -20,13 +22,17 @@ from mosvla_jax.training.step import make_basis_fn
 @dataclasses.dataclass
 class TrainedRun:
     """config: the training config; step: checkpoint step; datasets: training dataset names (rows of
-    `coefficients` (D, k)); basis: batch -> basis outputs (B, k, d_a)."""
+    `coefficients` (D, k)); basis: batch -> basis outputs (B, k, d_a); statistics: {dataset: OpenVLA-format
+    statistics} of the training datasets (actions are normalised with them when `config.data.normalize_actions`
+    is on); model_id: a fingerprint of the checkpoint (see `model_fingerprint`)."""
 
     config: ConfigDict
     step: int
     datasets: list[str]
     coefficients: np.ndarray
     basis: Callable[[Batch], jax.Array]
+    statistics: dict[str, Any] = dataclasses.field(default_factory=dict)
+    model_id: str = ""
 
     @property
     def method(self) -> str:
@@ -34,15 +40,42 @@ class TrainedRun:
         return self.config.method
 
 
+def model_fingerprint(meta: dict[str, Any], coefficients: np.ndarray, state: Any) -> str:
+    """16 hex digits of sha256 over what tells two checkpoints apart: the training config, step and datasets
+    (from `meta`), the coefficient table (D, k) and the basis head's parameters (the model's last layers, small
+    enough to hash on every load, and different for any two trainings that differ at all)."""
+    digest = hashlib.sha256()
+    digest.update(str(meta["config"]).encode())
+    digest.update(f"{int(meta['step'])}|{','.join(meta['datasets'])}".encode())
+    digest.update(np.ascontiguousarray(coefficients, np.float32).tobytes())
+    model_state = state[0]  # a train state is (model, optimizer)
+    for path, leaf in jax.tree_util.tree_flatten_with_path(model_state["head"])[0]:
+        digest.update(jax.tree_util.keystr(path).encode())
+        digest.update(np.ascontiguousarray(jax.device_get(leaf)).tobytes())
+    return digest.hexdigest()[:16]
+
+
+def resolve_checkpoint(path: str | Path) -> tuple[Path, int | None]:
+    """(workdir, step) of a run directory (step None: its newest checkpoint that restores) or of one checkpoint
+    folder `<workdir>/checkpoints/<step>`."""
+    path = Path(path)
+    if path.name.isdigit() and path.parent.name == "checkpoints":
+        return path.parent.parent, int(path.name)
+    return path, None
+
+
 def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str | None = None) -> TrainedRun:
     """Restore checkpoint `step` of the run in `workdir`; by default the newest one that restores (a newer one
     that does not is skipped with a warning naming its step and the reason).
 
     Args:
+      workdir: a run directory, or one of its checkpoints (`<workdir>/checkpoints/<step>`, which sets `step`);
       data_dir: overrides the data_dir the run was trained with.
     Raises:
       CheckpointNotFoundError if `workdir` holds no checkpoint; CheckpointError if none restores.
     """
+    workdir, named_step = resolve_checkpoint(workdir)
+    step = named_step if step is None else step
     if step is None:
         steps = checkpoints.checkpoint_steps(workdir)
         config = _readable_config(workdir, steps)
@@ -66,6 +99,8 @@ def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str
         datasets=list(meta["datasets"]),
         coefficients=coefficients,
         basis=lambda batch: basis_fn(state, batch),
+        statistics=dict(meta.get("dataset_statistics") or {}),
+        model_id=model_fingerprint(meta, coefficients, state),
     )
 
 

@@ -1,0 +1,399 @@
+"""MoSVLAPolicy: a trained run as a robot policy. Load it, adapt it to a new setting from one demonstration, act.
+
+    policy = MoSVLAPolicy.load("runs/tiny/mos_vla")
+    skill = policy.adapt(images=demo_images, instruction="pick up the red block", actions=demo_actions)
+    skill.save("skills/my_lab.json")                                   # later: policy.load_skill(...)
+    actions = policy.act(camera_images, ["pick up the red block"], skill)  # (B, 7) in the robot's units
+
+`adapt` forwards the demonstration through the frozen basis (no gradient) and solves one least-absolute-error
+fit for the coefficients (`config.eval.fit`, solver `config.calibration.solver`); `act` combines the basis
+outputs with each row's coefficients and un-normalises them where the model was trained on normalised actions.
+A baseline run (one head) acts without a skill. Images are uint8 frames at any resolution; they are resized to
+the model's as the training data were (data.pipeline.frames.resize_images).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mosvla_jax.data.batch import Batch
+from mosvla_jax.data.frame_set import FrameSet
+from mosvla_jax.data.loading import prompt_encoder
+from mosvla_jax.data.pipeline.frames import resize_images
+from mosvla_jax.data.pipeline.statistics import action_statistics, normalize_bounds_q99, unnormalize_bounds_q99
+from mosvla_jax.data.prompts import PromptEncoder
+from mosvla_jax.errors import InvalidInputError, UnknownDatasetError
+from mosvla_jax.policy.inputs import check_camera_images, check_demo_actions, check_instruction, check_instructions
+from mosvla_jax.policy.skill import Skill, check_action_statistics, statistics_record
+from mosvla_jax.policy.trained_run import TrainedRun, load_trained_run
+from mosvla_jax.skills import combine
+from mosvla_jax.skills.fits import FITS, fit_alpha, unexplained_share
+from mosvla_jax.training.calibration import evaluate_basis
+from mosvla_jax.training.config_checks import validate_config
+
+SkillLike = Skill | str | None  # a Skill, a training dataset's name (its table row), or None (the baseline)
+
+
+class PoorFitWarning(UserWarning):
+    """A demonstration lies poorly in the model's learned span: its fit leaves much of it unexplained."""
+
+
+def exact_chunks(count: int, largest: int) -> list[int]:
+    """Split `count` rows into forward batches without padding: full batches of `largest`, then the binary digits
+    of the rest, largest first (e.g. 500 of at most 512 -> [256, 128, 64, 32, 16, 4]). Every size is `largest` or a
+    power of two below it, so at most log2(largest) + 1 shapes are ever compiled."""
+    sizes = [largest] * (count // largest)
+    rest = count % largest
+    while rest:
+        top = 1 << (rest.bit_length() - 1)
+        sizes.append(top)
+        rest -= top
+    return sizes
+
+
+def padded_size(count: int, largest: int) -> int:
+    """The batch `count` (<= largest) rows are padded to for one forward: the next power of two, at most `largest`."""
+    return min(largest, 1 << max(count - 1, 0).bit_length())
+
+
+@dataclasses.dataclass
+class MoSVLAPolicy:
+    """A trained run (MoS-VLA or the single-head baseline) with its prompt encoder.
+
+    run: the restored checkpoint (config, basis forward, coefficient table, dataset statistics, model id);
+    encoder: the run's prompt tokeniser; forward_batch: the largest batch one forward takes (default
+    `config.eval.batch_size`); poor_fit_residual: `adapt` warns (PoorFitWarning) when a demonstration's relative
+    residual sum|y - G alpha| / sum|y| exceeds it (well-adapted one-shot fits of the make-run model: 0.15-0.3).
+    """
+
+    run: TrainedRun
+    encoder: PromptEncoder
+    forward_batch: int
+    poor_fit_residual: float = 0.5
+
+    @classmethod
+    def load(
+        cls,
+        workdir_or_checkpoint: str | Path,
+        *,
+        step: int | None = None,
+        data_dir: str | None = None,
+        tokenizer: str | Path | None = None,
+        forward_batch: int | None = None,
+    ) -> MoSVLAPolicy:
+        """Restore a run (its newest checkpoint that restores, or `<workdir>/checkpoints/<step>`).
+
+        Args:
+          data_dir / tokenizer: where the run's prompt tokenizer is when it is not where training read it
+            (`<data_dir>/tokenizer.model`, or the sentencepiece file `tokenizer`).
+        Raises:
+          CheckpointNotFoundError / CheckpointError when nothing restores; DataNotFoundError naming the tokenizer
+          path and these two arguments when it is missing; InvalidInputError when the stored config is invalid.
+        """
+        run = load_trained_run(workdir_or_checkpoint, step=step, data_dir=data_dir)
+        validate_config(run.config)
+        if tokenizer is not None:
+            run.config.data.tokenizer = str(tokenizer)
+        batch = int(forward_batch or run.config.eval.batch_size)
+        if batch < 1:
+            raise InvalidInputError(f"forward_batch must be positive, got {batch}")
+        return cls(run, prompt_encoder(run.config), batch)
+
+    # ------------------------------------------------------------------ what the model is
+    @property
+    def config(self) -> Any:
+        """The run's training config (ConfigDict)."""
+        return self.run.config
+
+    @property
+    def method(self) -> str:
+        """ "mos_vla" or "baseline"."""
+        return self.run.method
+
+    @property
+    def model_id(self) -> str:
+        """The checkpoint's fingerprint; every skill names the model it was fitted for."""
+        return self.run.model_id
+
+    @property
+    def datasets(self) -> list[str]:
+        """The training datasets, in the order of the coefficient table's rows."""
+        return self.run.datasets
+
+    @property
+    def coefficients(self) -> np.ndarray:
+        """The training coefficient table (D, k)."""
+        return self.run.coefficients
+
+    @property
+    def num_basis(self) -> int:
+        """k, the number of basis functions (1 for the baseline)."""
+        return int(self.run.coefficients.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        """d_a, the width of an action."""
+        return int(self.run.config.model.action_dim)
+
+    @property
+    def normalizes(self) -> bool:
+        """Whether the model was trained on BOUNDS_Q99-normalised actions (then `act` un-normalises)."""
+        return bool(self.run.config.data.normalize_actions)
+
+    # ------------------------------------------------------------------ the basis forward
+    def basis_outputs(self, images: Any, instructions: Sequence[str], exact: bool = True) -> np.ndarray:
+        """The basis functions at each (image, instruction): (N, k, d_a) float32 (in normalised units where the
+        model normalises). Takes images (N, H, W, 3) uint8 and N instructions.
+
+        `exact` forwards `exact_chunks` (no padding, for throughput); otherwise every batch of at most
+        forward_batch rows is one forward padded to `padded_size` (one call, for latency).
+        """
+        images = check_camera_images(images)
+        check_instructions(instructions)
+        if len(instructions) != len(images):
+            raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
+        return self._forward(resize_images(images, int(self.config.model.image_size)), list(instructions), exact)
+
+    def _forward(
+        self, pixels: np.ndarray, instructions: list[str], exact: bool, pad_to: int | None = None
+    ) -> np.ndarray:
+        count = len(pixels)
+        if pad_to is not None:
+            sizes = [min(pad_to, count - start) for start in range(0, count, pad_to)]
+        elif exact:
+            sizes = exact_chunks(count, self.forward_batch)
+        else:
+            sizes = [min(self.forward_batch, count - start) for start in range(0, count, self.forward_batch)]
+        prompts = sorted(set(instructions))
+        tokens, mask = self.encoder(prompts)
+        rows = np.array([prompts.index(i) for i in instructions])
+        outputs, start = [], 0
+        for size in sizes:
+            width = size if exact and pad_to is None else (pad_to or padded_size(size, self.forward_batch))
+            take = np.concatenate([np.arange(start, start + size), np.full(width - size, start)])
+            batch = Batch(
+                pixels[take],
+                tokens[rows[take]],
+                mask[rows[take]],
+                actions=np.zeros((width, self.action_dim), np.float32),  # not read by the basis forward
+                dataset_id=np.zeros(width, np.int32),
+            )
+            outputs.append(np.asarray(self.run.basis(batch), np.float32)[:size])
+            start += size
+        return np.concatenate(outputs)
+
+    def frame_basis(self, frames: FrameSet, indices: np.ndarray) -> np.ndarray:
+        """Basis outputs (len(indices), k, d_a) of frames already at the model's resolution and prompt length
+        (a dataset split held in memory), in batches of forward_batch."""
+        return evaluate_basis(self.run.basis, frames, np.asarray(indices), self.forward_batch)
+
+    # ------------------------------------------------------------------ adapting
+    def adapt(
+        self,
+        *,
+        images: Any,
+        instruction: str,
+        actions: Any,
+        statistics: str | dict | None = None,
+        fit: str | None = None,
+        solver: str | None = None,
+    ) -> Skill:
+        """Fit a skill to one demonstration: the frozen basis forwarded over its frames, one L1 fit.
+
+        Args:
+          images: (T, H, W, 3) uint8 frames as the camera gave them, T >= 1; instruction: the demonstrated task;
+          actions: (T, d_a) the actions taken, in the robot's own convention and units;
+          statistics: only for a model trained on normalised actions: the action statistics to normalise the
+            demonstration with (a training dataset's name, or a dict with q01, q99, min, max, mask); default:
+            the demonstration's own;
+          fit / solver: override `config.eval.fit` (skills.fits.FITS) and `config.calibration.solver`.
+        Returns:
+          The Skill (coefficients (k,) and diagnostics); warns with PoorFitWarning when its relative residual
+          exceeds poor_fit_residual.
+        Raises:
+          InvalidInputError for a baseline run, an empty or mismatched demonstration, a wrong image shape or
+          dtype, actions of the wrong width, NaN / inf actions, or statistics on a model that does not normalise.
+        """
+        if self.method != "mos_vla":
+            raise InvalidInputError(
+                f"this is a {self.method} run: one head and no coefficients to adapt; call act() without a skill"
+            )
+        images = check_camera_images(images)
+        instruction = check_instruction(instruction)
+        actions = check_demo_actions(actions, len(images), self.action_dim)
+        fit = fit or str(self.config.eval.fit)
+        if fit not in FITS:
+            raise InvalidInputError(f"unknown fit {fit!r}; choose one of {FITS}")
+        solver = solver or str(self.config.calibration.solver)
+        record, targets = self._normalised_targets(actions, statistics)
+
+        start = time.perf_counter()
+        basis = self.basis_outputs(images, [instruction] * len(images), exact=True)
+        forward_s = time.perf_counter() - start
+        mask = np.ones(len(images), bool)
+        start = time.perf_counter()
+        alpha, residual = fit_alpha(
+            basis, targets, mask, fit, self.coefficients, float(self.config.eval.prior_weight), solver
+        )
+        solve_s = time.perf_counter() - start
+        skill = Skill(
+            model_id=self.model_id,
+            coefficients=alpha,
+            instruction=instruction,
+            source="demonstration",
+            fit=fit,
+            solver=solver,
+            samples=len(images),
+            relative_residual=residual,
+            unexplained=unexplained_share(basis, targets, mask, alpha),
+            forward_s=forward_s,
+            solve_s=solve_s,
+            action_statistics=record,
+        )
+        if residual > self.poor_fit_residual:
+            warnings.warn(
+                PoorFitWarning(
+                    f"the demonstration of {instruction!r} lies poorly in the learned span: the fit leaves "
+                    f"{residual:.0%} of sum|action| unexplained (above {self.poor_fit_residual:.0%}); check that the "
+                    "actions are in the robot's convention and match the frames, or give a longer demonstration"
+                ),
+                stacklevel=2,
+            )
+        return skill
+
+    def _normalised_targets(self, actions: np.ndarray, statistics: str | dict | None) -> tuple[dict | None, np.ndarray]:
+        if not self.normalizes:
+            if statistics is not None:
+                raise InvalidInputError(
+                    "this model was trained on actions in the robots' own units (data.normalize_actions is off): "
+                    "adapt without statistics"
+                )
+            return None, actions
+        if statistics is None:
+            stats = action_statistics(actions, 1)
+        elif isinstance(statistics, str):
+            stats = self._dataset_statistics(statistics)
+        else:
+            stats = statistics
+        record = statistics_record(stats)
+        check_action_statistics(record, self.action_dim)
+        return record, np.asarray(normalize_bounds_q99(actions, record, np.asarray(record["mask"])), np.float32)
+
+    def _dataset_statistics(self, name: str) -> dict:
+        self._check_dataset(name)
+        if name not in self.run.statistics:
+            raise InvalidInputError(f"the checkpoint holds no action statistics of {name!r}; pass them as a dict")
+        return self.run.statistics[name]["action"]
+
+    def _check_dataset(self, name: str) -> None:
+        if name not in self.datasets:
+            raise UnknownDatasetError(
+                f"{name!r} is not one of this model's training datasets {self.datasets}; adapt to a new setting "
+                "with adapt(images=..., instruction=..., actions=...)"
+            )
+
+    # ------------------------------------------------------------------ skills
+    def dataset_skill(self, name: str) -> Skill:
+        """The skill of training dataset `name`: its row of the coefficient table (and its statistics)."""
+        self._check_dataset(name)
+        record = statistics_record(self._dataset_statistics(name)) if self.normalizes else None
+        row = self.coefficients[self.datasets.index(name)]
+        return Skill(
+            model_id=self.model_id,
+            coefficients=np.asarray(row, np.float32),
+            source=f"dataset:{name}",
+            action_statistics=record,
+        )
+
+    def load_skill(self, path: str | Path) -> Skill:
+        """Read a skill file and check that it belongs to this model (InvalidInputError otherwise)."""
+        skill = Skill.load(path)
+        self.check_skill(skill, repr(str(path)))
+        return skill
+
+    def check_skill(self, skill: Skill, where: str = "the skill") -> None:
+        """Raise InvalidInputError unless `skill` was fitted for this model (same model id and k)."""
+        if skill.model_id != self.model_id:
+            raise InvalidInputError(
+                f"{where} was fitted for model {skill.model_id}, but this policy is model {self.model_id} "
+                f"(step {self.run.step}); adapt again with this model"
+            )
+        if len(skill.coefficients) != self.num_basis:
+            raise InvalidInputError(
+                f"{where} has {len(skill.coefficients)} coefficients; this model has k={self.num_basis}"
+            )
+
+    def _resolve(self, skill: SkillLike) -> Skill:
+        if isinstance(skill, Skill):
+            self.check_skill(skill)
+            return skill
+        if isinstance(skill, str):
+            return self.dataset_skill(skill)
+        if skill is not None:
+            raise InvalidInputError(
+                f"a skill must be a Skill, a training dataset's name or None, got {type(skill).__name__}"
+            )
+        if self.method == "mos_vla":
+            raise InvalidInputError(
+                "MoS-VLA acts with a skill: adapt(images=..., instruction=..., actions=...) from a demonstration, "
+                f"or pass a training dataset's name ({self.datasets})"
+            )
+        if self.normalizes and len(self.datasets) > 1:
+            raise InvalidInputError(
+                f"the baseline was trained on normalised actions of {self.datasets}: pass the name of the dataset "
+                "whose units to act in"
+            )
+        if self.normalizes:
+            return self.dataset_skill(self.datasets[0])
+        return Skill(model_id=self.model_id, coefficients=np.ones(self.num_basis, np.float32), source="baseline")
+
+    # ------------------------------------------------------------------ acting
+    def act(
+        self, images: Any, instructions: Sequence[str], skill: SkillLike | Sequence[SkillLike] = None
+    ) -> np.ndarray:
+        """Actions (B, d_a) float32 in the robot's units for images (B, H, W, 3) uint8 and B instructions.
+
+        skill: one for every row, or a sequence of B (each row acts with its own): a Skill of this model, a
+        training dataset's name, or None for the baseline. One forward, padded to a power of two (jitted once per
+        padded shape).
+        """
+        images = check_camera_images(images)
+        check_instructions(instructions)
+        if len(instructions) != len(images):
+            raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
+        per_row: list[Any] = list(skill) if isinstance(skill, list | tuple) else [skill] * len(images)
+        if len(per_row) != len(images):
+            raise InvalidInputError(f"got {len(images)} images but {len(per_row)} skills; pass one or one per image")
+        resolved = [self._resolve(s) for s in per_row]
+        coefficients = np.stack([s.coefficients for s in resolved])
+        return self.act_with_coefficients(
+            images, list(instructions), coefficients, [s.action_statistics for s in resolved]
+        )
+
+    def act_with_coefficients(
+        self,
+        images: np.ndarray,
+        instructions: list[str],
+        coefficients: np.ndarray,
+        statistics: Sequence[dict | None] | None = None,
+        pad_to: int | None = None,
+    ) -> np.ndarray:
+        """alpha_b . g(s_b), un-normalised with statistics[b] where given: (B, d_a) float32.
+
+        Takes checked images (B, H, W, 3) uint8, B instructions and coefficients (B, k). pad_to: forward in
+        batches padded to exactly this size (a rollout whose batch shrinks as episodes end keeps one shape).
+        """
+        pixels = resize_images(np.asarray(images), int(self.config.model.image_size))
+        basis = self._forward(pixels, instructions, exact=False, pad_to=pad_to)
+        actions = np.asarray(combine(np.asarray(coefficients, np.float32), basis), np.float32)
+        for row, stats in enumerate(statistics or []):
+            if stats is not None:
+                actions[row] = unnormalize_bounds_q99(actions[row], stats, np.asarray(stats["mask"], bool))
+        return actions
