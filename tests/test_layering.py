@@ -1,5 +1,6 @@
 """The package's layers import downwards only: the data pipeline knows nothing of the consumers that hold its
-frames in memory, of training or of evaluation; models/ and skills/ know nothing of data/ or training/."""
+frames in memory, of training or of evaluation; models/ and skills/ know nothing of data/ or training/;
+evaluation reaches trained runs only through policy/."""
 
 from __future__ import annotations
 
@@ -25,6 +26,23 @@ ALLOWED = {
     "mosvla_jax.data.oxe": ("mosvla_jax.data.oxe", "mosvla_jax.data.tf_setup", "mosvla_jax.errors"),
     "mosvla_jax.skills": ("mosvla_jax.skills", "mosvla_jax.errors"),
     "mosvla_jax.data.batch": (),
+    # a trained run as a policy: the only door from evaluation (and users) to checkpoints and the basis forward
+    "mosvla_jax.policy": (
+        "mosvla_jax.policy",
+        "mosvla_jax.data",
+        "mosvla_jax.models",
+        "mosvla_jax.skills",
+        "mosvla_jax.training",
+        "mosvla_jax.errors",
+    ),
+    # evaluation acts through mosvla_jax.policy and never reaches into training/ or models/
+    "mosvla_jax.evaluation": (
+        "mosvla_jax.evaluation",
+        "mosvla_jax.policy",
+        "mosvla_jax.data",
+        "mosvla_jax.skills",
+        "mosvla_jax.errors",
+    ),
 }
 # models/ is used by training and conversion; only its command-line entry point reads a run config
 MODELS_ALLOWED = ("mosvla_jax.models", "mosvla_jax.errors")

@@ -148,18 +148,22 @@ class MoSVLAPolicy:
         return bool(self.run.config.data.normalize_actions)
 
     # ------------------------------------------------------------------ the basis forward
-    def basis_outputs(self, images: Any, instructions: Sequence[str], exact: bool = True) -> np.ndarray:
+    def basis_outputs(
+        self, images: Any, instructions: Sequence[str], exact: bool = True, pad_to: int | None = None
+    ) -> np.ndarray:
         """The basis functions at each (image, instruction): (N, k, d_a) float32 (in normalised units where the
         model normalises). Takes images (N, H, W, 3) uint8 and N instructions.
 
         `exact` forwards `exact_chunks` (no padding, for throughput); otherwise every batch of at most
-        forward_batch rows is one forward padded to `padded_size` (one call, for latency).
+        forward_batch rows is one forward padded to `padded_size` (one call, for latency); `pad_to` forwards
+        batches of exactly that many rows (the last one padded).
         """
         images = check_camera_images(images)
         check_instructions(instructions)
         if len(instructions) != len(images):
             raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
-        return self._forward(resize_images(images, int(self.config.model.image_size)), list(instructions), exact)
+        pixels = resize_images(images, int(self.config.model.image_size))
+        return self._forward(pixels, list(instructions), exact, pad_to)
 
     def _forward(
         self, pixels: np.ndarray, instructions: list[str], exact: bool, pad_to: int | None = None

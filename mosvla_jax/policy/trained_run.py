@@ -15,7 +15,7 @@ from ml_collections import ConfigDict
 from mosvla_jax.data.batch import Batch
 from mosvla_jax.errors import CheckpointError
 from mosvla_jax.training import checkpoints
-from mosvla_jax.training.state import abstract_train_state
+from mosvla_jax.training.state import abstract_train_state, create_train_state
 from mosvla_jax.training.step import make_basis_fn
 
 
@@ -101,6 +101,26 @@ def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str
         basis=lambda batch: basis_fn(state, batch),
         statistics=dict(meta.get("dataset_statistics") or {}),
         model_id=model_fingerprint(meta, coefficients, state),
+    )
+
+
+def untrained_run(config: ConfigDict, datasets: list[str]) -> TrainedRun:
+    """A run that was never trained: the model initialised from `config.seed` and a coefficient table (D, k) drawn
+    around 1/k, for timings (whose cost does not depend on the weights) and for exploring the API without a run.
+    Its model_id is the fingerprint of that initial state, step 0."""
+    state = create_train_state(config)
+    k = int(config.model.head.num_basis)
+    rng = np.random.default_rng([int(config.seed), 5])
+    coefficients = (1.0 / k + 0.1 * rng.standard_normal((len(datasets), k))).astype(np.float32)
+    basis_fn = make_basis_fn(state.graphdef)
+    meta = {"config": config.to_json(), "step": 0, "datasets": list(datasets)}
+    return TrainedRun(
+        config=config,
+        step=0,
+        datasets=list(datasets),
+        coefficients=coefficients,
+        basis=lambda batch: basis_fn(state.state, batch),
+        model_id=model_fingerprint(meta, coefficients, state.state),
     )
 
 
