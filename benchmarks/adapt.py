@@ -52,22 +52,39 @@ def demonstration(policy, steps: int) -> tuple[np.ndarray, str, np.ndarray]:
     return frames.images[rows], frames.instructions[frames.prompt_ids[0]], frames.actions[rows]
 
 
-def time_demo(policy, steps: int, repeats: int) -> dict[str, float]:
-    """The five figures of one demonstration length (seconds, medians over `repeats`)."""
-    images, instruction, actions = demonstration(policy, steps)
-    instructions = [instruction] * steps
-    skill = policy.adapt(images=images, instruction=instruction, actions=actions)  # compiles every chunk shape
-    policy.basis_outputs(images, instructions, pad_to=steps)  # compiles the batch of exactly `steps`
-    policy.act(images[:1], [instruction], skill)  # compiles the batch of one
+def time_adapt(policy, images, instruction, actions, repeats: int, solver: str | None) -> tuple[list, list[float]]:
+    """`repeats` adapt calls after one that compiles: (skills, wall seconds of each call)."""
+    policy.adapt(images=images, instruction=instruction, actions=actions, solver=solver)
     skills, walls = [], []
     for _ in range(repeats):
         start = time.perf_counter()
-        skills.append(policy.adapt(images=images, instruction=instruction, actions=actions))
+        skills.append(policy.adapt(images=images, instruction=instruction, actions=actions, solver=solver))
         walls.append(time.perf_counter() - start)
+    return skills, walls
+
+
+def time_demo(policy, steps: int, repeats: int, solvers: list[str]) -> dict:
+    """The five figures of one demonstration length (seconds, medians over `repeats`) with the run's solver, and
+    under "solvers" the solve and adapt times with each of `solvers`."""
+    images, instruction, actions = demonstration(policy, steps)
+    instructions = [instruction] * steps
+    skill = policy.adapt(images=images, instruction=instruction, actions=actions)
+    policy.basis_outputs(images, instructions, pad_to=steps)  # compiles the batch of exactly `steps`
+    policy.act(images[:1], [instruction], skill)  # compiles the batch of one
+    skills, walls = time_adapt(policy, images, instruction, actions, repeats, None)
     batched = median_seconds(lambda: policy.basis_outputs(images, instructions, pad_to=steps), repeats)
     one_by_one = median_seconds(
         lambda: [policy.act(images[t : t + 1], [instruction], skill) for t in range(steps)], max(1, repeats // 2)
     )
+    others = {}
+    for solver in solvers:
+        theirs, their_walls = time_adapt(policy, images, instruction, actions, repeats, solver)
+        others[solver] = {
+            "solve_s": float(np.median([s.solve_s for s in theirs])),
+            "adapt_s": float(np.median(their_walls)),
+            "adapt_over_batched_forward": float(np.median(their_walls)) / batched,
+            "relative_residual": float(theirs[0].relative_residual),
+        }
     return {
         "forward_s": float(np.median([s.forward_s for s in skills])),
         "solve_s": float(np.median([s.solve_s for s in skills])),
@@ -76,6 +93,7 @@ def time_demo(policy, steps: int, repeats: int) -> dict[str, float]:
         "one_by_one_s": one_by_one,
         "adapt_over_batched_forward": float(np.median(walls)) / batched,
         "relative_residual": float(skills[0].relative_residual),
+        "solvers": others,
     }
 
 
@@ -109,12 +127,13 @@ def main() -> None:
     parser.add_argument("--data_dir", default="data/generated", help="the generated labs (for --model tiny/small)")
     parser.add_argument("--steps", default="50,150,500", help="comma-separated demonstration lengths")
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--solvers", default="irls", help="other LAD solvers to time adapt with (comma-separated)")
     parser.add_argument("--output", default=None, help="default: benchmarks/results/adapt.json (adapt_<model>.json)")
     args = parser.parse_args()
     policy, described = load_policy(args)
     demos = {}
     for steps in tqdm(comma_separated(args.steps, int), desc="adapt", unit="demo"):
-        demos[str(steps)] = time_demo(policy, steps, args.repeats)
+        demos[str(steps)] = time_demo(policy, steps, args.repeats, comma_separated(args.solvers))
     print(
         f"\n{described}: k={policy.num_basis}, fit {policy.config.eval.fit}, solver {policy.config.calibration.solver}"
     )
@@ -127,6 +146,16 @@ def main() -> None:
             f"| {steps} | {r['forward_s']:.4f} | {r['solve_s']:.4f} | {r['adapt_s']:.4f} | "
             f"{r['batched_forward_s']:.4f} | {r['adapt_over_batched_forward']:.2f}x | {r['one_by_one_s']:.3f} |"
         )
+    for solver in comma_separated(args.solvers):
+        print(f"\nwith solver {solver}:")
+        print("| steps | solve (s) | adapt (s) | adapt / forward | relative residual (run's solver) |")
+        print("|---:|---:|---:|---:|---:|")
+        for steps, r in demos.items():
+            o = r["solvers"][solver]
+            print(
+                f"| {steps} | {o['solve_s']:.4f} | {o['adapt_s']:.4f} | {o['adapt_over_batched_forward']:.2f}x | "
+                f"{o['relative_residual']:.4f} ({r['relative_residual']:.4f}) |"
+            )
     met = all(r["adapt_over_batched_forward"] <= TARGET for r in demos.values())
     print(f"\ntarget adapt <= {TARGET} x one batched forward: {'met' if met else 'NOT met'}")
     result = {

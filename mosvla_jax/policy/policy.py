@@ -45,22 +45,20 @@ class PoorFitWarning(UserWarning):
     """A demonstration lies poorly in the model's learned span: its fit leaves much of it unexplained."""
 
 
-def exact_chunks(count: int, largest: int) -> list[int]:
-    """Split `count` rows into forward batches without padding: full batches of `largest`, then the binary digits
-    of the rest, largest first (e.g. 500 of at most 512 -> [256, 128, 64, 32, 16, 4]). Every size is `largest` or a
-    power of two below it, so at most log2(largest) + 1 shapes are ever compiled."""
-    sizes = [largest] * (count // largest)
+def bucket(count: int, largest: int) -> int:
+    """The batch `count` rows are padded to for one forward, at most `largest`: below 32 rows none, then the next
+    multiple of 1/16 of count's power of two (50 -> 50, 150 -> 152, 500 -> 512). Padding adds at most 1/16 to a
+    forward, and a model compiles at most 16 shapes per doubling of the batch past 32."""
+    step = 1 << max(count.bit_length() - 5, 0)
+    return min(largest, -(-count // step) * step)
+
+
+def forward_batches(count: int, largest: int) -> list[tuple[int, int]]:
+    """(rows, padded batch) of each forward over `count` rows: full batches of `largest`, then the rest padded to
+    its `bucket`."""
+    full = [(largest, largest)] * (count // largest)
     rest = count % largest
-    while rest:
-        top = 1 << (rest.bit_length() - 1)
-        sizes.append(top)
-        rest -= top
-    return sizes
-
-
-def padded_size(count: int, largest: int) -> int:
-    """The batch `count` (<= largest) rows are padded to for one forward: the next power of two, at most `largest`."""
-    return min(largest, 1 << max(count - 1, 0).bit_length())
+    return full + ([(rest, bucket(rest, largest))] if rest else [])
 
 
 @dataclasses.dataclass
@@ -148,39 +146,31 @@ class MoSVLAPolicy:
         return bool(self.run.config.data.normalize_actions)
 
     # ------------------------------------------------------------------ the basis forward
-    def basis_outputs(
-        self, images: Any, instructions: Sequence[str], exact: bool = True, pad_to: int | None = None
-    ) -> np.ndarray:
+    def basis_outputs(self, images: Any, instructions: Sequence[str], pad_to: int | None = None) -> np.ndarray:
         """The basis functions at each (image, instruction): (N, k, d_a) float32 (in normalised units where the
         model normalises). Takes images (N, H, W, 3) uint8 and N instructions.
 
-        `exact` forwards `exact_chunks` (no padding, for throughput); otherwise every batch of at most
-        forward_batch rows is one forward padded to `padded_size` (one call, for latency); `pad_to` forwards
-        batches of exactly that many rows (the last one padded).
+        Rows are forwarded in `forward_batches` of at most forward_batch (one call when N fits); `pad_to` forwards
+        batches of exactly that many rows instead (the last one padded).
         """
         images = check_camera_images(images)
         check_instructions(instructions)
         if len(instructions) != len(images):
             raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
         pixels = resize_images(images, int(self.config.model.image_size))
-        return self._forward(pixels, list(instructions), exact, pad_to)
+        return self._forward(pixels, list(instructions), pad_to)
 
-    def _forward(
-        self, pixels: np.ndarray, instructions: list[str], exact: bool, pad_to: int | None = None
-    ) -> np.ndarray:
+    def _forward(self, pixels: np.ndarray, instructions: list[str], pad_to: int | None = None) -> np.ndarray:
         count = len(pixels)
-        if pad_to is not None:
-            sizes = [min(pad_to, count - start) for start in range(0, count, pad_to)]
-        elif exact:
-            sizes = exact_chunks(count, self.forward_batch)
+        if pad_to is None:
+            batches = forward_batches(count, self.forward_batch)
         else:
-            sizes = [min(self.forward_batch, count - start) for start in range(0, count, self.forward_batch)]
+            batches = [(min(pad_to, count - start), pad_to) for start in range(0, count, pad_to)]
         prompts = sorted(set(instructions))
         tokens, mask = self.encoder(prompts)
         rows = np.array([prompts.index(i) for i in instructions])
         outputs, start = [], 0
-        for size in sizes:
-            width = size if exact and pad_to is None else (pad_to or padded_size(size, self.forward_batch))
+        for size, width in batches:
             take = np.concatenate([np.arange(start, start + size), np.full(width - size, start)])
             batch = Batch(
                 pixels[take],
@@ -239,7 +229,7 @@ class MoSVLAPolicy:
         record, targets = self._normalised_targets(actions, statistics)
 
         start = time.perf_counter()
-        basis = self.basis_outputs(images, [instruction] * len(images), exact=True)
+        basis = self.basis_outputs(images, [instruction] * len(images))
         forward_s = time.perf_counter() - start
         mask = np.ones(len(images), bool)
         start = time.perf_counter()
@@ -365,8 +355,8 @@ class MoSVLAPolicy:
         """Actions (B, d_a) float32 in the robot's units for images (B, H, W, 3) uint8 and B instructions.
 
         skill: one for every row, or a sequence of B (each row acts with its own): a Skill of this model, a
-        training dataset's name, or None for the baseline. One forward, padded to a power of two (jitted once per
-        padded shape).
+        training dataset's name, or None for the baseline. One forward when B <= forward_batch, padded to its
+        `bucket` (jitted once per padded shape).
         """
         images = check_camera_images(images)
         check_instructions(instructions)
@@ -395,7 +385,7 @@ class MoSVLAPolicy:
         batches padded to exactly this size (a rollout whose batch shrinks as episodes end keeps one shape).
         """
         pixels = resize_images(np.asarray(images), int(self.config.model.image_size))
-        basis = self._forward(pixels, instructions, exact=False, pad_to=pad_to)
+        basis = self._forward(pixels, instructions, pad_to)
         actions = np.asarray(combine(np.asarray(coefficients, np.float32), basis), np.float32)
         for row, stats in enumerate(statistics or []):
             if stats is not None:

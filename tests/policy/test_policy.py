@@ -18,7 +18,7 @@ from mosvla_jax.data.loading import load_split
 from mosvla_jax.data.pipeline.statistics import unnormalize_bounds_q99
 from mosvla_jax.data.samples import one_shot_indices
 from mosvla_jax.errors import InvalidInputError, UnknownDatasetError
-from mosvla_jax.policy.policy import exact_chunks, padded_size
+from mosvla_jax.policy.policy import bucket, forward_batches
 from mosvla_jax.skills import combine
 from mosvla_jax.skills.fits import fit_alpha
 
@@ -233,24 +233,27 @@ def test_bad_act_inputs_get_one_clear_error(policies, demo):
 
 
 @given(st.integers(1, 5000), st.sampled_from([1, 8, 64, 128, 512, 100]))
-def test_exact_chunks_cover_the_rows_with_few_shapes(count, largest):
-    sizes = exact_chunks(count, largest)
-    assert sum(sizes) == count
-    assert all(s == largest or (s < largest and s & (s - 1) == 0) for s in sizes)
-    assert sizes == sorted(sizes, reverse=True)
-    assert len(set(sizes)) <= largest.bit_length() + 1
-    small = min(count, largest)
-    assert small <= padded_size(small, largest) <= largest
-    assert padded_size(small, largest) < 2 * small or padded_size(small, largest) == 1
+def test_forward_batches_cover_the_rows_with_little_padding(count, largest):
+    batches = forward_batches(count, largest)
+    assert sum(rows for rows, _ in batches) == count
+    assert all(rows <= padded <= largest for rows, padded in batches)
+    assert all(rows == largest for rows, _ in batches[:-1])
+    rows, padded = batches[-1]
+    assert padded - rows <= rows // 16  # at most a sixteenth is padding
+    assert bucket(padded, largest) == padded  # a bucket is its own bucket: the shapes are few and fixed
 
 
-def test_chunked_forward_matches_one_batch(policies, demo):
+def test_bucket_shapes_are_few():
+    shapes = {bucket(n, 512) for n in range(1, 513)}
+    assert len(shapes) <= 31 + 16 * 4 + 1  # 1 .. 31, then 16 per doubling up to 512
+
+
+def test_batched_forward_matches_one_batch(policies, demo):
     policy = policies["mos_vla"]
     images, instruction, *_ = demo
     count = min(len(images), 23)
-    small = MoSVLAPolicy(policy.run, policy.encoder, forward_batch=8)  # 23 rows: 8 + 8 + 4 + 2 + 1
-    exact = small.basis_outputs(images[:count], [instruction] * count, exact=True)
-    padded = small.basis_outputs(images[:count], [instruction] * count, exact=False)
+    small = MoSVLAPolicy(policy.run, policy.encoder, forward_batch=8)  # 23 rows: 8 + 8 + 7 padded to 8
     whole = policy.basis_outputs(images[:count], [instruction] * count)
-    np.testing.assert_allclose(exact, whole, atol=1e-5)
+    np.testing.assert_allclose(small.basis_outputs(images[:count], [instruction] * count), whole, atol=1e-5)
+    padded = policy.basis_outputs(images[:count], [instruction] * count, pad_to=16)  # 16 + 7 padded to 16
     np.testing.assert_allclose(padded, whole, atol=1e-5)
