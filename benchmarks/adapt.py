@@ -52,48 +52,50 @@ def demonstration(policy, steps: int) -> tuple[np.ndarray, str, np.ndarray]:
     return frames.images[rows], frames.instructions[frames.prompt_ids[0]], frames.actions[rows]
 
 
-def time_adapt(policy, images, instruction, actions, repeats: int, solver: str | None) -> tuple[list, list[float]]:
-    """`repeats` adapt calls after one that compiles: (skills, wall seconds of each call)."""
-    policy.adapt(images=images, instruction=instruction, actions=actions, solver=solver)
-    skills, walls = [], []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        skills.append(policy.adapt(images=images, instruction=instruction, actions=actions, solver=solver))
-        walls.append(time.perf_counter() - start)
-    return skills, walls
-
-
 def time_demo(policy, steps: int, repeats: int, solvers: list[str]) -> dict:
     """The five figures of one demonstration length (seconds, medians over `repeats`) with the run's solver, and
-    under "solvers" the solve and adapt times with each of `solvers`."""
+    under "solvers" the solve and adapt times with each of `solvers`.
+
+    The measurements are interleaved (one batched forward, one adapt per solver, in turn, `repeats` times), so a
+    drift of the machine's speed during the run reaches every figure alike.
+    """
     images, instruction, actions = demonstration(policy, steps)
     instructions = [instruction] * steps
-    skill = policy.adapt(images=images, instruction=instruction, actions=actions)
+    chosen = [None, *solvers]  # None: the run's solver
+    for solver in chosen:  # compiles the demonstration's forward shape and each jitted solver
+        skill = policy.adapt(images=images, instruction=instruction, actions=actions, solver=solver)
     policy.basis_outputs(images, instructions, pad_to=steps)  # compiles the batch of exactly `steps`
     policy.act(images[:1], [instruction], skill)  # compiles the batch of one
-    skills, walls = time_adapt(policy, images, instruction, actions, repeats, None)
-    batched = median_seconds(lambda: policy.basis_outputs(images, instructions, pad_to=steps), repeats)
+    batched, walls = [], {solver: [] for solver in chosen}
+    skills: dict = {solver: [] for solver in chosen}
+    for _ in range(repeats):
+        start = time.perf_counter()
+        policy.basis_outputs(images, instructions, pad_to=steps)
+        batched.append(time.perf_counter() - start)
+        for solver in chosen:
+            start = time.perf_counter()
+            skills[solver].append(policy.adapt(images=images, instruction=instruction, actions=actions, solver=solver))
+            walls[solver].append(time.perf_counter() - start)
+    forward = float(np.median(batched))
     one_by_one = median_seconds(
         lambda: [policy.act(images[t : t + 1], [instruction], skill) for t in range(steps)], max(1, repeats // 2)
     )
-    others = {}
-    for solver in solvers:
-        theirs, their_walls = time_adapt(policy, images, instruction, actions, repeats, solver)
-        others[solver] = {
-            "solve_s": float(np.median([s.solve_s for s in theirs])),
-            "adapt_s": float(np.median(their_walls)),
-            "adapt_over_batched_forward": float(np.median(their_walls)) / batched,
-            "relative_residual": float(theirs[0].relative_residual),
+
+    def figures(solver: str | None) -> dict[str, float]:
+        wall = float(np.median(walls[solver]))
+        return {
+            "forward_s": float(np.median([s.forward_s for s in skills[solver]])),
+            "solve_s": float(np.median([s.solve_s for s in skills[solver]])),
+            "adapt_s": wall,
+            "adapt_over_batched_forward": wall / forward,
+            "relative_residual": float(skills[solver][0].relative_residual),
         }
+
     return {
-        "forward_s": float(np.median([s.forward_s for s in skills])),
-        "solve_s": float(np.median([s.solve_s for s in skills])),
-        "adapt_s": float(np.median(walls)),
-        "batched_forward_s": batched,
+        **figures(None),
+        "batched_forward_s": forward,
         "one_by_one_s": one_by_one,
-        "adapt_over_batched_forward": float(np.median(walls)) / batched,
-        "relative_residual": float(skills[0].relative_residual),
-        "solvers": others,
+        "solvers": {solver: figures(solver) for solver in solvers},
     }
 
 

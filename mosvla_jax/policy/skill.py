@@ -120,6 +120,9 @@ def check_action_statistics(statistics: Any, action_dim: int, where: str = "acti
 def statistics_record(statistics: dict[str, Any]) -> dict[str, list]:
     """The STATISTICS_KEYS of OpenVLA-format action statistics as JSON lists (mask: bools; the others floats;
     a missing mask means all dimensions but the last, the gripper, as the data pipeline normalises)."""
+    missing = [key for key in STATISTICS_KEYS[:4] if key not in statistics]
+    if missing:
+        raise InvalidInputError(f"action statistics lack {missing}; pass q01, q99, min, max (and mask) per dimension")
     q01 = np.asarray(statistics["q01"], np.float32)
     mask = statistics.get("mask", [True] * (len(q01) - 1) + [False])
     record: dict[str, list] = {

@@ -189,6 +189,8 @@ def test_a_normalising_model_adapts_and_acts_in_robot_units(policies, demo):
         assert named.action_statistics["q99"] == pytest.approx(
             policy.run.statistics[policy.datasets[0]]["action"]["q99"]
         )
+        with pytest.raises(InvalidInputError, match=r"lack \['q99'"):
+            normalising.adapt(images=images, instruction=instruction, actions=actions, statistics={"q01": [0] * 7})
     finally:
         normalising.run.config.data.normalize_actions = False
     with pytest.raises(InvalidInputError, match="adapt without statistics"):
