@@ -11,13 +11,18 @@ A fit is one of FITS:
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from typing import Any
 
+import jax
 import numpy as np
 
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.skills.combine import combine
-from mosvla_jax.skills.solvers import affine_span, solve_coefficients
+from mosvla_jax.skills.solvers import SolveResult, affine_span, solve_coefficients
+from mosvla_jax.skills.solvers.regularised import check_regularisation_values
+from mosvla_jax.skills.solvers.validation import check_values
 
 FITS = ("lad", "lad_prior", "lad_span", "lad_span_prior", "lstsq")
 
@@ -50,8 +55,27 @@ def fit_alpha(
         args.update(span=affine_span(table))
     if args["solver"] in JITTED_SOLVERS:  # masked padding rows to a power of two: a few shapes, a few compiles
         basis, targets, mask = _pad_rows(basis, targets, mask)
-    result = solve_coefficients(basis[None], targets[None], mask[None], **args)
+        check_values(basis[None], targets[None], mask[None])  # what the traced solve cannot check
+        check_regularisation_values(args.get("prior"), args.get("span"))
+        solve = compiled_solve(args["solver"], float(args.get("prior_weight", 0.0)))
+        result = solve(basis[None], targets[None], mask[None], args.get("prior"), args.get("span"))
+    else:
+        result = solve_coefficients(basis[None], targets[None], mask[None], **args)
     return np.asarray(result.coefficients[0], np.float32), float(result.relative_residual[0])
+
+
+@functools.cache
+def compiled_solve(solver: str, prior_weight: float) -> Callable[..., SolveResult]:
+    """jax.jit(solve_coefficients) for a jitted solver (JITTED_SOLVERS) and prior weight: (basis, targets, mask,
+    prior or None, span or None) -> SolveResult, compiled once per input shape. One compiled call instead of the
+    solver's operations dispatched one by one, which cost more than the solve itself on a short demonstration."""
+
+    def solve(basis: Any, targets: Any, mask: Any, prior: Any, span: Any) -> SolveResult:
+        return solve_coefficients(
+            basis, targets, mask, solver=solver, prior=prior, prior_weight=prior_weight, span=span, check=False
+        )
+
+    return jax.jit(solve)
 
 
 def unexplained_share(basis: np.ndarray, targets: np.ndarray, mask: np.ndarray, alpha: np.ndarray) -> float:
