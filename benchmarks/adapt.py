@@ -43,23 +43,28 @@ def median_seconds(work: Callable[[], object], repeats: int) -> float:
     return float(np.median(times))
 
 
-def demonstration(policy, steps: int) -> tuple[np.ndarray, str, np.ndarray]:
-    """`steps` consecutive training frames of LAB: images (steps, S, S, 3) uint8, instruction, actions (steps, 7)."""
+def lab_frames(policy):
+    """LAB's training split held in memory at the policy's resolution (a FrameSet), read once per run."""
     from mosvla_jax.data.loading import load_split
 
-    frames = load_split(policy.config, [LAB], "train")[0]
+    return load_split(policy.config, [LAB], "train")[0]
+
+
+def demonstration(frames, steps: int) -> tuple[np.ndarray, str, np.ndarray]:
+    """`steps` consecutive frames of `frames` (lab_frames): images (steps, S, S, 3) uint8, instruction, actions
+    (steps, 7)."""
     rows = np.arange(steps) % len(frames)
     return frames.images[rows], frames.instructions[frames.prompt_ids[0]], frames.actions[rows]
 
 
-def time_demo(policy, steps: int, repeats: int, solvers: list[str]) -> dict:
+def time_demo(policy, frames, steps: int, repeats: int, solvers: list[str]) -> dict:
     """The five figures of one demonstration length (seconds, medians over `repeats`) with the run's solver, and
     under "solvers" the solve and adapt times with each of `solvers`.
 
     The measurements are interleaved (one batched forward, one adapt per solver, in turn, `repeats` times), so a
     drift of the machine's speed during the run reaches every figure alike.
     """
-    images, instruction, actions = demonstration(policy, steps)
+    images, instruction, actions = demonstration(frames, steps)
     instructions = [instruction] * steps
     chosen = [None, *solvers]  # None: the run's solver
     for solver in chosen:  # compiles the demonstration's forward shape and each jitted solver
@@ -133,9 +138,9 @@ def main() -> None:
     parser.add_argument("--output", default=None, help="default: benchmarks/results/adapt.json (adapt_<model>.json)")
     args = parser.parse_args()
     policy, described = load_policy(args)
-    demos = {}
+    frames, demos = lab_frames(policy), {}
     for steps in tqdm(comma_separated(args.steps, int), desc="adapt", unit="demo"):
-        demos[str(steps)] = time_demo(policy, steps, args.repeats, comma_separated(args.solvers))
+        demos[str(steps)] = time_demo(policy, frames, steps, args.repeats, comma_separated(args.solvers))
     print(
         f"\n{described}: k={policy.num_basis}, fit {policy.config.eval.fit}, solver {policy.config.calibration.solver}"
     )

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.adapt import demonstration, time_demo
+from benchmarks.adapt import demonstration, lab_frames, time_demo
 from mosvla_jax import MoSVLAPolicy
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -24,7 +24,7 @@ def policy(trained_runs):
 
 
 def test_demonstration_has_the_asked_length(policy):
-    images, instruction, actions = demonstration(policy, 70)
+    images, instruction, actions = demonstration(lab_frames(policy), 70)
     assert images.shape == (70, policy.config.model.image_size, policy.config.model.image_size, 3)
     assert actions.shape == (70, 7)
     assert isinstance(instruction, str)
@@ -32,7 +32,7 @@ def test_demonstration_has_the_asked_length(policy):
 
 @pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")
 def test_figures_add_up(policy):
-    result = time_demo(policy, 12, repeats=2, solvers=["irls"])
+    result = time_demo(policy, lab_frames(policy), 12, repeats=2, solvers=["irls"])
     assert all(result[key] > 0 for key in FIGURES)
     assert result["forward_s"] + result["solve_s"] <= result["adapt_s"] * 1.5  # adapt is forward + solve + checks
     assert result["adapt_over_batched_forward"] == pytest.approx(result["adapt_s"] / result["batched_forward_s"])

@@ -350,7 +350,10 @@ class MoSVLAPolicy:
 
     # ------------------------------------------------------------------ acting
     def act(
-        self, images: Any, instructions: Sequence[str], skill: SkillLike | Sequence[SkillLike] = None
+        self,
+        images: Any,
+        instructions: Sequence[str],
+        skill: SkillLike | list[SkillLike] | tuple[SkillLike, ...] = None,
     ) -> np.ndarray:
         """Actions (B, d_a) float32 in the robot's units for images (B, H, W, 3) uint8 and B instructions.
 
@@ -362,10 +365,12 @@ class MoSVLAPolicy:
         check_instructions(instructions)
         if len(instructions) != len(images):
             raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
-        per_row: list[Any] = list(skill) if isinstance(skill, list | tuple) else [skill] * len(images)
-        if len(per_row) != len(images):
-            raise InvalidInputError(f"got {len(images)} images but {len(per_row)} skills; pass one or one per image")
-        resolved = [self._resolve(s) for s in per_row]
+        if isinstance(skill, list | tuple):
+            if len(skill) != len(images):
+                raise InvalidInputError(f"got {len(images)} images but {len(skill)} skills; pass one or one per image")
+            resolved = [self._resolve(s) for s in skill]
+        else:  # one skill for every row: resolved once
+            resolved = [self._resolve(skill)] * len(images)
         coefficients = np.stack([s.coefficients for s in resolved])
         return self.act_with_coefficients(
             images, list(instructions), coefficients, [s.action_statistics for s in resolved]
