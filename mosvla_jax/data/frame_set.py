@@ -16,7 +16,7 @@ from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.data.pipeline.trajectories import declared_image_size, ordered_trajectories
-from mosvla_jax.data.pipeline.validate import numpy_items
+from mosvla_jax.data.pipeline.validate import UNLABELLED, SkipCounter, numpy_items
 from mosvla_jax.data.prompts import PromptEncoder
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
@@ -79,12 +79,13 @@ def materialise(
     Returns:
       A FrameSet in file order; its episode_ids number the materialised episodes from 0.
     Raises:
-      DataNotFoundError for a missing dataset; InvalidInputError (on_bad_data="error") for NaN/inf actions, empty
-      instructions or an image whose size differs from features.json's; with "skip" those are dropped with a
-      warning.
+      DataNotFoundError for a missing dataset; InvalidInputError (on_bad_data="error") for NaN/inf actions or an
+      image whose size differs from features.json's; with "skip" those are dropped with a warning. Unlabelled
+      episodes are left out either way (logged), as in training.
     """
     declared = declared_image_size(cfg, name)
-    trajectories = numpy_items(ordered_trajectories(cfg, name, split, statistics), (cfg.data_dir, [name]))
+    counter = SkipCounter()
+    trajectories = numpy_items(ordered_trajectories(cfg, name, split, statistics, counter), (cfg.data_dir, [name]))
     instructions: list[str] = []
     images, actions, prompt_ids, episode_ids = [], [], [], []
     dropped = 0
@@ -115,6 +116,9 @@ def materialise(
         images.append(np.stack([p for p, k in zip(pictures, keep, strict=True) if k]))
         actions.append(episode["action"][kept])
         episode_ids.append(np.full(len(kept), len(episode_ids), np.int32))
+    unlabelled = counter.counts().get((name, UNLABELLED), 0)
+    if unlabelled:
+        log.info("left out %d unlabelled episodes of dataset %s split %s (no instruction)", unlabelled, name, split)
     if dropped:
         log.warning(
             "skipped %d frames of dataset %s whose image size differs from features.json's %s", dropped, name, declared

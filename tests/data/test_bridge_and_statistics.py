@@ -77,6 +77,48 @@ def test_real_bridge_frames_and_statistics(tmp_path):
     np.testing.assert_array_equal(normalized.actions[:, 6], frames.actions[:, 6])  # gripper untouched
 
 
+@needs_bridge
+def test_unlabelled_bridge_episodes_count_in_statistics_but_not_in_frames(tmp_path, caplog):
+    """10 of the sample's 50 episodes lose their instruction (5 per split), as many of real BridgeData V2's have
+    none. As OpenVLA: the statistics (and so the normalisation and the mixture size) are those of all 50
+    episodes, with on_bad_data="error" nothing fails, and the frames leave the 10 out, logged."""
+    from tests.data.unlabelled_copy import blank_instructions
+
+    copy = tmp_path / "blanked"
+    version = next((BRIDGE / "bridge_dataset").iterdir()).name
+    blanked = blank_instructions(
+        BRIDGE / "bridge_dataset" / version, copy / "bridge_dataset" / version, {"train": 5, "val": 5}
+    )
+    assert blanked == {"train": [0, 1, 2, 3, 4], "val": [0, 1, 2, 3, 4]}
+
+    def pipeline(data_dir) -> PipelineConfig:
+        return PipelineConfig(
+            data_dir=str(data_dir),
+            datasets=(("bridge_dataset", 1.0),),
+            image_size=32,
+            batch_size=1,
+            statistics_cache=str(tmp_path / f"cache_{data_dir.name}"),
+        )
+
+    original, unlabelled = pipeline(BRIDGE), pipeline(copy)
+    stats = dataset_statistics(unlabelled, "bridge_dataset", progress=False)
+    assert stats == dataset_statistics(original, "bridge_dataset", progress=False)
+    assert (stats["num_trajectories"], stats["num_transitions"]) == (50, 400)
+    config = small_config("mos_vla", tmp_path, tmp_path)
+    from mosvla_jax.data.world.generate import write_tokenizer
+
+    write_tokenizer(tmp_path, config.data.tokenizer_vocab_size)
+    config.data.data_dir = str(tmp_path)
+    encoder = PromptEncoder(load_tokenizer(config), 160)
+    with caplog.at_level("INFO"):
+        frames = materialise(unlabelled, "bridge_dataset", "train", encoder, statistics=stats)
+    assert "left out 5 unlabelled episodes of dataset bridge_dataset split train" in caplog.text
+    full = materialise(original, "bridge_dataset", "train", encoder, statistics=stats)
+    assert frames.num_episodes == 20
+    np.testing.assert_array_equal(frames.actions, full.actions[full.episode_ids >= 5])
+    assert "" not in frames.instructions
+
+
 @settings(max_examples=30, deadline=None)
 @given(st.integers(0, 2**31 - 1))
 def test_bounds_q99_round_trip_inside_the_bounds(seed):

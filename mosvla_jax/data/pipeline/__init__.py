@@ -1,6 +1,6 @@
 """The data pipeline: one chain from RLDS files to model batches, in tf.data on the CPU.
 
-    trajectories.py  read (each process its own files) -> standardise -> validate -> normalise
+    trajectories.py  read (each process its own files) -> standardise -> validate -> [statistics] -> normalise
     frames.py        -> drop unlabelled -> flatten to frames -> decode + resize -> augment (training)
     batches.py       -> mix datasets by weight -> shuffle -> batch -> numpy batches with prompt tokens
 

@@ -16,7 +16,7 @@ import numpy as np
 
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.trajectories import normalize, spec_for, standardized_trajectories
-from mosvla_jax.data.pipeline.validate import SkipCounter, check_image_sizes
+from mosvla_jax.data.pipeline.validate import SkipCounter, check_image_sizes, drop_unlabelled
 from mosvla_jax.data.tf_setup import tf
 
 CROP_AREA = 0.9  # random_resized_crop scale [0.9, 0.9], ratio [1, 1]
@@ -24,11 +24,6 @@ BRIGHTNESS_DELTA = 0.2
 CONTRAST_RANGE = (0.8, 1.2)
 SATURATION_RANGE = (0.8, 1.2)
 HUE_DELTA = 0.05
-
-
-def drop_unlabeled(trajectories: tf.data.Dataset) -> tf.data.Dataset:
-    """Keep trajectories whose instruction is non-empty at some step (OpenVLA's skip_unlabeled)."""
-    return trajectories.filter(lambda t: tf.reduce_any(tf.strings.length(t["instruction"]) > 0))
 
 
 def to_frames(trajectories: tf.data.Dataset, dataset_id: int) -> tf.data.Dataset:
@@ -141,7 +136,7 @@ def dataset_frames(
     """Normalised frames of one dataset with encoded images, tagged with `dataset_id`."""
     spec = spec or spec_for(name, cfg.data_dir)
     ds = standardized_trajectories(cfg, name, split, shuffle_files=shuffle_files, counter=counter, spec=spec)
-    ds = drop_unlabeled(normalize(ds, stats))
+    ds = drop_unlabelled(normalize(ds, stats), name, counter)
     ds = to_frames(ds, dataset_id)
     if spec.name == "droid":  # OpenVLA drops DROID frames whose normalised action is the normalised zero
         from mosvla_jax.data.oxe.droid import droid_keep_frame

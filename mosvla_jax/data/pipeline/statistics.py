@@ -23,7 +23,9 @@ from tqdm import tqdm
 from mosvla_jax.data.pipeline.validate import numpy_items
 from mosvla_jax.data.tf_setup import tf
 
-STATISTICS_REVISION = 1  # bump when the way statistics are computed changes
+STATISTICS_REVISION = (
+    2  # 2: unlabelled episodes included, as OpenVLA; bump when the way statistics are computed changes
+)
 USER_CACHE = Path(os.environ.get("MOSVLA_CACHE", Path.home() / ".cache" / "mosvla_jax"))
 
 

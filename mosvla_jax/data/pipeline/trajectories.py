@@ -20,7 +20,7 @@ from mosvla_jax.data.pipeline.statistics import (
     compute_statistics,
     normalize_bounds_q99,
 )
-from mosvla_jax.data.pipeline.validate import SkipCounter, validate_trajectories
+from mosvla_jax.data.pipeline.validate import SkipCounter, drop_unlabelled, validate_trajectories
 from mosvla_jax.data.rlds import dataset_path
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
@@ -99,8 +99,10 @@ def swap_exterior_views(trajectories: tf.data.Dataset, seed: int) -> tf.data.Dat
 def dataset_statistics(
     cfg: PipelineConfig, name: str, *, counter: SkipCounter | None = None, spec: Any = None, progress: bool = True
 ) -> dict[str, Any]:
-    """Statistics of dataset `name` over all its splits after standardisation (cached; see pipeline.statistics).
-    The returned dict also holds "action"["mask"] (normalised dims: all but the gripper)."""
+    """Statistics of dataset `name` over all its splits after standardisation (cached; see pipeline.statistics),
+    unlabelled episodes included as OpenVLA computes them (so num_transitions, the size that mixture sampling
+    weighs, counts them too). The returned dict also holds "action"["mask"] (normalised dims: all but the
+    gripper)."""
     spec = spec or spec_for(name, cfg.data_dir)
     counter = counter or SkipCounter()
     unsharded = dataclasses.replace(cfg, process_index=0, process_count=1)
@@ -135,12 +137,18 @@ def normalize(trajectories: tf.data.Dataset, stats: dict[str, Any]) -> tf.data.D
 
 
 def ordered_trajectories(
-    cfg: PipelineConfig, name: str, split: str, statistics: dict[str, Any] | None = None
+    cfg: PipelineConfig,
+    name: str,
+    split: str,
+    statistics: dict[str, Any] | None = None,
+    counter: SkipCounter | None = None,
 ) -> tf.data.Dataset:
-    """Standardised, validated trajectories of `name`/`split` in file order (no shuffling), BOUNDS_Q99-normalised
-    with `statistics` when given: what the in-memory loader and the calibration buffers read."""
-    ds = standardized_trajectories(cfg, name, split, shuffle_files=False, counter=SkipCounter())
-    return normalize(ds, statistics) if statistics is not None else ds
+    """Standardised, validated, labelled trajectories of `name`/`split` in file order (no shuffling),
+    BOUNDS_Q99-normalised with `statistics` when given: what the in-memory loader, the calibration buffers and
+    evaluation read. Unlabelled episodes are left out (counted in `counter`), as in training."""
+    counter = counter or SkipCounter()
+    ds = standardized_trajectories(cfg, name, split, shuffle_files=False, counter=counter)
+    return drop_unlabelled(normalize(ds, statistics) if statistics is not None else ds, name, counter)
 
 
 def declared_image_size(cfg: PipelineConfig, name: str, spec: Any = None) -> tuple[int, int] | None:

@@ -1,8 +1,12 @@
 """Bad data in the stream: an error that names the dataset and the problem, or a counted, logged skip.
 
-`on_bad_data` = "error" stops at the first NaN/inf action, empty instruction or mis-sized image with one
-message; "skip" drops the trajectory (or frame) and counts it per dataset and reason, and the batch iterator
-logs the counts as they grow.
+`on_bad_data` = "error" stops at the first NaN/inf action or mis-sized image with one message; "skip" drops
+the trajectory (or frame) and counts it per dataset and reason, and the batch iterator logs the counts as they
+grow.
+
+Unlabelled episodes (no instruction at any step, as many of real BridgeData V2's) are not bad data: as OpenVLA,
+they count in a dataset's statistics and size, and `drop_unlabelled` leaves them out of everything a model is
+trained or scored on, counted under UNLABELLED whatever `on_bad_data` says.
 """
 
 from __future__ import annotations
@@ -20,7 +24,8 @@ from mosvla_jax.errors import InvalidInputError
 
 log = logging.getLogger(__name__)
 POLICIES = ("error", "skip")
-REASONS = ("non-finite action", "empty instruction", "unexpected image size")
+REASONS = ("non-finite action", "unexpected image size")
+UNLABELLED = "unlabelled"  # not a bad-data reason: left out of training and scoring under either policy
 
 
 class SkipCounter:
@@ -44,17 +49,16 @@ class SkipCounter:
         return {k: int(v.numpy()) for k, v in self._counts.items()}
 
     def log_new(self) -> None:
-        """Log every count that grew since the last call."""
+        """Log every count that grew since the last call (unlabelled episodes at info level: they are expected)."""
         for key, count in self.counts().items():
-            if count > self._logged.get(key, 0):
-                log.warning(
-                    "skipped %d %s of dataset %s so far (%s)",
-                    count,
-                    "frames" if key[1] == REASONS[2] else "trajectories",
-                    key[0],
-                    key[1],
-                )
-                self._logged[key] = count
+            if count <= self._logged.get(key, 0):
+                continue
+            if key[1] == UNLABELLED:
+                log.info("left out %d unlabelled trajectories of dataset %s so far (no instruction)", count, key[0])
+            else:
+                kind = "frames" if key[1] == REASONS[1] else "trajectories"
+                log.warning("skipped %d %s of dataset %s so far (%s)", count, kind, key[0], key[1])
+            self._logged[key] = count
 
 
 def check_policy(policy: str) -> str:
@@ -67,53 +71,49 @@ def check_policy(policy: str) -> str:
 def validate_trajectories(
     trajectories: tf.data.Dataset, dataset: str, policy: str, counter: SkipCounter
 ) -> tf.data.Dataset:
-    """Check every standardised trajectory for non-finite actions/proprio and an instruction that is empty at
-    every step. "error": the iterator raises InvalidArgumentError whose message names the dataset and problem
-    (the batch iterator turns it into InvalidInputError); "skip": such trajectories are dropped and counted."""
+    """Check every standardised trajectory for non-finite actions/proprio. "error": the iterator raises
+    InvalidArgumentError whose message names the dataset and problem (the batch iterator turns it into
+    InvalidInputError); "skip": such trajectories are dropped and counted."""
     check_policy(policy)
 
-    def problems(t: dict) -> tuple[tf.Tensor, tf.Tensor]:
-        finite = tf.logical_and(
+    def finite(t: dict) -> tf.Tensor:
+        return tf.logical_and(
             tf.reduce_all(tf.math.is_finite(t["action"])), tf.reduce_all(tf.math.is_finite(t["proprio"]))
         )
-        labelled = tf.reduce_any(tf.strings.length(t["instruction"]) > 0)
-        return finite, labelled
 
     if policy == "error":
 
         def check(t: dict) -> dict:
-            finite, labelled = problems(t)
-            with tf.control_dependencies(
-                [
-                    tf.debugging.Assert(
-                        finite,
-                        [
-                            f"dataset {dataset!r}: an episode has NaN/inf actions or proprio; "
-                            "fix the data or set config.data.on_bad_data='skip'"
-                        ],
-                    ),
-                    tf.debugging.Assert(
-                        labelled,
-                        [
-                            f"dataset {dataset!r}: an episode has an empty instruction at "
-                            "every step; fix the data or set config.data.on_bad_data='skip'"
-                        ],
-                    ),
-                ]
-            ):
+            message = (
+                f"dataset {dataset!r}: an episode has NaN/inf actions or proprio; "
+                "fix the data or set config.data.on_bad_data='skip'"
+            )
+            with tf.control_dependencies([tf.debugging.Assert(finite(t), [message])]):
                 return {k: tf.identity(v) if isinstance(v, tf.Tensor) else v for k, v in t.items()}
 
         return trajectories.map(check, num_parallel_calls=tf.data.AUTOTUNE)
 
-    nonfinite, unlabelled = counter.variable(dataset, REASONS[0]), counter.variable(dataset, REASONS[1])
+    nonfinite = counter.variable(dataset, REASONS[0])
 
     def keep(t: dict) -> tf.Tensor:
-        finite, labelled = problems(t)
-        nonfinite.assign_add(tf.cast(tf.logical_not(finite), tf.int64))
-        unlabelled.assign_add(tf.cast(tf.logical_and(finite, tf.logical_not(labelled)), tf.int64))
-        return tf.logical_and(finite, labelled)
+        ok = finite(t)
+        nonfinite.assign_add(tf.cast(tf.logical_not(ok), tf.int64))
+        return ok
 
     return trajectories.filter(keep)
+
+
+def drop_unlabelled(trajectories: tf.data.Dataset, dataset: str, counter: SkipCounter) -> tf.data.Dataset:
+    """Keep the trajectories whose instruction is non-empty at some step (OpenVLA's skip_unlabeled), counting
+    the others under (dataset, UNLABELLED). Applied after the statistics pass, which sees every episode."""
+    left_out = counter.variable(dataset, UNLABELLED)
+
+    def labelled(t: dict) -> tf.Tensor:
+        has_instruction = tf.reduce_any(tf.strings.length(t["instruction"]) > 0)
+        left_out.assign_add(tf.cast(tf.logical_not(has_instruction), tf.int64))
+        return has_instruction
+
+    return trajectories.filter(labelled)
 
 
 def check_image_sizes(
@@ -152,7 +152,7 @@ def check_image_sizes(
                 return dict(frame, image=tf.identity(frame["image"]))
 
         return frames.map(check, num_parallel_calls=tf.data.AUTOTUNE)
-    variables = [counter.variable(name, REASONS[2]) for name in names]
+    variables = [counter.variable(name, REASONS[1]) for name in names]
 
     def keep(frame: dict) -> tf.Tensor:
         bad = tf.cast(tf.logical_not(ok(frame)), tf.int64)

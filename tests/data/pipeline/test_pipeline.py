@@ -178,6 +178,45 @@ def _bad_datasets(root: Path) -> PipelineConfig:
     )
 
 
+def test_unlabelled_episodes_count_in_statistics_but_are_never_trained_on(tmp_path: Path, tokenizer: Tokenizer) -> None:
+    """With the default on_bad_data="error", an episode without an instruction is no error: its steps are in
+    the statistics and num_transitions (OpenVLA's sizes), and absent from streamed batches, the in-memory split
+    and the calibration buffer; the stream counts it."""
+    from mosvla_jax.data.frame_set import materialise
+    from mosvla_jax.data.samples import calibration_buffer
+
+    labelled = np.tile(np.array([[0.1, -0.1, 0.0, 0.0, 0.0, 0.0, 1.0]], np.float32), (4, 1))
+    unlabelled = np.tile(np.array([[0.9, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0]], np.float32), (6, 1))
+    write_dataset(
+        tmp_path,
+        "lab_half_labelled",
+        {
+            "train": [
+                episode(labelled, "pick", seed=0),
+                episode(unlabelled, "", seed=1),
+                episode(labelled, "lift", seed=2),
+            ]
+        },
+    )
+    cfg = PipelineConfig(
+        data_dir=str(tmp_path), datasets=(("lab_half_labelled", 1.0),), image_size=8, batch_size=4, shuffle_buffer=8
+    )
+    stats = dataset_statistics(cfg, "lab_half_labelled", progress=False)
+    assert (stats["num_trajectories"], stats["num_transitions"]) == (3, 14)
+    assert stats["action"]["max"][0] == pytest.approx(0.9)  # the unlabelled steps are in the statistics
+    mixture = build_mixture(cfg, progress=False)
+    iterator = BatchIterator(mixture, PromptEncoder(tokenizer, 32))
+    gripper = np.concatenate([next(iterator).actions[:, 6] for _ in range(10)])
+    assert (gripper == 1.0).all()  # every streamed frame is a labelled one (the unlabelled close the gripper)
+    assert mixture.skips.counts()[("lab_half_labelled", "unlabelled")] >= 1
+    encoder = PromptEncoder(tokenizer, 32)
+    frames = materialise(cfg, "lab_half_labelled", "train", encoder)
+    assert (len(frames), frames.num_episodes, frames.instructions) == (8, 2, ["pick", "lift"])
+    buffer, (_, mask) = calibration_buffer(cfg, "lab_half_labelled", 16, seed=0, encoder=encoder)
+    assert (len(buffer), int(mask.sum())) == (8, 8)
+    assert (buffer.actions[:, 6] == 1.0).all()
+
+
 def test_bad_data_raises_one_clear_error(tmp_path: Path, tokenizer: Tokenizer) -> None:
     cfg = _bad_datasets(tmp_path)
     with pytest.raises(InvalidInputError, match=r"dataset 'lab_bad': an episode has NaN/inf actions"):
@@ -196,13 +235,13 @@ def test_bad_data_raises_one_clear_error(tmp_path: Path, tokenizer: Tokenizer) -
 def test_bad_data_is_skipped_and_counted(tmp_path: Path, tokenizer: Tokenizer) -> None:
     cfg = dataclasses.replace(_bad_datasets(tmp_path), on_bad_data="skip")
     mixture = build_mixture(cfg, progress=False)
-    assert mixture.statistics["lab_bad"]["num_trajectories"] == 1  # only the good episode
+    assert mixture.statistics["lab_bad"]["num_trajectories"] == 2  # the good and the unlabelled episode
     iterator = BatchIterator(mixture, PromptEncoder(tokenizer, 32))
     batches = [next(iterator) for _ in range(20)]
     assert all(np.isfinite(b.actions).all() for b in batches)
     counts = mixture.skips.counts()
     assert counts[("lab_bad", "non-finite action")] >= 1
-    assert counts[("lab_bad", "empty instruction")] >= 1
+    assert counts[("lab_bad", "unlabelled")] >= 1
     assert counts[("lab_small_images", "unexpected image size")] >= 5
 
 
