@@ -29,6 +29,14 @@ flags.DEFINE_bool(
 )
 flags.DEFINE_list("datasets", None, "Labs to evaluate (default: all labs of the config).")
 flags.DEFINE_string("data_dir", None, "Override the data_dir the runs were trained with.")
+flags.DEFINE_enum(
+    "source",
+    None,
+    ["memory", "stream"],
+    "How splits are read (default: each run's config.data.source): held in memory, every frame forwarded, or "
+    "streamed, only the calibration draws' frames and eval.max_val_samples val frames decoded (bounded "
+    "memory at Open X-Embodiment scale). Both score the same seeded frames.",
+)
 flags.DEFINE_string("output_dir", None, "Where results go (default: <parent of first workdir>/eval).")
 
 
@@ -42,7 +50,7 @@ def main(argv: list[str]) -> None:
     f = flags.FLAGS
     calibration = "one_shot" if f.one_shot else f.calibration
     calibrations = ("samples", "one_shot") if calibration == "both" else (calibration,)
-    result = evaluate_runs(f.workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop)
+    result = evaluate_runs(f.workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop, source=f.source)
     output_dir = Path(f.output_dir or Path(f.workdirs[0]).parent / "eval")
     fit = result.fit
     paths = write_report(result.rows, output_dir, fit, result.closed_loop, result.rollouts)

@@ -29,7 +29,9 @@ class FrameSet:
     """All steps of one split of one dataset, ready for the model.
 
     images (N, S, S, 3) uint8 at the model's resolution; actions (N, d_a) float32; prompt_ids (N,) int32 rows
-    of `tokens` (P, L) int32 / `token_mask` (P, L) bool; episode_ids (N,) int32 (0-based, in file order).
+    of `tokens` (P, L) int32 / `token_mask` (P, L) bool; episode_ids (N,) int32 (0-based, in file order);
+    frame_index (N,) int64: each frame's position among all frames of the split in file order (what a seeded
+    pick of the whole split names), or None when not known.
     """
 
     name: str
@@ -40,6 +42,7 @@ class FrameSet:
     tokens: np.ndarray
     token_mask: np.ndarray
     instructions: list[str]
+    frame_index: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -87,9 +90,10 @@ def materialise(
     counter = SkipCounter()
     trajectories = numpy_items(ordered_trajectories(cfg, name, split, statistics, counter), (cfg.data_dir, [name]))
     instructions: list[str] = []
-    images, actions, prompt_ids, episode_ids = [], [], [], []
-    dropped = 0
+    images, actions, prompt_ids, episode_ids, positions = [], [], [], [], []
+    dropped = start = 0
     for index, episode in enumerate(trajectories):
+        first, start = start, start + len(episode["action"])
         chosen = np.arange(len(episode["action"])) if steps is None else steps.get(index)
         if chosen is None or not len(chosen):  # not asked for, or emptied by standardisation
             continue
@@ -115,6 +119,7 @@ def materialise(
             prompt_ids.append(instructions.index(instruction))
         images.append(np.stack([p for p, k in zip(pictures, keep, strict=True) if k]))
         actions.append(episode["action"][kept])
+        positions.append(first + kept.astype(np.int64))
         episode_ids.append(np.full(len(kept), len(episode_ids), np.int32))
     unlabelled = counter.counts().get((name, UNLABELLED), 0)
     if unlabelled:
@@ -137,4 +142,5 @@ def materialise(
         tokens=tokens,
         token_mask=token_mask,
         instructions=instructions,
+        frame_index=np.concatenate(positions),
     )

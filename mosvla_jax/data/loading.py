@@ -6,6 +6,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 from ml_collections import ConfigDict
 
 from mosvla_jax.data.frame_set import FrameSet, materialise
@@ -13,6 +14,7 @@ from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.trajectories import dataset_statistics
 from mosvla_jax.data.prompts import TOKENIZER_FILE, PromptEncoder, Tokenizer
 from mosvla_jax.data.rlds import GENERATE_HINT, require_data_dir
+from mosvla_jax.data.samples import episode_index, steps_of_frames
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
 
 
@@ -65,12 +67,39 @@ def load_split(
     """`split` of each dataset in `names` held in memory, at the model's image size and prompt length (actions
     normalised with each dataset's statistics when `config.data.normalize_actions` is on; pass `statistics`
     when they are already at hand)."""
-    check_dataset_names(config.data, names)
+    return [load_frames(config, name, split, None, statistics) for name in names]
+
+
+def split_index(config: ConfigDict, name: str, split: str) -> tuple[np.ndarray, list[str]]:
+    """The steps (E,) and first instruction (E,) of each episode of one dataset's `split`, in file order, read
+    without decoding an image (samples.episode_index): what seeded picks of a streamed split are drawn from."""
+    check_dataset_names(config.data, [name])
+    require_data_dir(config.data.data_dir)
+    return episode_index(PipelineConfig.from_config(config, [name]).single(name), name, split)
+
+
+def load_frames(
+    config: ConfigDict,
+    name: str,
+    split: str,
+    frames: np.ndarray | None = None,
+    statistics: dict[str, dict] | None = None,
+    lengths: np.ndarray | None = None,
+) -> FrameSet:
+    """Frames `frames` (sorted positions among the split's frames in file order; None: every frame) of one
+    dataset's `split`, read in one pass that decodes only those images; as `load_split` otherwise. `lengths`:
+    the split's episode lengths when already at hand (`split_index`), else counted first. The FrameSet's
+    frame_index says which position each returned frame is."""
+    check_dataset_names(config.data, [name])
     require_data_dir(config.data.data_dir)
     encoder = prompt_encoder(config)
     if not config.data.normalize_actions:
         statistics = {}
-    elif statistics is None:
-        statistics = dataset_statistics_for(config, names)
-    cfg = PipelineConfig.from_config(config, names)
-    return [materialise(cfg.single(name), name, split, encoder, statistics.get(name)) for name in names]
+    elif statistics is None or name not in statistics:
+        statistics = dataset_statistics_for(config, [name])
+    cfg = PipelineConfig.from_config(config, [name]).single(name)
+    steps = None
+    if frames is not None:
+        lengths = split_index(config, name, split)[0] if lengths is None else lengths
+        steps = steps_of_frames(lengths, np.asarray(frames, np.int64))
+    return materialise(cfg, name, split, encoder, statistics.get(name), steps)

@@ -57,8 +57,29 @@ def one_shot_indices(frames: FrameSet, seed: int, min_steps: int = 1) -> np.ndar
 
 def episode_lengths(cfg: PipelineConfig, name: str, split: str) -> np.ndarray:
     """Steps per episode (E,) of `name`/`split` after standardisation, in file order (images not decoded)."""
-    ds = ordered_trajectories(cfg, name, split).map(lambda t: tf.shape(t["action"])[0])
-    return np.fromiter(numpy_items(ds, (cfg.data_dir, [name])), np.int64)
+    return episode_index(cfg, name, split)[0]
+
+
+def episode_index(cfg: PipelineConfig, name: str, split: str) -> tuple[np.ndarray, list[str]]:
+    """One pass over `name`/`split` that decodes no image: the steps of each episode (E,) int64 and its first
+    step's instruction (E,), in file order after standardisation (unlabelled episodes left out)."""
+    ds = ordered_trajectories(cfg, name, split).map(lambda t: (tf.shape(t["action"])[0], t["instruction"][0]))
+    lengths, instructions = [], []
+    for length, instruction in numpy_items(ds, (cfg.data_dir, [name])):
+        lengths.append(int(length))
+        instructions.append(instruction.decode("utf-8"))
+    return np.asarray(lengths, np.int64), instructions
+
+
+def steps_of_frames(lengths: np.ndarray, frames: np.ndarray) -> dict[int, np.ndarray]:
+    """{episode: step indices} of frame positions `frames` (F,) among all frames of episodes of `lengths` (E,)
+    laid end to end in file order; the form `frame_set.materialise` takes."""
+    ends = np.cumsum(lengths)
+    if len(frames) and (frames.min() < 0 or frames.max() >= (ends[-1] if len(ends) else 0)):
+        raise ValueError(f"frame positions must lie in [0, {int(ends[-1]) if len(ends) else 0}), got {frames}")
+    episodes = np.searchsorted(ends, frames, side="right")
+    starts = ends - lengths
+    return {int(e): frames[episodes == e] - starts[e] for e in np.unique(episodes)}
 
 
 def calibration_buffer(
@@ -69,12 +90,7 @@ def calibration_buffer(
     split held in memory (padding rows point at frame 0 with mask False). `statistics` normalises the actions."""
     lengths = episode_lengths(cfg, name, "train")
     indices, mask = calibration_picks(name, int(lengths.sum()), size, seed)
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    episode_of = np.searchsorted(np.cumsum(lengths), indices[mask], side="right")
-    picks: dict[int, list[int]] = {}
-    for frame, episode in zip(indices[mask], episode_of, strict=True):
-        picks.setdefault(int(episode), []).append(int(frame - starts[episode]))
-    frames = materialise(cfg, name, "train", encoder, statistics, {k: np.asarray(v) for k, v in picks.items()})
+    frames = materialise(cfg, name, "train", encoder, statistics, steps_of_frames(lengths, indices[mask]))
     kept = np.arange(size) < len(frames)  # on_bad_data="skip" may have dropped a picked frame
     return frames, (np.where(kept, np.arange(size), 0), kept)
 

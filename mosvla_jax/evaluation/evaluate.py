@@ -17,6 +17,7 @@ from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_
 from mosvla_jax.policy import MoSVLAPolicy
 
 CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
+SOURCES = ("memory", "stream")  # config.data.source
 
 
 @dataclasses.dataclass
@@ -49,6 +50,7 @@ def evaluate_runs(
     datasets: list[str] | None = None,
     data_dir: str | None = None,
     closed_loop: bool = False,
+    source: str | None = None,
 ) -> Evaluation:
     """Score each run on each dataset.
 
@@ -62,6 +64,9 @@ def evaluate_runs(
         column (`run_labels`); closed loop acts with the first MoS-VLA and the first baseline run.
       datasets: lab names to evaluate (default: every lab of the first run's config); data_dir overrides the
         runs' data_dir.
+      source: "memory" holds each split in memory and forwards every frame; "stream" reads only the frames the
+        calibration draws pick and the scored val frames (`eval.max_val_samples`), so memory stays bounded at
+        Open X-Embodiment scale; both score the same seeded frames. Default: each run's `config.data.source`.
     """
     for calibration in calibrations:
         if calibration not in CALIBRATIONS:
@@ -71,6 +76,8 @@ def evaluate_runs(
             "closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
             "(--calibration both or one_shot)"
         )
+    if source is not None and source not in SOURCES:
+        raise InvalidInputError(f"unknown source {source!r}; choose from {SOURCES}")
     runs = [MoSVLAPolicy.load(w, data_dir=data_dir) for w in workdirs]
     labels = run_labels([r.method for r in runs], workdirs)
     data_config = runs[0].config.data
@@ -90,21 +97,35 @@ def evaluate_runs(
     assert loop_run is not None  # runs is not empty (runs[0] was read above)
     loop_config = loop_run.config
     rows, loop_rows, recorded = [], [], {}
+
+    def lab_basis(run: MoSVLAPolicy, name: str, sets: list[CalibrationSet]) -> LabBasis:
+        if (source or run.config.data.source) == "memory":
+            return LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
+        ev = run.config.eval
+        plan = [(calibration, ev.draws if calibration.demos else ev.sample_draws) for calibration in sets]
+        if closed_loop and run is mos:
+            plan.append((CalibrationSet(demos=1), closed_loop_demo_draws(loop_config)))
+        return LabBasis.stream(run, name, plan)
+
     for name in tqdm(names, desc="evaluate", unit="dataset"):
         held_out = bool(data_config.datasets[name].held_out)
         adapted, mos_lab = {}, None
         for run, label in zip(runs, labels, strict=True):
-            lab = LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
+            ev = run.config.eval
+            sets = (
+                calibration_sets(
+                    tuple(ev.demo_counts) if "one_shot" in calibrations else (),
+                    tuple(ev.sample_counts) if "samples" in calibrations else (),
+                )
+                if run.method == "mos_vla"
+                else []
+            )
+            lab = lab_basis(run, name, sets)
             if run is mos:
                 mos_lab = lab
             if run.method != "mos_vla":
                 rows.append(dataclasses.replace(baseline_row(run, name, held_out, lab), run=label))
                 continue
-            ev = run.config.eval
-            sets = calibration_sets(
-                tuple(ev.demo_counts) if "one_shot" in calibrations else (),
-                tuple(ev.sample_counts) if "samples" in calibrations else (),
-            )
             for fit in dict.fromkeys((ev.fit, *ev.ablation_fits)):
                 for calibration in sets:
                     draws = ev.draws if calibration.demos else ev.sample_draws

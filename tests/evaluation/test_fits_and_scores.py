@@ -6,7 +6,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow
 from mosvla_jax.evaluation.report import markdown_table
 from mosvla_jax.skills.fits import fit_alpha, unexplained_share
@@ -54,22 +53,15 @@ def test_masked_rows_do_not_count():
 
 
 def test_val_l1_by_hand_and_per_task():
-    frames = FrameSet(
-        name="lab_a",
-        images=np.zeros((0, 1, 1, 3), np.uint8),
-        actions=np.zeros((0, 2), np.float32),
-        prompt_ids=np.zeros(0, np.int32),
-        episode_ids=np.zeros(0, np.int32),
-        tokens=np.zeros((0, 1), np.int32),
-        token_mask=np.zeros((0, 1), bool),
-        instructions=[],
-    )
     val_basis = np.array([[[1.0, 0.0], [0.0, 1.0]], [[2.0, 2.0], [0.0, 0.0]], [[0.0, 1.0], [1.0, 0.0]]])
     val_actions = np.array([[1.0, 1.0], [0.0, 0.0], [3.0, 0.0]])
     lab = LabBasis(
-        train=frames,
-        train_basis=np.zeros((0, 2, 2)),
+        name="lab_a",
+        train_episode_ids=np.zeros(0, np.int32),
         train_tasks=[],
+        train_rows=np.zeros(0, np.int64),
+        train_basis=np.zeros((0, 2, 2)),
+        train_actions=np.zeros((0, 2)),
         val_basis=val_basis,
         val_actions=val_actions,
         val_tasks=np.array(["pick", "touch", "pick"]),
@@ -108,22 +100,15 @@ def test_the_baseline_row_scores_its_own_head_by_hand():
 
     from mosvla_jax.evaluation.l1_table import baseline_row
 
-    frames = FrameSet(
-        name="lab_a",
-        images=np.zeros((0, 1, 1, 3), np.uint8),
-        actions=np.zeros((0, 2), np.float32),
-        prompt_ids=np.zeros(0, np.int32),
-        episode_ids=np.zeros(0, np.int32),
-        tokens=np.zeros((0, 1), np.int32),
-        token_mask=np.zeros((0, 1), bool),
-        instructions=[],
-    )
     head = np.array([[[0.5, 1.0]], [[2.0, -1.0]]])  # (V = 2, k = 1, d_a = 2)
     actions = np.array([[0.0, 1.0], [1.0, 1.0]])
     lab = LabBasis(
-        train=frames,
-        train_basis=np.zeros((0, 1, 2)),
+        name="lab_a",
+        train_episode_ids=np.zeros(0, np.int32),
         train_tasks=[],
+        train_rows=np.zeros(0, np.int64),
+        train_basis=np.zeros((0, 1, 2)),
+        train_actions=np.zeros((0, 2)),
         val_basis=head,
         val_actions=actions,
         val_tasks=np.array(["pick", "pick"]),
