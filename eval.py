@@ -29,6 +29,12 @@ flags.DEFINE_bool(
 )
 flags.DEFINE_list("datasets", None, "Labs to evaluate (default: all labs of the config).")
 flags.DEFINE_string("data_dir", None, "Override the data_dir the runs were trained with.")
+flags.DEFINE_string(
+    "openvla",
+    None,
+    "A converted OpenVLA checkpoint (python -m mosvla_jax.convert.openvla): adds its predict_action rows on "
+    "the same val frames, in the runs' action space (README, 'The L1 table at OXE scale').",
+)
 flags.DEFINE_enum(
     "source",
     None,
@@ -53,7 +59,7 @@ def main(argv: list[str]) -> None:
     result = evaluate_runs(f.workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop, source=f.source)
     output_dir = Path(f.output_dir or Path(f.workdirs[0]).parent / "eval")
     fit = result.fit
-    paths = write_report(result.rows, output_dir, fit, result.closed_loop, result.rollouts)
+    paths = write_report(result.rows, output_dir, fit, result.closed_loop, result.rollouts, result.weights)
     print(f"\nMean L1 action error on the val split (lower is better; median over draws, fit {fit})\n")
     print(markdown_table(main_rows(result.rows, fit)))
     if result.closed_loop:

@@ -14,7 +14,9 @@ from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
+from mosvla_jax.evaluation.openvla_rows import openvla_row
 from mosvla_jax.policy import MoSVLAPolicy
+from mosvla_jax.policy.openvla import PretrainedPolicy
 
 CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
 SOURCES = ("memory", "stream")  # config.data.source
@@ -29,6 +31,7 @@ class Evaluation:
     closed_loop: list[ClosedLoopRow]
     rollouts: dict[str, dict[str, list[Rollouts]]]
     fit: str  # the main fit (config.eval.fit of the MoS-VLA run; "lad" without one)
+    weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight of each dataset
 
 
 def run_labels(methods: list[str], workdirs: list[str | Path]) -> list[str]:
@@ -51,6 +54,7 @@ def evaluate_runs(
     data_dir: str | None = None,
     closed_loop: bool = False,
     source: str | None = None,
+    openvla: str | Path | None = None,
 ) -> Evaluation:
     """Score each run on each dataset.
 
@@ -67,6 +71,8 @@ def evaluate_runs(
       source: "memory" holds each split in memory and forwards every frame; "stream" reads only the frames the
         calibration draws pick and the scored val frames (`eval.max_val_samples`), so memory stays bounded at
         Open X-Embodiment scale; both score the same seeded frames. Default: each run's `config.data.source`.
+      openvla: a converted OpenVLA checkpoint (mosvla_jax.convert.openvla): adds one "openvla" row per dataset,
+        its predict_action on the same scored val frames, in the first run's action space (openvla_rows).
     """
     for calibration in calibrations:
         if calibration not in CALIBRATIONS:
@@ -97,6 +103,7 @@ def evaluate_runs(
     assert loop_run is not None  # runs is not empty (runs[0] was read above)
     loop_config = loop_run.config
     rows, loop_rows, recorded = [], [], {}
+    pretrained = PretrainedPolicy.load(openvla) if openvla is not None else None
 
     def lab_basis(run: MoSVLAPolicy, name: str, sets: list[CalibrationSet]) -> LabBasis:
         if (source or run.config.data.source) == "memory":
@@ -133,6 +140,8 @@ def evaluate_runs(
                     rows.append(dataclasses.replace(result_row(name, held_out, run.method, result), run=label))
                     if fit == ev.fit and run is mos:
                         adapted[calibration.name] = result
+        if pretrained is not None:
+            rows.append(openvla_row(pretrained, loop_config, name, held_out, int(loop_config.eval.batch_size)))
         if closed_loop and "one_shot" in adapted:
             # adapted is filled only by the MoS-VLA run
             assert mos is not None
@@ -159,4 +168,5 @@ def evaluate_runs(
             loop_rows += lab_rows
             if held_out:
                 recorded[name] = rollouts
-    return Evaluation(rows, loop_rows, recorded, mos.config.eval.fit if mos is not None else "lad")
+    weights = {n: float(entry.weight) for n, entry in data_config.datasets.items()}
+    return Evaluation(rows, loop_rows, recorded, mos.config.eval.fit if mos is not None else "lad", weights)

@@ -133,7 +133,7 @@ def calibration_plot(rows: list[ResultRow], path: Path) -> None:
     """L1 against the number of calibration samples, one line per lab (median over draws, quartile band),
     held-out labs drawn solid and training labs thin; the baseline as dashed horizontal lines."""
     mos = [r for r in rows if r.fit != "none"]
-    base = {r.dataset: r.l1 for r in rows if r.fit == "none"}
+    base = {r.dataset: r.l1 for r in rows if r.fit == "none" and r.method != "openvla"}
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     datasets = list(dict.fromkeys(r.dataset for r in sorted(mos, key=lambda r: (r.held_out, r.dataset))))
     colors = plt.cm.tab20(np.linspace(0, 1, max(len(datasets), 2)))
@@ -163,10 +163,20 @@ def calibration_plot(rows: list[ResultRow], path: Path) -> None:
     plt.close(fig)
 
 
-def bar_chart(rows: list[ResultRow], path: Path) -> None:
-    """Grouped bars: one group per dataset (held-out ones shaded and marked), one bar per method variant."""
+def figure5_order(rows: list[ResultRow], weights: dict[str, float] | None = None) -> list[str]:
+    """Datasets in the order of the paper's Figure 5: training datasets by mixture weight (largest first, then
+    by name), then the held-out ones by name. Without `weights` ({dataset: weight}) every weight is equal."""
+    weights = weights or {}
+    held = {r.dataset: r.held_out for r in rows}
+    return sorted(held, key=lambda n: (held[n], -float(weights.get(n, 1.0)), n))
+
+
+def bar_chart(rows: list[ResultRow], path: Path, weights: dict[str, float] | None = None) -> None:
+    """Grouped bars (the paper's Figure 5): one group per dataset in `figure5_order` (held-out ones shaded and
+    marked "unseen" below the axis), one bar per method variant (MoS-VLA with its calibration sets, OpenVLA,
+    the baseline where it was evaluated)."""
     variants = list(dict.fromkeys(_variant(r) for r in rows))
-    datasets = list(dict.fromkeys(r.dataset for r in sorted(rows, key=lambda r: (r.held_out, r.dataset))))
+    datasets = figure5_order(rows, weights)
     value = {(r.dataset, _variant(r)): r.l1 for r in rows}
     held = {r.dataset: r.held_out for r in rows}
     width = 0.8 / len(variants)
@@ -178,9 +188,10 @@ def bar_chart(rows: list[ResultRow], path: Path) -> None:
     for j, variant in enumerate(variants):
         heights = [value.get((n, variant), np.nan) for n in datasets]
         ax.bar(x - 0.4 + width * (j + 0.5), heights, width, label=variant, zorder=2)
-    ax.set_xticks(x, [f"{n}\n(held out)" if held[n] else n for n in datasets], rotation=60, ha="right", fontsize=7)
+    ax.set_xticks(x, [f"{n}\n(unseen)" if held[n] else n for n in datasets], rotation=60, ha="right", fontsize=7)
     ax.set_ylabel("mean L1 action error (val)")
-    ax.set_title("Action error per lab: lower is better; shaded = held out")
+    ordered = " by mixture weight" if weights and len(set(weights.values())) > 1 else ""
+    ax.set_title(f"Action error per dataset{ordered}: lower is better; shaded = unseen (held out)")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -193,10 +204,12 @@ def write_report(
     fit: str = "lad",
     closed_loop: list[ClosedLoopRow] | None = None,
     rollouts: dict[str, dict[str, list[Rollouts]]] | None = None,
+    weights: dict[str, float] | None = None,
 ) -> dict[str, Path]:
     """Write results.csv (every row), results.md (the main fit's table, the fit ablation and, with closed-loop
     rows, their table), results.png, calibration_size.png and, with closed loop, closed_loop.csv and
-    closed_loop.png (one held-out rollout per method) into `output_dir`. Returns the paths by kind."""
+    closed_loop.png (one held-out rollout per method) into `output_dir`; `weights` ({dataset: mixture weight})
+    orders results.png's datasets. Returns the paths by kind."""
     output_dir.mkdir(parents=True, exist_ok=True)
     paths = {
         "csv": output_dir / "results.csv",
@@ -233,6 +246,6 @@ def write_report(
         paths["filmstrip"] = output_dir / "closed_loop.png"
         filmstrip(strips, paths["filmstrip"], f"{name}: one '{instruction}' episode per method")
     paths["markdown"].write_text("\n".join(text) + "\n")
-    bar_chart([r for r in main if r.calibration in TABLE_CALIBRATIONS], paths["plot"])
+    bar_chart([r for r in main if r.calibration in TABLE_CALIBRATIONS], paths["plot"], weights)
     calibration_plot(main, paths["calibration_plot"])
     return paths

@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import nnx
 from PIL import Image
 
 from mosvla_jax.data.pipeline.statistics import unnormalize_bounds_q99
@@ -27,8 +28,11 @@ from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.models.action_tokenizer import ActionTokenizer
 from mosvla_jax.models.mosvla import MoSVLA
 from mosvla_jax.models.pretrained import PretrainedInfo, load_pretrained
-from mosvla_jax.models.token_actions import predict_actions
+from mosvla_jax.models.token_actions import predict_action_tokens
 from mosvla_jax.policy.inputs import check_instructions
+
+# one compile per input shape; the model is an nnx graph argument, the number of actions a static one
+_greedy_action_tokens = nnx.jit(predict_action_tokens, static_argnums=(4,))
 
 
 def preprocess_images(images: np.ndarray, size: int) -> np.ndarray:
@@ -78,23 +82,39 @@ class PretrainedPolicy:
         )
         return cls(model, info, Tokenizer(info.tokenizer_path), action_tokenizer)
 
-    def prompt_tokens(self, instructions: list[str]) -> tuple[np.ndarray, np.ndarray]:
-        """OpenVLA inference prompts: tokens (B, L) int32 right-padded and mask (B, L) bool."""
+    def prompt_tokens(self, instructions: list[str], pad_multiple: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """OpenVLA inference prompts: tokens (B, L) int32 right-padded and mask (B, L) bool; L is the longest
+        prompt rounded up to a multiple of `pad_multiple` (few shapes to compile)."""
         rows = [self.tokenizer.encode_for_inference(build_prompt(i)) for i in instructions]
-        length = max(len(r) for r in rows)
+        length = -(-max(len(r) for r in rows) // pad_multiple) * pad_multiple
         tokens = np.full((len(rows), length), self.tokenizer.pad_id, np.int32)
         mask = np.zeros((len(rows), length), bool)
         for b, row in enumerate(rows):
             tokens[b, : len(row)], mask[b, : len(row)] = row, True
         return tokens, mask
 
-    def _inputs(self, images: np.ndarray, instructions: list[str]) -> tuple[jax.Array, jax.Array, jax.Array]:
+    def _inputs(
+        self, images: np.ndarray, instructions: list[str], pad_multiple: int = 1
+    ) -> tuple[jax.Array, jax.Array, jax.Array]:
         check_instructions(instructions)
         if len(instructions) != len(images):
             raise InvalidInputError(f"got {len(images)} images but {len(instructions)} instructions")
-        tokens, mask = self.prompt_tokens(instructions)
+        tokens, mask = self.prompt_tokens(instructions, pad_multiple)
         pixels = preprocess_images(images, self.model.image_size)
         return jnp.asarray(pixels), jnp.asarray(tokens), jnp.asarray(mask)
+
+    def normalized_actions(self, images: np.ndarray, instructions: list[str], pad_to: int | None = None) -> np.ndarray:
+        """OpenVLA's actions before un-normalisation: (B, 7) float32 bin centres in [-1, 1] (the gripper as
+        trained, in [0, 1]). One jitted greedy decode; with `pad_to` the batch is padded to that many rows (the
+        last row repeated) and prompts to a multiple of 16 tokens, so a loop over a dataset compiles once."""
+        images, instructions = np.asarray(images), list(instructions)
+        rows = len(images)
+        if pad_to is not None and pad_to > rows > 0:
+            images = np.concatenate([images, np.repeat(images[-1:], pad_to - rows, axis=0)])
+            instructions = instructions + [instructions[-1]] * (pad_to - rows)
+        pixels, tokens, mask = self._inputs(images, instructions, 16 if pad_to is not None else 1)
+        ids = _greedy_action_tokens(self.model, pixels, tokens, mask, self.model.action_dim)
+        return np.asarray(self.action_tokenizer.decode(ids), np.float32)[:rows]
 
     def action_hidden_states(self, images: np.ndarray, instructions: list[str]) -> np.ndarray:
         """Final hidden states of the 7 action placeholders: images (B, H, W, 3) uint8 and B instructions ->
@@ -104,7 +124,12 @@ class PretrainedPolicy:
     def predict_action(self, images: np.ndarray, instructions: list[str], unnorm_key: str | None = None) -> np.ndarray:
         """OpenVLA's predict_action: images (B, H, W, 3) uint8 and B instructions -> (B, 7) float32 actions,
         un-normalised with the statistics of dataset `unnorm_key` (optional when the checkpoint has one)."""
-        normalized = np.asarray(predict_actions(self.model, *self._inputs(images, instructions), self.action_tokenizer))
+        normalized = self.normalized_actions(images, instructions)
+        return self.unnormalize(normalized, unnorm_key)
+
+    def unnormalize(self, normalized: np.ndarray, unnorm_key: str | None = None) -> np.ndarray:
+        """(B, 7) actions in [-1, 1] -> the robot's units with the checkpoint's statistics of `unnorm_key`
+        (optional when the checkpoint has one): BOUNDS_Q99 undone on every dim but the gripper."""
         stats = self.info.statistics
         if unnorm_key is None:
             if len(stats) != 1:

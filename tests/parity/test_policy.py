@@ -25,9 +25,11 @@ def _camera_images() -> np.ndarray:
     return np.random.default_rng(5).integers(0, 256, (2, 72, 96, 3), dtype=np.uint8)
 
 
-def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarray, instruction: str) -> np.ndarray:
-    """OpenVLA's predict_action, step by step: PIL bicubic resize, prompt + empty piece, greedy generate,
-    ActionTokenizer decode, BOUNDS_Q99 un-normalisation."""
+def reference_normalized_action(
+    parity: Parity, policy: PretrainedPolicy, image: np.ndarray, instruction: str
+) -> np.ndarray:
+    """OpenVLA's predict_action before un-normalisation, step by step in PyTorch: PIL bicubic resize, prompt +
+    empty piece, greedy generate, ActionTokenizer decode. Returns (7,) bin centres in [-1, 1]."""
     size = parity.info.model_config.image_size
     pixels = np.asarray(Image.fromarray(image).resize((size, size), Image.BICUBIC), np.float32)[None] / 255.0
     prompt = f"In: What action should the robot take to {instruction.lower()}?\nOut:"
@@ -44,7 +46,12 @@ def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarra
     vocab = parity.info.openvla["action_vocab_size"]
     bins = np.linspace(-1, 1, 256)
     centers = (bins[:-1] + bins[1:]) / 2
-    normalized = centers[np.clip(vocab - tokens - 1, 0, 254)]
+    return centers[np.clip(vocab - tokens - 1, 0, 254)]
+
+
+def _reference_action(parity: Parity, policy: PretrainedPolicy, image: np.ndarray, instruction: str) -> np.ndarray:
+    """OpenVLA's predict_action: `reference_normalized_action`, then BOUNDS_Q99 un-normalisation."""
+    normalized = reference_normalized_action(parity, policy, image, instruction)
     stats = parity.info.statistics["tiny_lab"]["action"]
     q01, q99, mask = np.asarray(stats["q01"]), np.asarray(stats["q99"]), np.asarray(stats["mask"])
     return np.where(mask, 0.5 * (normalized + 1) * (q99 - q01) + q01, normalized)
