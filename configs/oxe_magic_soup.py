@@ -1,5 +1,6 @@
 """MoS-VLA on Open X-Embodiment: OpenVLA-7B shapes, the paper's recipe, the "Magic Soup Plus" mixture streamed
-from a local TFDS data_dir, and OpenVLA's out-of-mixture datasets held out.
+from a local TFDS data_dir, and the registry's evaluation-only datasets (OpenVLA's out-of-mixture ones) held
+out: eval.py scores the mixture's 27 datasets and these 6 (Figure 5).
 
   python train.py --config configs/oxe_magic_soup.py --config.data.data_dir=/path/to/oxe \\
       --config.model.pretrained=checkpoints/openvla-7b
@@ -11,17 +12,9 @@ standardisations: mosvla_jax/data/oxe. Fields not set here keep the meaning docu
 from ml_collections import ConfigDict
 
 from configs import openvla_7b
-from mosvla_jax.data.oxe import MIXTURES, SPECS
+from mosvla_jax.data.oxe import EVALUATION_ONLY, MIXTURES, SPECS
 
-# OpenVLA's configured datasets outside the mixture that it can load (EEF actions and a primary camera)
-HELD_OUT = (
-    "columbia_cairlab_pusht_real",
-    "ucsd_pick_and_place_dataset_converted_externally_to_rlds",
-    "cmu_franka_exploration_dataset_converted_externally_to_rlds",
-    "utokyo_xarm_pick_and_place_converted_externally_to_rlds",
-    "kaist_nonprehensile_converted_externally_to_rlds",
-    "asu_table_top_converted_externally_to_rlds",
-)
+HELD_OUT = EVALUATION_ONLY  # never trained on (weight 0), evaluated only
 
 
 def get_config(arg: str = "mos_vla") -> ConfigDict:

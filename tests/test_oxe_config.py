@@ -5,7 +5,7 @@ import pytest
 
 from configs import oxe_magic_soup
 from mosvla_jax.data.loading import dataset_names
-from mosvla_jax.data.oxe import MIXTURES, spec_for
+from mosvla_jax.data.oxe import EVALUATION_ONLY, MIXTURES, spec_for
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.world.generate import generate_default_dataset
 from mosvla_jax.errors import InvalidInputError
@@ -15,7 +15,10 @@ def test_magic_soup_plus_config():
     config = oxe_magic_soup.get_config("mos_vla")
     training = dataset_names(config.data, held_out=False)
     assert len(training) == 27
-    assert len(dataset_names(config.data, held_out=True)) == len(oxe_magic_soup.HELD_OUT)
+    assert dataset_names(config.data, held_out=True) == sorted(EVALUATION_ONLY)
+    assert all(config.data.datasets[n].weight == 0.0 for n in EVALUATION_ONLY)
+    in_a_mixture = {name for entries in MIXTURES.values() for name, _ in entries}
+    assert not in_a_mixture & set(EVALUATION_ONLY)  # the unseen datasets are unseen by every mixture
     assert {n: config.data.datasets[n].weight for n in training} == dict(MIXTURES["oxe_magic_soup_plus"])
     for name in dataset_names(config.data):
         assert spec_for(name).name == name

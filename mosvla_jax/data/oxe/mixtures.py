@@ -51,6 +51,18 @@ MIXTURES: dict[str, MixtureEntries] = {
     "oxe_magic_soup_plus_minus": OXE_MAGIC_SOUP_PLUS_MINUS,
 }
 
+# Evaluation only (the unseen datasets of the L1 table): OpenVLA's configured datasets outside its mixtures that
+# it can load, with EEF actions and a primary camera (DATASETS.md section 3b). Left out: nyu_door_opening (no
+# primary camera), berkeley_mvp (joint positions, which OpenVLA skips) and LIBERO (fine-tuning suites, not OXE).
+EVALUATION_ONLY: tuple[str, ...] = (
+    "columbia_cairlab_pusht_real",
+    "ucsd_pick_and_place_dataset_converted_externally_to_rlds",
+    "cmu_franka_exploration_dataset_converted_externally_to_rlds",
+    "utokyo_xarm_pick_and_place_converted_externally_to_rlds",
+    "kaist_nonprehensile_converted_externally_to_rlds",
+    "asu_table_top_converted_externally_to_rlds",
+)
+
 Weights = Mapping[str, float] | Sequence[tuple[str, float]]
 
 
