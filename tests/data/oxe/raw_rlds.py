@@ -65,10 +65,17 @@ def rlds_steps(steps: dict, T: int) -> dict:
 
 
 def write_rlds(
-    root: Path, name: str, steps: dict, T: int, metadata: dict | None = None, version: str = "0.1.0"
+    root: Path,
+    name: str,
+    steps: dict,
+    T: int,
+    metadata: dict | None = None,
+    version: str = "0.1.0",
+    episodes: int = 1,
 ) -> Path:
-    """Write a one-episode RLDS dataset `root/name/version` (split "train") whose steps have the layout of
-    `steps` (numpy (T, ...) arrays, lists of T strings, Img markers, nested dicts) plus the RLDS flags."""
+    """Write an RLDS dataset `root/name/version` (split "train") of `episodes` copies of one episode whose steps
+    have the layout of `steps` (numpy (T, ...) arrays, lists of T strings, Img markers, nested dicts) plus the
+    RLDS flags."""
     tree = rlds_steps(steps, T)
     spec = {"steps": tfds.features.Dataset(_feature(tree, T))}
     episode = {"steps": [_step_value(tree, t) for t in range(T)]}
@@ -79,7 +86,7 @@ def write_rlds(
         name=name,
         version=version,
         features=tfds.features.FeaturesDict(spec),
-        split_datasets={"train": [("episode_0", episode)]},
+        split_datasets={"train": [(f"episode_{i}", episode) for i in range(episodes)]},
         data_dir=str(root),
         disable_shuffling=True,
     )
