@@ -68,11 +68,10 @@ def make_policy(model: str, data_dir: str, args: argparse.Namespace):
 
 def plan_of(config) -> list:
     """(calibration set, draws) of every set eval.py fits with `config.eval` (--calibration both)."""
-    from mosvla_jax.evaluation.adaptation import calibration_sets
+    from mosvla_jax.evaluation.adaptation import calibration_sets, draw_count
 
     ev = config.eval
-    sets = calibration_sets(tuple(ev.demo_counts), tuple(ev.sample_counts))
-    return [(s, ev.draws if s.demos else ev.sample_draws) for s in sets]
+    return [(s, draw_count(s, ev)) for s in calibration_sets(tuple(ev.demo_counts), tuple(ev.sample_counts))]
 
 
 def time_source(policy, lab: str, source: str) -> dict:

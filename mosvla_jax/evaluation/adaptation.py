@@ -40,6 +40,12 @@ def calibration_sets(demo_counts: tuple[int, ...], sample_counts: tuple[int, ...
     return [CalibrationSet(demos=int(n)) for n in demo_counts] + [CalibrationSet(samples=int(n)) for n in sample_counts]
 
 
+def draw_count(calibration: CalibrationSet, eval_config) -> int:
+    """How many draws of `calibration` eval.py fits: `eval.draws` for a demonstration set, `eval.sample_draws`
+    for a sample set (`eval_config` is a run's config.eval)."""
+    return int(eval_config.draws if calibration.demos else eval_config.sample_draws)
+
+
 def episode_tasks(episode_ids: np.ndarray, frame_tasks: list[str]) -> list[str]:
     """The task of each episode (E,) from the task of each frame (N,) and the frames' episode ids (N,)."""
     first = np.unique(episode_ids, return_index=True)[1]

@@ -10,7 +10,7 @@ from tqdm import tqdm
 from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.data.loading import check_dataset_names, dataset_names, load_split
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets
+from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets, draw_count
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
@@ -109,7 +109,7 @@ def evaluate_runs(
         if (source or run.config.data.source) == "memory":
             return LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
         ev = run.config.eval
-        plan = [(calibration, ev.draws if calibration.demos else ev.sample_draws) for calibration in sets]
+        plan = [(calibration, draw_count(calibration, ev)) for calibration in sets]
         if closed_loop and run is mos:
             plan.append((CalibrationSet(demos=1), closed_loop_demo_draws(loop_config)))
         return LabBasis.stream(run, name, plan)
@@ -135,8 +135,7 @@ def evaluate_runs(
                 continue
             for fit in dict.fromkeys((ev.fit, *ev.ablation_fits)):
                 for calibration in sets:
-                    draws = ev.draws if calibration.demos else ev.sample_draws
-                    result = adapt(run, lab, calibration, fit, draws)
+                    result = adapt(run, lab, calibration, fit, draw_count(calibration, ev))
                     rows.append(dataclasses.replace(result_row(name, held_out, run.method, result), run=label))
                     if fit == ev.fit and run is mos:
                         adapted[calibration.name] = result
