@@ -1,0 +1,199 @@
+"""The policy server: one MoS-VLA serving many robots over websockets, each with its own one-shot skill.
+
+    python -m mosvla_jax.serving --workdir runs/tiny/mos_vla              # ws://127.0.0.1:8765, skills in <run>/skills
+
+Verbs (serving/protocol.py): "hello" (metadata), "health", "adapt" (one demonstration -> a skill id and its
+diagnostics; the skill is written to disk and survives a restart) and "act" (one image, instruction and skill
+id or training dataset name -> an action in the robot's units; concurrent requests share a forward). GET
+/healthz answers 200 "ok" for process managers. Every request is answered on its own: a malformed one gets an
+error reply, and neither it nor a slow or vanished client holds up the others.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+import logging
+import threading
+from http import HTTPStatus
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from websockets.asyncio.server import Server, ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request as HttpRequest
+from websockets.http11 import Response
+
+from mosvla_jax.errors import InvalidInputError
+from mosvla_jax.policy import MoSVLAPolicy
+from mosvla_jax.serving.batcher import ActBatcher
+from mosvla_jax.serving.protocol import (
+    DEFAULT_MAX_MESSAGE_BYTES,
+    Request,
+    decode,
+    error_reply,
+    parse_request,
+    reply,
+)
+from mosvla_jax.serving.skill_store import SkillStore
+
+log = logging.getLogger(__name__)
+HEALTH_PATH = "/healthz"
+
+
+class PolicyServer:
+    """Serves `policy` with the skills in `skills_dir`.
+
+    token: when set, every request must carry it ("token"); max_message_bytes: the largest message decoded
+    (websockets closes the connection, code 1009, on a message over twice that); max_batch / max_wait_ms:
+    act batching (`batching=False`: one forward per request).
+    """
+
+    def __init__(
+        self,
+        policy: MoSVLAPolicy,
+        skills_dir: str | Path,
+        *,
+        token: str | None = None,
+        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_batch: int = 32,
+        max_wait_ms: float = 5.0,
+        batching: bool = True,
+    ):
+        self.policy, self.token, self.max_message_bytes = policy, token, max_message_bytes
+        self.skills = SkillStore(policy, skills_dir)
+        self.batcher = ActBatcher(self._act, max_batch, max_wait_ms / 1000.0, batching)
+
+    def _act(self, images: np.ndarray, instructions: list[str], skills: list[Any]) -> np.ndarray:
+        return self.policy.act(images, instructions, skills)
+
+    def hello(self) -> dict[str, Any]:
+        """The metadata a client reads first."""
+        config = self.policy.config
+        return {
+            "model_id": self.policy.model_id,
+            "method": self.policy.method,
+            "action_dim": self.policy.action_dim,
+            "num_basis": self.policy.num_basis,
+            "image_size": int(config.model.image_size),
+            "datasets": list(self.policy.datasets),
+            "normalizes": bool(self.policy.normalizes),
+            "max_message_bytes": self.max_message_bytes,
+            "batching": self.batcher.max_batch > 1,
+        }
+
+    async def _dispatch(self, request: Request) -> dict[str, Any]:
+        if self.token is not None and not hmac.compare_digest(str(request.token or ""), self.token):
+            raise InvalidInputError("unauthorised: the request's token does not match the server's")
+        fields = request.fields
+        if request.verb == "hello":
+            return self.hello()
+        if request.verb == "health":
+            return {"status": "ok", "skills": len(self.skills), "batches": self.batcher.stats.batches}
+        if request.verb == "adapt":
+            loop = asyncio.get_running_loop()
+            skill = await loop.run_in_executor(
+                None,
+                lambda: self.policy.adapt(
+                    images=fields["images"],
+                    instruction=fields["instruction"],
+                    actions=fields["actions"],
+                    statistics=fields.get("statistics"),
+                ),
+            )
+            return {
+                "skill_id": self.skills.add(skill),
+                "relative_residual": float(skill.relative_residual),
+                "unexplained": float(skill.unexplained),
+                "samples": int(skill.samples),
+                "forward_s": float(skill.forward_s),
+                "solve_s": float(skill.solve_s),
+            }
+        skill = self.skills.resolve(fields["skill"])
+        image = fields["image"]
+        if image.shape[-1] != 3 or min(image.shape[:2]) == 0:
+            raise InvalidInputError(f"field 'image' must be (H, W, 3) RGB, got {image.shape}")
+        action = await self.batcher.act(image, fields["instruction"], skill)
+        return {"action": action}
+
+    async def answer(self, message: Any) -> bytes:
+        """The reply to one message (never raises: problems become an error reply)."""
+        request_id = None
+        try:
+            decoded = decode(message, self.max_message_bytes)
+            request_id = decoded.get("id")
+            request = parse_request(decoded)
+            return reply(request_id, **await self._dispatch(request))
+        except InvalidInputError as error:
+            return error_reply(str(error), request_id)
+        except Exception as error:  # a bug must cost one reply, not the server
+            log.exception("request failed")
+            return error_reply(f"internal error: {type(error).__name__}: {error}", request_id)
+
+    async def _connection(self, connection: ServerConnection) -> None:
+        tasks: set[asyncio.Task] = set()
+
+        async def respond(message: Any) -> None:
+            answer = await self.answer(message)
+            with contextlib.suppress(ConnectionClosed):  # the client went away; nothing else waits on this reply
+                await connection.send(answer)
+
+        try:
+            async for message in connection:  # each request is answered as soon as it is ready
+                task = asyncio.create_task(respond(message))
+                tasks.add(task)
+                task.add_done_callback(tasks.discard)
+        except ConnectionClosed:
+            pass
+        for task in list(tasks):
+            task.cancel()
+
+    def _health(self, connection: ServerConnection, request: HttpRequest) -> Response | None:
+        if request.path == HEALTH_PATH:
+            return connection.respond(HTTPStatus.OK, "ok\n")
+        return None
+
+    async def start(self, host: str = "127.0.0.1", port: int = 8765) -> Server:
+        """Start listening (port 0: any free port; `server.sockets[0].getsockname()` says which)."""
+        return await serve(
+            self._connection,
+            host,
+            port,
+            max_size=2 * self.max_message_bytes,
+            process_request=self._health,
+            compression=None,  # arrays do not compress, and deflate would cost every act its latency
+        )
+
+    async def close(self) -> None:
+        """Stop batching (the websockets server is closed by its owner)."""
+        await self.batcher.close()
+
+
+class ServerThread:
+    """A PolicyServer listening on its own event loop in a daemon thread (tests, benchmarks, the example, and
+    a notebook that serves while it drives robots). `url` is where it listens; `stop()` closes it."""
+
+    def __init__(self, server: PolicyServer, host: str = "127.0.0.1", port: int = 0):
+        """Start `server` on host:port (0: any free port) and wait until it listens."""
+        self.server = server
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="mosvla-policy-server", daemon=True)
+        self._thread.start()
+        self._listening = asyncio.run_coroutine_threadsafe(server.start(host, port), self.loop).result()
+        bound_host, bound_port = self._listening.sockets[0].getsockname()[:2]
+        self.url = f"ws://{bound_host}:{bound_port}"
+
+    def stop(self) -> None:
+        """Close every connection, stop the batcher and the loop, and join the thread."""
+
+        async def shutdown() -> None:
+            self._listening.close()
+            await self._listening.wait_closed()
+            await self.server.close()
+
+        asyncio.run_coroutine_threadsafe(shutdown(), self.loop).result(timeout=30)
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(timeout=30)
+        self.loop.close()

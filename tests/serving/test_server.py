@@ -1,0 +1,161 @@
+"""The policy server on loopback with the tests' short MoS-VLA run: every verb, skills kept over a restart,
+malformed input answered without harm, two robots batched in one forward each with its own skill, and a client
+that vanishes mid-request."""
+
+from __future__ import annotations
+
+import threading
+import urllib.request
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from websockets.sync.client import connect
+
+from mosvla_jax import MoSVLAPolicy
+from mosvla_jax.data.loading import load_split
+from mosvla_jax.serving.client import PolicyClient, ServerError
+from mosvla_jax.serving.protocol import decode, encode
+from mosvla_jax.serving.server import PolicyServer, ServerThread
+
+pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")]
+LAB = "heldout_rot45"
+
+
+@pytest.fixture(scope="module")
+def policy(trained_runs) -> MoSVLAPolicy:
+    return MoSVLAPolicy.load(trained_runs["mos_vla"]["workdir"])
+
+
+@pytest.fixture(scope="module")
+def frames(policy):
+    return load_split(policy.config, [LAB], "train")[0]
+
+
+def _demo(frames, episode: int) -> tuple[np.ndarray, str, np.ndarray]:
+    rows = np.flatnonzero(frames.episode_ids == episode)
+    return frames.images[rows], frames.instructions[frames.prompt_ids[rows[0]]], frames.actions[rows]
+
+
+@pytest.fixture
+def served(policy, tmp_path):
+    running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=5.0))
+    yield running
+    running.stop()
+
+
+def test_every_verb_round_trips(served, policy, frames):
+    """hello's metadata, health (verb and HTTP), adapt's skill and diagnostics, act with the skill id and with a
+    dataset name equal to the policy's own actions."""
+    with PolicyClient(served.url) as client:
+        info = client.hello()
+        assert (info["model_id"], info["action_dim"], info["datasets"]) == (policy.model_id, 7, policy.datasets)
+        assert info["image_size"] == policy.config.model.image_size
+        assert client.health()["status"] == "ok"
+        images, instruction, actions = _demo(frames, 0)
+        adapted = client.adapt(images, instruction, actions)
+        assert len(adapted["skill_id"]) == 16
+        assert 0 <= adapted["relative_residual"] < 2
+        skill = policy.adapt(images=images, instruction=instruction, actions=actions)
+        np.testing.assert_allclose(
+            client.act(images[0], instruction, adapted["skill_id"]),
+            policy.act(images[:1], [instruction], skill)[0],
+            rtol=1e-5,
+            atol=1e-6,
+        )
+        name = policy.datasets[0]
+        np.testing.assert_allclose(
+            client.act(images[0], instruction, name), policy.act(images[:1], [instruction], name)[0], atol=1e-6
+        )
+        with pytest.raises(ServerError, match="unknown skill id"):
+            client.act(images[0], instruction, "0123456789abcdef")
+    http = served.url.replace("ws://", "http://") + "/healthz"
+    with urllib.request.urlopen(http, timeout=10) as response:
+        assert (response.status, response.read()) == (200, b"ok\n")
+
+
+def test_a_restart_keeps_the_skills(policy, frames, tmp_path):
+    images, instruction, actions = _demo(frames, 1)
+    first = ServerThread(PolicyServer(policy, tmp_path / "skills"))
+    try:
+        with PolicyClient(first.url) as client:
+            skill_id = client.adapt(images, instruction, actions)["skill_id"]
+            before = client.act(images[2], instruction, skill_id)
+    finally:
+        first.stop()
+    second = ServerThread(PolicyServer(policy, tmp_path / "skills"))
+    try:
+        with PolicyClient(second.url) as client:
+            assert client.health()["skills"] == 1
+            np.testing.assert_array_equal(client.act(images[2], instruction, skill_id), before)
+    finally:
+        second.stop()
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    st.binary(max_size=200)
+    | st.builds(lambda m: encode(m), st.dictionaries(st.sampled_from(["verb", "image", "skill", "id"]), st.text()))
+)
+def test_malformed_messages_get_an_error_reply_and_the_server_goes_on(served, message):
+    with connect(served.url) as raw:
+        raw.send(message)
+        answer = decode(raw.recv(timeout=30))
+        assert answer["ok"] is False
+        assert answer["error"]
+        raw.send("text, not msgpack")
+        assert "binary frame" in decode(raw.recv(timeout=30))["error"]
+    with PolicyClient(served.url) as client:
+        assert client.health()["status"] == "ok"
+
+
+def test_two_robots_share_one_forward_each_with_its_own_skill(policy, frames, tmp_path):
+    """With a 300-ms window, two clients' act requests are one batch of 2, and each gets its own skill's
+    action: the one the policy computes for it alone."""
+    running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=300.0))
+    try:
+        demos = [_demo(frames, e) for e in (0, 3)]
+        with PolicyClient(running.url) as setup:
+            ids = [setup.adapt(*demo)["skill_id"] for demo in demos]
+            setup.act(demos[0][0][0], demos[0][1], ids[0])  # compiles the batch of one
+        start = running.server.batcher.stats.batches
+        image, instruction = demos[0][0][4], demos[0][1]
+        results: dict[int, np.ndarray] = {}
+        barrier = threading.Barrier(2)
+
+        def robot(index: int) -> None:
+            with PolicyClient(running.url) as client:
+                barrier.wait()
+                results[index] = client.act(image, instruction, ids[index])
+
+        threads = [threading.Thread(target=robot, args=(i,)) for i in range(2)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join(timeout=120)
+        stats = running.server.batcher.stats
+        assert stats.batches - start == 1
+        assert stats.largest == 2
+        skills = [running.server.skills.resolve(i) for i in ids]
+        for index in range(2):
+            alone = policy.act(image[None], [instruction], skills[index])[0]
+            np.testing.assert_allclose(results[index], alone, rtol=1e-5, atol=1e-6)
+        assert not np.allclose(results[0], results[1])
+    finally:
+        running.stop()
+
+
+def test_a_client_that_vanishes_mid_request_does_not_disturb_the_others(served, policy, frames):
+    images, instruction, _ = _demo(frames, 0)
+    name = policy.datasets[0]
+    leaving = connect(served.url)
+    leaving.send(encode({"verb": "act", "image": images[0], "instruction": instruction, "skill": name, "id": 1}))
+    leaving.close()
+    with PolicyClient(served.url) as client:
+        for step in range(3):
+            np.testing.assert_allclose(
+                client.act(images[step], instruction, name),
+                policy.act(images[step : step + 1], [instruction], name)[0],
+                atol=1e-6,
+            )
