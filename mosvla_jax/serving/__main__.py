@@ -20,6 +20,9 @@ def main() -> None:
     parser.add_argument("--max_batch", type=int, default=32)
     parser.add_argument("--max_wait_ms", type=float, default=5.0)
     parser.add_argument("--no_batching", action="store_true", help="one forward per act request")
+    parser.add_argument(
+        "--warm_up", type=int, nargs=2, metavar=("H", "W"), default=None, help="compile every batch size first"
+    )
     parser.add_argument("--max_message_mb", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20)
     args = parser.parse_args()
     from mosvla_jax.cli import run_main
@@ -37,6 +40,9 @@ def main() -> None:
             max_wait_ms=args.max_wait_ms,
             batching=not args.no_batching,
         )
+
+        if args.warm_up is not None:
+            print(f"compiled {server.warm_up(tuple(args.warm_up))} batch sizes", flush=True)
 
         async def forever() -> None:
             listening = await server.start(args.host, args.port)

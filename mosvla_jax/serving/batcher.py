@@ -1,6 +1,10 @@
-"""Concurrent `act` requests batched into one forward: each request waits at most `max_wait_s` for others to
-join it (up to `max_batch` rows), then the batch runs in a worker thread, each row with its own skill, while the
-event loop goes on taking requests."""
+"""Concurrent `act` requests batched into one forward, each row with its own skill, run in a worker thread while
+the event loop goes on taking requests.
+
+A batch waits for as many requests as there are active robots (clients that asked for an action within the last
+`active_s`; a robot at control rate asks once per step), at most `max_batch` and at most `max_wait_s` after its
+first request. So one robot alone never waits, and robots that ask together share one forward.
+"""
 
 from __future__ import annotations
 
@@ -38,14 +42,35 @@ class ActBatcher:
     """Collects act requests into batches of up to `max_batch` rows, waiting at most `max_wait_s` after the
     first; with `batching` off every request is a batch of one. `act` is called in one worker thread."""
 
-    def __init__(self, act: ActFunction, max_batch: int = 32, max_wait_s: float = 0.005, batching: bool = True):
+    def __init__(
+        self,
+        act: ActFunction,
+        max_batch: int = 32,
+        max_wait_s: float = 0.005,
+        batching: bool = True,
+        active_s: float = 1.0,
+    ):
         self._act, self.max_batch, self.max_wait_s = act, (max_batch if batching else 1), max_wait_s
+        self.active_s = active_s
         self._queue: asyncio.Queue[_Pending] | None = None
         self._runner: asyncio.Task | None = None
+        self._last_seen: dict[Any, float] = {}
         self.stats = BatchStats()
 
-    async def act(self, image: np.ndarray, instruction: str, skill: Any) -> np.ndarray:
-        """The action (d_a,) for one image (H, W, 3) uint8, instruction and skill, computed in some batch."""
+    def active_clients(self) -> int:
+        """How many clients asked for an action within the last `active_s` (at least 1)."""
+        now = time.perf_counter()
+        self._last_seen = {c: t for c, t in self._last_seen.items() if now - t <= self.active_s}
+        return max(1, len(self._last_seen))
+
+    def forget(self, client: Any) -> None:
+        """`client` left (its connection closed): batches stop waiting for it."""
+        self._last_seen.pop(client, None)
+
+    async def act(self, image: np.ndarray, instruction: str, skill: Any, client: Any = None) -> np.ndarray:
+        """The action (d_a,) for one image (H, W, 3) uint8, instruction and skill, computed in some batch;
+        `client` says which robot asks (a batch waits for every active one)."""
+        self._last_seen[client] = time.perf_counter()
         if self._queue is None:
             self._queue = asyncio.Queue()
             self._runner = asyncio.create_task(self._run())
@@ -64,7 +89,8 @@ class ActBatcher:
         while True:
             batch = [await self._queue.get()]
             deadline = time.perf_counter() + self.max_wait_s
-            while len(batch) < self.max_batch:
+            expected = min(self.max_batch, self.active_clients())
+            while len(batch) < expected:
                 remaining = deadline - time.perf_counter()
                 if remaining <= 0:
                     break

@@ -48,10 +48,10 @@ class PolicyClient:
             message["token"] = self.token
         self._connection.send(encode(message))
         answer = decode(self._connection.recv(timeout=self.timeout_s), max_bytes=2 * DEFAULT_MAX_MESSAGE_BYTES)
+        if not answer.get("ok") and answer.get("id") in (None, request_id):  # None: the request did not parse
+            raise ServerError(str(answer.get("error")))
         if answer.get("id") != request_id:
             raise ServerError(f"the server answered request {answer.get('id')!r}, not {request_id}")
-        if not answer.get("ok"):
-            raise ServerError(str(answer.get("error")))
         return {k: v for k, v in answer.items() if k not in ("ok", "id")}
 
     def hello(self) -> dict[str, Any]:

@@ -28,6 +28,7 @@ from websockets.http11 import Response
 
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.policy import MoSVLAPolicy
+from mosvla_jax.policy.policy import bucket
 from mosvla_jax.serving.batcher import ActBatcher
 from mosvla_jax.serving.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
@@ -69,6 +70,17 @@ class PolicyServer:
     def _act(self, images: np.ndarray, instructions: list[str], skills: list[Any]) -> np.ndarray:
         return self.policy.act(images, instructions, skills)
 
+    def warm_up(self, image_shape: tuple[int, int] | None = None) -> int:
+        """Compile the act forward of every batch size up to max_batch (so no robot waits on a compile), with
+        camera images of `image_shape` (H, W) (default: the model's resolution). Returns the sizes run."""
+        size = int(self.policy.config.model.image_size)
+        height, width = image_shape or (size, size)
+        skill = self.policy.datasets[0]
+        sizes = sorted({bucket(n, self.policy.forward_batch) for n in range(1, self.batcher.max_batch + 1)})
+        for n in sizes:
+            self.policy.act(np.zeros((n, height, width, 3), np.uint8), ["warm up"] * n, skill)
+        return len(sizes)
+
     def hello(self) -> dict[str, Any]:
         """The metadata a client reads first."""
         config = self.policy.config
@@ -84,7 +96,7 @@ class PolicyServer:
             "batching": self.batcher.max_batch > 1,
         }
 
-    async def _dispatch(self, request: Request) -> dict[str, Any]:
+    async def _dispatch(self, request: Request, client: Any = None) -> dict[str, Any]:
         if self.token is not None and not hmac.compare_digest(str(request.token or ""), self.token):
             raise InvalidInputError("unauthorised: the request's token does not match the server's")
         fields = request.fields
@@ -115,17 +127,18 @@ class PolicyServer:
         image = fields["image"]
         if image.shape[-1] != 3 or min(image.shape[:2]) == 0:
             raise InvalidInputError(f"field 'image' must be (H, W, 3) RGB, got {image.shape}")
-        action = await self.batcher.act(image, fields["instruction"], skill)
+        action = await self.batcher.act(image, fields["instruction"], skill, client)
         return {"action": action}
 
-    async def answer(self, message: Any) -> bytes:
-        """The reply to one message (never raises: problems become an error reply)."""
+    async def answer(self, message: Any, client: Any = None) -> bytes:
+        """The reply to one message from `client` (any key of the connection; never raises: problems become an
+        error reply)."""
         request_id = None
         try:
             decoded = decode(message, self.max_message_bytes)
             request_id = decoded.get("id")
             request = parse_request(decoded)
-            return reply(request_id, **await self._dispatch(request))
+            return reply(request_id, **await self._dispatch(request, client))
         except InvalidInputError as error:
             return error_reply(str(error), request_id)
         except Exception as error:  # a bug must cost one reply, not the server
@@ -136,7 +149,7 @@ class PolicyServer:
         tasks: set[asyncio.Task] = set()
 
         async def respond(message: Any) -> None:
-            answer = await self.answer(message)
+            answer = await self.answer(message, id(connection))
             with contextlib.suppress(ConnectionClosed):  # the client went away; nothing else waits on this reply
                 await connection.send(answer)
 
@@ -147,6 +160,7 @@ class PolicyServer:
                 task.add_done_callback(tasks.discard)
         except ConnectionClosed:
             pass
+        self.batcher.forget(id(connection))
         for task in list(tasks):
             task.cancel()
 

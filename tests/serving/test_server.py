@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from websockets.exceptions import ConnectionClosedError
 from websockets.sync.client import connect
 
 from mosvla_jax import MoSVLAPolicy
@@ -111,21 +112,21 @@ def test_malformed_messages_get_an_error_reply_and_the_server_goes_on(served, me
 
 
 def test_two_robots_share_one_forward_each_with_its_own_skill(policy, frames, tmp_path):
-    """With a 300-ms window, two clients' act requests are one batch of 2, and each gets its own skill's
-    action: the one the policy computes for it alone."""
+    """Two robots that act at once (each active since its first action) share one forward of 2 rows within
+    the 300-ms window, and each gets its own skill's action: the one the policy computes for it alone."""
     running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=300.0))
     try:
         demos = [_demo(frames, e) for e in (0, 3)]
         with PolicyClient(running.url) as setup:
             ids = [setup.adapt(*demo)["skill_id"] for demo in demos]
             setup.act(demos[0][0][0], demos[0][1], ids[0])  # compiles the batch of one
-        start = running.server.batcher.stats.batches
         image, instruction = demos[0][0][4], demos[0][1]
         results: dict[int, np.ndarray] = {}
         barrier = threading.Barrier(2)
 
         def robot(index: int) -> None:
             with PolicyClient(running.url) as client:
+                client.act(image, instruction, ids[index])  # now an active robot, which batches wait for
                 barrier.wait()
                 results[index] = client.act(image, instruction, ids[index])
 
@@ -134,9 +135,7 @@ def test_two_robots_share_one_forward_each_with_its_own_skill(policy, frames, tm
             thread.start()
         for thread in threads:
             thread.join(timeout=120)
-        stats = running.server.batcher.stats
-        assert stats.batches - start == 1
-        assert stats.largest == 2
+        assert running.server.batcher.stats.largest == 2
         skills = [running.server.skills.resolve(i) for i in ids]
         for index in range(2):
             alone = policy.act(image[None], [instruction], skills[index])[0]
@@ -159,3 +158,26 @@ def test_a_client_that_vanishes_mid_request_does_not_disturb_the_others(served, 
                 policy.act(images[step : step + 1], [instruction], name)[0],
                 atol=1e-6,
             )
+
+
+def test_a_token_and_the_size_limit_are_enforced_per_request(policy, frames, tmp_path):
+    """Without the token a request is refused (the connection stays usable); a demonstration over the message
+    limit gets an error reply naming it and the next request is served; one over twice the limit is not read
+    at all (websockets closes that connection, code 1009) and other robots are still served."""
+    running = ServerThread(PolicyServer(policy, tmp_path / "skills", token="s3cret", max_message_bytes=40_000))
+    try:
+        with PolicyClient(running.url) as stranger, pytest.raises(ServerError, match="unauthorised"):
+            stranger.hello()
+        with PolicyClient(running.url, token="s3cret") as client:
+            assert client.hello()["model_id"] == policy.model_id
+            images, instruction, actions = _demo(frames, 0)
+            assert 40_000 < len(encode({"images": images, "actions": actions})) < 80_000
+            with pytest.raises(ServerError, match="over the server's limit of 40000 bytes"):
+                client.adapt(images, instruction, actions)
+            assert client.health()["status"] == "ok"
+        with PolicyClient(running.url, token="s3cret") as flooding, pytest.raises(ConnectionClosedError, match="1009"):
+            flooding.adapt(np.concatenate([images] * 3), instruction, np.concatenate([actions] * 3))
+        with PolicyClient(running.url, token="s3cret") as client:
+            assert client.health()["status"] == "ok"
+    finally:
+        running.stop()

@@ -1,0 +1,186 @@
+"""The policy server under load: p50 / p99 latency of `act` and actions per second for 1, 4 and 16 robots on
+loopback, with batching (one forward for the requests that arrive within max_wait_ms) and without.
+
+    python benchmarks/serve.py                              # the make-run model (runs/tiny/mos_vla)
+    python benchmarks/serve.py --workdir runs/seeds/0/mos_vla --clients 1,4,16 --requests 200
+
+The server runs in its own process (`python -m mosvla_jax.serving`, every batch size compiled first), as it
+would for remote robots. Every robot is a thread of this process with its own connection that asks for the next
+action as soon as it has the last (a closed control loop), each with its own one-shot skill adapted through the
+server first; all robots start together. Each setting is bounded by --requests per robot and --max_seconds.
+Target: with batching, actions/s at 16 robots >= 4 x one robot's, and p99 at 16
+robots <= 2 x one robot's p99. Writes benchmarks/results/serve.json:
+{"clients": {"<n>": {"batching": {"p50_ms", "p99_ms", "actions_per_s"}, "no_batching": {...}}}, ...}.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+if not __package__:
+    import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
+
+import numpy as np
+
+from benchmarks.common import RESULTS_DIR, ROOT, comma_separated, machine_info, write_json
+
+LAB = "heldout_rot45"
+THROUGHPUT_TARGET, LATENCY_TARGET = 4.0, 2.0  # at the most robots, against one robot
+
+
+def robots_demos(frames, count: int) -> list[tuple[np.ndarray, str, np.ndarray]]:
+    """One demonstration per robot: episode r of `frames` (cycling), as (images, instruction, actions)."""
+    demos = []
+    for robot in range(count):
+        episode = robot % frames.num_episodes
+        rows = np.flatnonzero(frames.episode_ids == episode)
+        demos.append((frames.images[rows], frames.instructions[frames.prompt_ids[rows[0]]], frames.actions[rows]))
+    return demos
+
+
+def load(url: str, skills: list[str], demos: list, requests: int, max_seconds: float) -> dict[str, float]:
+    """len(skills) robots acting at once through `url`, each up to `requests` times within `max_seconds`:
+    {"p50_ms", "p99_ms", "actions_per_s", "actions"}."""
+    from mosvla_jax.serving.client import PolicyClient
+
+    latencies: list[list[float]] = [[] for _ in skills]
+    clients = [PolicyClient(url) for _ in skills]
+    barrier = threading.Barrier(len(skills) + 1)
+    stop_at = [0.0]
+
+    def robot(index: int) -> None:
+        images, instruction, _ = demos[index]
+        barrier.wait()
+        for step in range(requests):
+            if time.perf_counter() > stop_at[0]:
+                break
+            start = time.perf_counter()
+            clients[index].act(images[step % len(images)], instruction, skills[index])
+            latencies[index].append(time.perf_counter() - start)
+
+    threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(skills))]
+    for thread in threads:
+        thread.start()
+    stop_at[0] = time.perf_counter() + max_seconds
+    start = time.perf_counter()
+    barrier.wait()
+    for thread in threads:
+        thread.join()
+    wall = time.perf_counter() - start
+    for client in clients:
+        client.close()
+    every = np.concatenate([np.asarray(x) for x in latencies]) * 1000
+    return {
+        "p50_ms": float(np.percentile(every, 50)),
+        "p99_ms": float(np.percentile(every, 99)),
+        "actions_per_s": float(len(every) / wall),
+        "actions": len(every),
+    }
+
+
+def start_server(workdir: str, skills_dir: str, batching: bool, max_wait_ms: float, image_size: int, max_batch: int):
+    """`python -m mosvla_jax.serving` on a free loopback port, every batch size compiled first, in its own
+    process (as a robot's server would be: the clients' Python does not share its interpreter). Returns
+    (process, url)."""
+    command = [sys.executable, "-m", "mosvla_jax.serving", "--workdir", workdir, "--port", "0"]
+    command += ["--skills_dir", skills_dir, "--max_wait_ms", str(max_wait_ms), "--max_batch", str(max_batch)]
+    command += ["--warm_up", str(image_size)]
+    command += [str(image_size), *([] if batching else ["--no_batching"])]
+    process = subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, text=True)
+    assert process.stdout is not None
+    for line in process.stdout:
+        match = re.search(r"on (ws://\S+)", line)
+        if match:
+            return process, match.group(1)
+    process.wait()
+    raise SystemExit(f"error: the server exited with status {process.returncode} before listening")
+
+
+def measure(
+    workdir: str, frames, counts: list[int], requests: int, max_seconds: float, max_wait_ms: float, max_batch: int
+) -> dict:
+    """{"<n>": {"batching": figures, "no_batching": figures}} for every robot count in `counts`."""
+    from mosvla_jax.serving.client import PolicyClient
+
+    demos = robots_demos(frames, max(counts))
+    results: dict[str, dict] = {str(n): {} for n in counts}
+    size = int(frames.images.shape[1])
+    with tempfile.TemporaryDirectory() as skills_dir:
+        for label, batching in (("batching", True), ("no_batching", False)):
+            process, url = start_server(workdir, skills_dir, batching, max_wait_ms, size, max_batch)
+            try:
+                with PolicyClient(url) as setup:
+                    skills = [setup.adapt(*demo)["skill_id"] for demo in demos]
+                for n in counts:  # the clients' own first calls
+                    load(url, skills[:n], demos, min(requests, 5), max_seconds)
+                for n in counts:
+                    results[str(n)][label] = load(url, skills[:n], demos, requests, max_seconds)
+            finally:
+                process.terminate()
+                process.wait(timeout=60)
+    return results
+
+
+def main() -> None:
+    """Measure every setting; print the table and write the JSON."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--workdir", default="runs/tiny/mos_vla", help="the trained MoS-VLA run to serve")
+    parser.add_argument("--clients", default="1,4,16", help="comma-separated robot counts")
+    parser.add_argument("--requests", type=int, default=100, help="act requests per robot and setting")
+    parser.add_argument("--max_seconds", type=float, default=20.0, help="wall-time bound of each setting")
+    parser.add_argument("--max_wait_ms", type=float, default=5.0, help="the server's batching window")
+    parser.add_argument("--max_batch", type=int, default=32, help="the server's largest batch")
+    parser.add_argument("--output", default=None, help="default: benchmarks/results/serve.json")
+    args = parser.parse_args()
+    from mosvla_jax import MoSVLAPolicy
+    from mosvla_jax.data.loading import load_split
+
+    if not (Path(args.workdir) / "checkpoints").is_dir():
+        raise SystemExit(f"error: no trained run at {args.workdir}; run `make run` first, or pass --workdir")
+    config = MoSVLAPolicy.load(args.workdir).config
+    frames = load_split(config, [LAB], "train")[0]
+    counts = comma_separated(args.clients, int)
+    results = measure(args.workdir, frames, counts, args.requests, args.max_seconds, args.max_wait_ms, args.max_batch)
+    described = f"trained run {args.workdir}"
+    print(f"\n{described}, batching window {args.max_wait_ms} ms, up to {args.requests} actions per robot")
+    print("| robots | batching p50 / p99 (ms) | actions/s | no batching p50 / p99 (ms) | actions/s |")
+    print("|---:|---:|---:|---:|---:|")
+    for n, r in results.items():
+        b, u = r["batching"], r["no_batching"]
+        print(
+            f"| {n} | {b['p50_ms']:.1f} / {b['p99_ms']:.1f} | {b['actions_per_s']:.0f} | "
+            f"{u['p50_ms']:.1f} / {u['p99_ms']:.1f} | {u['actions_per_s']:.0f} |"
+        )
+    one, most = results[str(min(counts))]["batching"], results[str(max(counts))]["batching"]
+    throughput = most["actions_per_s"] / one["actions_per_s"]
+    latency = most["p99_ms"] / one["p99_ms"]
+    met = throughput >= THROUGHPUT_TARGET and latency <= LATENCY_TARGET
+    print(
+        f"\nbatching, {max(counts)} robots against {min(counts)}: actions/s x{throughput:.2f} (target >= "
+        f"{THROUGHPUT_TARGET}), p99 x{latency:.2f} (target <= {LATENCY_TARGET}): {'met' if met else 'NOT met'}"
+    )
+    write_json(
+        args.output or RESULTS_DIR / "serve.json",
+        {
+            "model": described,
+            "max_wait_ms": args.max_wait_ms,
+            "requests_per_client": args.requests,
+            "max_seconds": args.max_seconds,
+            "throughput_ratio": throughput,
+            "p99_ratio": latency,
+            "target_met": met,
+            "machine": machine_info(),
+            "clients": results,
+        },
+    )
+
+
+if __name__ == "__main__":
+    main()
