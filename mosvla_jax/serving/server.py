@@ -28,6 +28,7 @@ from websockets.http11 import Response
 
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.policy import MoSVLAPolicy
+from mosvla_jax.policy.inputs import check_camera_images
 from mosvla_jax.policy.policy import bucket
 from mosvla_jax.serving.batcher import ActBatcher
 from mosvla_jax.serving.protocol import (
@@ -65,10 +66,7 @@ class PolicyServer:
     ):
         self.policy, self.token, self.max_message_bytes = policy, token, max_message_bytes
         self.skills = SkillStore(policy, skills_dir)
-        self.batcher = ActBatcher(self._act, max_batch, max_wait_ms / 1000.0, batching)
-
-    def _act(self, images: np.ndarray, instructions: list[str], skills: list[Any]) -> np.ndarray:
-        return self.policy.act(images, instructions, skills)
+        self.batcher = ActBatcher(policy.act, max_batch, max_wait_ms / 1000.0, batching)
 
     def warm_up(self, image_shape: tuple[int, int] | None = None) -> int:
         """Compile the act forward of every batch size up to max_batch (so no robot waits on a compile), with
@@ -125,8 +123,7 @@ class PolicyServer:
             }
         skill = self.skills.resolve(fields["skill"])
         image = fields["image"]
-        if image.shape[-1] != 3 or min(image.shape[:2]) == 0:
-            raise InvalidInputError(f"field 'image' must be (H, W, 3) RGB, got {image.shape}")
+        check_camera_images(image[None], "field 'image'")  # refused here, before it can join a batch
         action = await self.batcher.act(image, fields["instruction"], skill, client)
         return {"action": action}
 
