@@ -50,7 +50,9 @@ class PolicyServer:
 
     token: when set, every request must carry it ("token"); max_message_bytes: the largest message decoded
     (websockets closes the connection, code 1009, on a message over twice that); max_batch / max_wait_ms:
-    act batching (`batching=False`: one forward per request).
+    act batching (`batching=False`: one forward per request); max_in_flight: requests of one connection being
+    answered at once (beyond it the server stops reading that connection, so a client that sends without reading
+    its replies is held back by TCP and costs the others nothing).
     """
 
     def __init__(
@@ -63,8 +65,10 @@ class PolicyServer:
         max_batch: int = 32,
         max_wait_ms: float = 5.0,
         batching: bool = True,
+        max_in_flight: int = 8,
     ):
         self.policy, self.token, self.max_message_bytes = policy, token, max_message_bytes
+        self.max_in_flight = max_in_flight
         self.skills = SkillStore(policy, skills_dir)
         self.batcher = ActBatcher(policy.act, max_batch, max_wait_ms / 1000.0, batching)
 
@@ -144,14 +148,19 @@ class PolicyServer:
 
     async def _connection(self, connection: ServerConnection) -> None:
         tasks: set[asyncio.Task] = set()
+        in_flight = asyncio.Semaphore(self.max_in_flight)
 
         async def respond(message: Any) -> None:
-            answer = await self.answer(message, id(connection))
-            with contextlib.suppress(ConnectionClosed):  # the client went away; nothing else waits on this reply
-                await connection.send(answer)
+            try:
+                answer = await self.answer(message, id(connection))
+                with contextlib.suppress(ConnectionClosed):  # the client went away; nothing else waits on this reply
+                    await connection.send(answer)
+            finally:
+                in_flight.release()
 
         try:
             async for message in connection:  # each request is answered as soon as it is ready
+                await in_flight.acquire()
                 task = asyncio.create_task(respond(message))
                 tasks.add(task)
                 task.add_done_callback(tasks.discard)
