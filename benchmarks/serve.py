@@ -5,22 +5,23 @@ loopback, with batching (one forward for the requests that arrive within max_wai
     python benchmarks/serve.py --workdir runs/seeds/0/mos_vla --clients 1,4,16 --requests 200
 
 The server runs in its own process (`python -m mosvla_jax.serving`, every batch size compiled first), as it
-would for remote robots. Every robot is a thread of this process with its own connection that asks for the next
-action as soon as it has the last (a closed control loop), each with its own one-shot skill adapted through the
-server first; all robots start together. Each setting is bounded by --requests per robot and --max_seconds.
-Target: with batching, actions/s at 16 robots >= 4 x one robot's, and p99 at 16
-robots <= 2 x one robot's p99. Writes benchmarks/results/serve.json:
+would for remote robots. Every robot is a coroutine of this process on one asyncio loop (AsyncPolicyClient), with
+its own connection, that asks for the next action as soon as it has the last (a closed control loop), each with
+its own one-shot skill adapted through the server first; all robots start together (one loop is the cheapest
+load generator: on a small machine the robots' own CPU time is taken from the server's). Each setting is bounded
+by --requests per robot and --max_seconds. Target: with batching, actions/s at 16 robots >= 4 x one robot's,
+and p99 at 16 robots <= 2 x one robot's p99. Writes benchmarks/results/serve.json:
 {"clients": {"<n>": {"batching": {"p50_ms", "p99_ms", "actions_per_s"}, "no_batching": {...}}}, ...}.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
 import re
 import subprocess
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -48,34 +49,30 @@ def robots_demos(frames, count: int) -> list[tuple[np.ndarray, str, np.ndarray]]
 def load(url: str, skills: list[str], demos: list, requests: int, max_seconds: float) -> dict[str, float]:
     """len(skills) robots acting at once through `url`, each up to `requests` times within `max_seconds`:
     {"p50_ms", "p99_ms", "actions_per_s", "actions"}."""
-    from mosvla_jax.serving.client import PolicyClient
+    return asyncio.run(_load(url, skills, demos, requests, max_seconds))
 
+
+async def _load(url: str, skills: list[str], demos: list, requests: int, max_seconds: float) -> dict[str, float]:
+    from mosvla_jax.serving.client import AsyncPolicyClient
+
+    clients = [await AsyncPolicyClient.connect(url) for _ in skills]
     latencies: list[list[float]] = [[] for _ in skills]
-    clients = [PolicyClient(url) for _ in skills]
-    barrier = threading.Barrier(len(skills) + 1)
-    stop_at = [0.0]
+    stop_at = time.perf_counter() + max_seconds
 
-    def robot(index: int) -> None:
+    async def robot(index: int) -> None:
         images, instruction, _ = demos[index]
-        barrier.wait()
         for step in range(requests):
-            if time.perf_counter() > stop_at[0]:
+            if time.perf_counter() > stop_at:
                 break
             start = time.perf_counter()
-            clients[index].act(images[step % len(images)], instruction, skills[index])
+            await clients[index].act(images[step % len(images)], instruction, skills[index])
             latencies[index].append(time.perf_counter() - start)
 
-    threads = [threading.Thread(target=robot, args=(i,)) for i in range(len(skills))]
-    for thread in threads:
-        thread.start()
-    stop_at[0] = time.perf_counter() + max_seconds
     start = time.perf_counter()
-    barrier.wait()
-    for thread in threads:
-        thread.join()
+    await asyncio.gather(*(robot(i) for i in range(len(skills))))
     wall = time.perf_counter() - start
     for client in clients:
-        client.close()
+        await client.close()
     every = np.concatenate([np.asarray(x) for x in latencies]) * 1000
     return {
         "p50_ms": float(np.percentile(every, 50)),

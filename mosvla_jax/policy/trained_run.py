@@ -16,7 +16,7 @@ from mosvla_jax.data.batch import Batch
 from mosvla_jax.errors import CheckpointError
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.state import abstract_train_state, create_train_state
-from mosvla_jax.training.step import make_basis_fn
+from mosvla_jax.training.step import bind_basis_fn
 
 
 @dataclasses.dataclass
@@ -92,13 +92,12 @@ def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str
     config = checkpoints.config_from_meta(meta)
     if data_dir is not None:
         config.data.data_dir = data_dir
-    basis_fn = make_basis_fn(abstract.graphdef)
     return TrainedRun(
         config=config,
         step=int(meta["step"]),
         datasets=list(meta["datasets"]),
         coefficients=coefficients,
-        basis=lambda batch: basis_fn(state, batch),
+        basis=bind_basis_fn(abstract.graphdef, state),
         statistics=dict(meta.get("dataset_statistics") or {}),
         model_id=model_fingerprint(meta, coefficients, state),
     )
@@ -112,14 +111,13 @@ def untrained_run(config: ConfigDict, datasets: list[str]) -> TrainedRun:
     k = int(config.model.head.num_basis)
     rng = np.random.default_rng([int(config.seed), 5])
     coefficients = (1.0 / k + 0.1 * rng.standard_normal((len(datasets), k))).astype(np.float32)
-    basis_fn = make_basis_fn(state.graphdef)
     meta = {"config": config.to_json(), "step": 0, "datasets": list(datasets)}
     return TrainedRun(
         config=config,
         step=0,
         datasets=list(datasets),
         coefficients=coefficients,
-        basis=lambda batch: basis_fn(state.state, batch),
+        basis=bind_basis_fn(state.graphdef, state.state),
         model_id=model_fingerprint(meta, coefficients, state.state),
     )
 

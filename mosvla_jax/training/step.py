@@ -143,6 +143,23 @@ def make_basis_fn(
     return jax.jit(basis, in_shardings=(state_shardings, batch_sharding), out_shardings=batch_sharding)
 
 
+def bind_basis_fn(graphdef: nnx.GraphDef, state: nnx.State) -> Callable[[Batch], jax.Array]:
+    """jit(basis) with `state` bound: batch -> basis outputs (B, k, d_a).
+
+    The state's arrays are flattened once here and every call passes that flat list, which jax's C++ dispatch
+    takes as it is; passing the nnx.State itself walks its Variables in Python on every call, which was a tenth of
+    a served policy's time per request (benchmarks/README.md, "Policy server").
+    """
+    leaves, treedef = jax.tree.flatten(state)
+
+    def basis(flat: list[jax.Array], batch: Batch) -> jax.Array:
+        model, _ = nnx.merge(graphdef, jax.tree.unflatten(treedef, flat))
+        return model(*model_inputs(batch))
+
+    jitted = jax.jit(basis)
+    return lambda batch: jitted(leaves, batch)
+
+
 def make_device_calibration(
     graphdef: nnx.GraphDef,
     chunk: int,
