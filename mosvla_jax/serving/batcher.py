@@ -1,9 +1,11 @@
 """Concurrent `act` requests batched into one forward, each row with its own skill, run in a worker thread while
 the event loop goes on taking requests.
 
-A batch waits for as many requests as there are active robots (clients that asked for an action within the last
-`active_s`; a robot at control rate asks once per step), at most `max_batch` and at most `max_wait_s` after its
-first request. So one robot alone never waits, and robots that ask together share one forward.
+A batch waits, at most `max_wait_s` after its first request and for at most `max_batch` rows, for the robots whose
+next request is due within that window: a robot that asked within the last `active_s` is due at its last request
+plus its period (a running mean of the time between its requests; one without a period yet is taken as due). So
+one robot alone never waits, robots in step share one forward, and a robot out of phase with the others (its
+control loop ticks in between) neither waits for them nor makes them wait for it.
 """
 
 from __future__ import annotations
@@ -21,12 +23,24 @@ log = logging.getLogger(__name__)
 ActFunction = Callable[[np.ndarray, list[str], list[Any]], np.ndarray]  # (B,H,W,3), B texts, B skills -> (B, d_a)
 
 
+PERIOD_SMOOTHING = 0.3  # weight of the newest interval in a robot's running mean period
+
+
 @dataclasses.dataclass
 class _Pending:
     image: np.ndarray
     instruction: str
     skill: Any
+    client: Any
     future: asyncio.Future
+
+
+@dataclasses.dataclass
+class _Arrivals:
+    """When a client last asked, and the running mean of the time between its requests (None: one request)."""
+
+    last: float
+    period: float | None = None
 
 
 @dataclasses.dataclass
@@ -54,28 +68,39 @@ class ActBatcher:
         self.active_s = active_s
         self._queue: asyncio.Queue[_Pending] | None = None
         self._runner: asyncio.Task | None = None
-        self._last_seen: dict[Any, float] = {}
+        self._arrivals: dict[Any, _Arrivals] = {}
         self.stats = BatchStats()
 
-    def active_clients(self) -> int:
-        """How many clients asked for an action within the last `active_s` (at least 1)."""
+    def due_clients(self, deadline: float) -> set[Any]:
+        """The clients whose next request is due by `deadline` (perf_counter seconds): every client that asked
+        within the last `active_s` and either has no period yet or whose last request plus period <= deadline."""
         now = time.perf_counter()
-        self._last_seen = {c: t for c, t in self._last_seen.items() if now - t <= self.active_s}
-        return max(1, len(self._last_seen))
+        self._arrivals = {c: a for c, a in self._arrivals.items() if now - a.last <= self.active_s}
+        return {c for c, a in self._arrivals.items() if a.period is None or a.last + a.period <= deadline}
 
     def forget(self, client: Any) -> None:
         """`client` left (its connection closed): batches stop waiting for it."""
-        self._last_seen.pop(client, None)
+        self._arrivals.pop(client, None)
+
+    def _arrived(self, client: Any) -> None:
+        now = time.perf_counter()
+        seen = self._arrivals.get(client)
+        if seen is None or now - seen.last > self.active_s:  # new, or back after a pause: no period to go by
+            self._arrivals[client] = _Arrivals(now)
+            return
+        interval = now - seen.last
+        period = interval if seen.period is None else (1 - PERIOD_SMOOTHING) * seen.period + PERIOD_SMOOTHING * interval
+        self._arrivals[client] = _Arrivals(now, period)
 
     async def act(self, image: np.ndarray, instruction: str, skill: Any, client: Any = None) -> np.ndarray:
         """The action (d_a,) for one image (H, W, 3) uint8, instruction and skill, computed in some batch;
-        `client` says which robot asks (a batch waits for every active one)."""
-        self._last_seen[client] = time.perf_counter()
+        `client` says which robot asks (batches wait for the robots that are due)."""
+        self._arrived(client)
         if self._queue is None:
             self._queue = asyncio.Queue()
             self._runner = asyncio.create_task(self._run())
         future = asyncio.get_running_loop().create_future()
-        await self._queue.put(_Pending(image, instruction, skill, future))
+        await self._queue.put(_Pending(image, instruction, skill, client, future))
         return await future
 
     async def close(self) -> None:
@@ -89,15 +114,20 @@ class ActBatcher:
         while True:
             batch = [await self._queue.get()]
             deadline = time.perf_counter() + self.max_wait_s
-            expected = min(self.max_batch, self.active_clients())
-            while len(batch) < expected:
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                try:
-                    batch.append(await asyncio.wait_for(self._queue.get(), remaining))
-                except TimeoutError:
-                    break
+            awaited = self.due_clients(deadline) - {batch[0].client} if self.max_batch > 1 else set()
+            while len(batch) < self.max_batch and (awaited or not self._queue.empty()):
+                if not self._queue.empty():  # whatever has arrived joins, due or not
+                    pending = self._queue.get_nowait()
+                else:
+                    remaining = deadline - time.perf_counter()
+                    if remaining <= 0:
+                        break
+                    try:
+                        pending = await asyncio.wait_for(self._queue.get(), remaining)
+                    except TimeoutError:
+                        break
+                batch.append(pending)
+                awaited.discard(pending.client)
             live = [p for p in batch if not p.future.done()]  # a vanished client's request is dropped
             for group in _by_image_shape(live):
                 await self._forward(group)
