@@ -29,6 +29,7 @@ if not __package__:
     import common  # noqa: F401  (run as a file: importing it puts the repository root on sys.path)
 
 import numpy as np
+from tqdm import tqdm
 
 from benchmarks.common import RESULTS_DIR, ROOT, comma_separated, machine_info, write_json
 
@@ -101,28 +102,74 @@ def start_server(workdir: str, skills_dir: str, batching: bool, max_wait_ms: flo
 
 
 def measure(
-    workdir: str, frames, counts: list[int], requests: int, max_seconds: float, max_wait_ms: float, max_batch: int
-) -> dict:
-    """{"<n>": {"batching": figures, "no_batching": figures}} for every robot count in `counts`."""
+    workdir: str,
+    frames,
+    counts: list[int],
+    requests: int,
+    max_seconds: float,
+    max_wait_ms: float,
+    max_batch: int,
+    trials: int,
+) -> tuple[dict, dict]:
+    """Both servers at once (the batching one and the one without), every robot count `trials` times,
+    interleaved, so that the machine's drift over minutes falls on both alike. Returns ({"<n>": {"batching":
+    figures, "no_batching": figures}} with each figure the median over trials, and every trial's figures by the
+    same keys). Each figures dict also has "mean_batch", the rows per forward the server ran."""
     from mosvla_jax.serving.client import PolicyClient
 
     demos = robots_demos(frames, max(counts))
-    results: dict[str, dict] = {str(n): {} for n in counts}
     size = int(frames.images.shape[1])
+    every: dict[str, dict[str, list[dict]]] = {str(n): {"batching": [], "no_batching": []} for n in counts}
+    servers: dict[str, tuple] = {}
     with tempfile.TemporaryDirectory() as skills_dir:
-        for label, batching in (("batching", True), ("no_batching", False)):
-            process, url = start_server(workdir, skills_dir, batching, max_wait_ms, size, max_batch)
-            try:
+        try:
+            for label, batching in (("batching", True), ("no_batching", False)):
+                servers[label] = start_server(workdir, skills_dir, batching, max_wait_ms, size, max_batch)
+            skills = {}
+            for label, (_, url) in servers.items():
                 with PolicyClient(url) as setup:
-                    skills = [setup.adapt(*demo)["skill_id"] for demo in demos]
+                    skills[label] = [setup.adapt(*demo)["skill_id"] for demo in demos]
                 for n in counts:  # the clients' own first calls
-                    load(url, skills[:n], demos, min(requests, 5), max_seconds)
+                    load(url, skills[label][:n], demos, min(requests, 5), max_seconds)
+            for _ in tqdm(range(trials), desc="trials", unit="trial"):
                 for n in counts:
-                    results[str(n)][label] = load(url, skills[:n], demos, requests, max_seconds)
-            finally:
+                    for label, (_, url) in servers.items():
+                        with PolicyClient(url) as probe:
+                            before = probe.health()["batches"]
+                        figures = load(url, skills[label][:n], demos, requests, max_seconds)
+                        with PolicyClient(url) as probe:
+                            figures["mean_batch"] = figures["actions"] / max(1, probe.health()["batches"] - before)
+                        every[str(n)][label].append(figures)
+        finally:
+            for process, _ in servers.values():
                 process.terminate()
                 process.wait(timeout=60)
-    return results
+    medians = {
+        n: {label: {key: float(np.median([t[key] for t in runs])) for key in runs[0]} for label, runs in modes.items()}
+        for n, modes in every.items()
+    }
+    return medians, every
+
+
+def forward_ms(workdir: str, frames, counts: list[int], repeats: int = 50) -> dict[str, float]:
+    """The policy's own act (one forward, no server) on n rows, for every n in `counts`, in this process with the
+    servers stopped: {"<n>": median ms}. The compute a batch of n costs whatever the server does."""
+    from mosvla_jax import MoSVLAPolicy
+
+    policy = MoSVLAPolicy.load(workdir)
+    instruction = frames.instructions[frames.prompt_ids[0]]
+    out = {}
+    for n in counts:
+        images, skill = frames.images[:n], policy.datasets[0]
+        for _ in range(3):  # compile, warm
+            policy.act(images, [instruction] * n, skill)
+        took = []
+        for _ in range(repeats):
+            start = time.perf_counter()
+            policy.act(images, [instruction] * n, skill)
+            took.append(time.perf_counter() - start)
+        out[str(n)] = float(np.median(took) * 1000)
+    return out
 
 
 def main() -> None:
@@ -130,8 +177,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workdir", default="runs/tiny/mos_vla", help="the trained MoS-VLA run to serve")
     parser.add_argument("--clients", default="1,4,16", help="comma-separated robot counts")
-    parser.add_argument("--requests", type=int, default=100, help="act requests per robot and setting")
-    parser.add_argument("--max_seconds", type=float, default=20.0, help="wall-time bound of each setting")
+    parser.add_argument("--requests", type=int, default=1000, help="act requests per robot and setting")
+    parser.add_argument("--max_seconds", type=float, default=5.0, help="wall-time bound of each setting")
+    parser.add_argument("--trials", type=int, default=3, help="runs of every setting (the table: their medians)")
     parser.add_argument("--max_wait_ms", type=float, default=5.0, help="the server's batching window")
     parser.add_argument("--max_batch", type=int, default=32, help="the server's largest batch")
     parser.add_argument("--output", default=None, help="default: benchmarks/results/serve.json")
@@ -144,16 +192,25 @@ def main() -> None:
     config = MoSVLAPolicy.load(args.workdir).config
     frames = load_split(config, [LAB], "train")[0]
     counts = comma_separated(args.clients, int)
-    results = measure(args.workdir, frames, counts, args.requests, args.max_seconds, args.max_wait_ms, args.max_batch)
+    results, trials = measure(
+        args.workdir, frames, counts, args.requests, args.max_seconds, args.max_wait_ms, args.max_batch, args.trials
+    )
+    forwards = forward_ms(args.workdir, frames, counts)
     described = f"trained run {args.workdir}"
-    print(f"\n{described}, batching window {args.max_wait_ms} ms, up to {args.requests} actions per robot")
-    print("| robots | batching p50 / p99 (ms) | actions/s | no batching p50 / p99 (ms) | actions/s |")
-    print("|---:|---:|---:|---:|---:|")
+    print(
+        f"\n{described}, batching window {args.max_wait_ms} ms, up to {args.requests} actions per robot in "
+        f"{args.max_seconds} s, medians of {args.trials} trials"
+    )
+    print(
+        "| robots | batching p50 / p99 (ms) | actions/s | rows per forward | no batching p50 / p99 (ms) | actions/s "
+        "| one forward of that many rows (ms) |"
+    )
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     for n, r in results.items():
         b, u = r["batching"], r["no_batching"]
         print(
-            f"| {n} | {b['p50_ms']:.1f} / {b['p99_ms']:.1f} | {b['actions_per_s']:.0f} | "
-            f"{u['p50_ms']:.1f} / {u['p99_ms']:.1f} | {u['actions_per_s']:.0f} |"
+            f"| {n} | {b['p50_ms']:.1f} / {b['p99_ms']:.1f} | {b['actions_per_s']:.0f} | {b['mean_batch']:.1f} | "
+            f"{u['p50_ms']:.1f} / {u['p99_ms']:.1f} | {u['actions_per_s']:.0f} | {forwards[n]:.2f} |"
         )
     one, most = results[str(min(counts))]["batching"], results[str(max(counts))]["batching"]
     throughput = most["actions_per_s"] / one["actions_per_s"]
@@ -163,6 +220,8 @@ def main() -> None:
         f"\nbatching, {max(counts)} robots against {min(counts)}: actions/s x{throughput:.2f} (target >= "
         f"{THROUGHPUT_TARGET}), p99 x{latency:.2f} (target <= {LATENCY_TARGET}): {'met' if met else 'NOT met'}"
     )
+    forward_ratio = forwards[str(max(counts))] / forwards[str(min(counts))]
+    print(f"one forward of {max(counts)} rows costs x{forward_ratio:.2f} of one of {min(counts)} (compute alone)")
     write_json(
         args.output or RESULTS_DIR / "serve.json",
         {
@@ -170,11 +229,15 @@ def main() -> None:
             "max_wait_ms": args.max_wait_ms,
             "requests_per_client": args.requests,
             "max_seconds": args.max_seconds,
+            "trials": args.trials,
+            "forward_ms": forwards,
+            "forward_ratio": forward_ratio,
             "throughput_ratio": throughput,
             "p99_ratio": latency,
             "target_met": met,
             "machine": machine_info(),
             "clients": results,
+            "every_trial": trials,
         },
     )
 

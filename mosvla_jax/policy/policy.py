@@ -141,6 +141,11 @@ class MoSVLAPolicy:
         return int(self.run.config.model.action_dim)
 
     @property
+    def image_size(self) -> int:
+        """The model's input resolution: camera images of any size are resized to (image_size, image_size)."""
+        return int(self.run.config.model.image_size)
+
+    @property
     def normalizes(self) -> bool:
         """Whether the model was trained on BOUNDS_Q99-normalised actions (then `act` un-normalises)."""
         return bool(self.run.config.data.normalize_actions)

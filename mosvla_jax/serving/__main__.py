@@ -1,10 +1,13 @@
-"""Start the policy server from a trained run: python -m mosvla_jax.serving --workdir runs/tiny/mos_vla."""
+"""Start the policy server: python -m mosvla_jax.serving --workdir runs/tiny/mos_vla (a trained MoS-VLA run), or
+--openvla checkpoints/openvla-7b (a converted OpenVLA: act with one of its datasets, nothing to adapt)."""
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import os
+import tempfile
 
 from mosvla_jax.serving.protocol import DEFAULT_MAX_MESSAGE_BYTES
 
@@ -12,10 +15,15 @@ from mosvla_jax.serving.protocol import DEFAULT_MAX_MESSAGE_BYTES
 def main() -> None:
     """Parse the flags, load the policy, serve until interrupted."""
     parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--workdir", required=True, help="a run directory, or one checkpoint <run>/checkpoints/<step>")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--workdir", help="a MoS-VLA run directory, or one checkpoint <run>/checkpoints/<step>")
+    source.add_argument("--openvla", help="a converted OpenVLA checkpoint (python -m mosvla_jax.convert.openvla)")
+    parser.add_argument("--dtype", default=None, help="--openvla only: compute dtype (bfloat16 on an accelerator)")
     parser.add_argument("--host", default="127.0.0.1", help="the address to bind (default: loopback only)")
     parser.add_argument("--port", type=int, default=8765)
-    parser.add_argument("--skills_dir", default=None, help="where skills are kept (default: <workdir>/skills)")
+    parser.add_argument(
+        "--skills_dir", default=None, help="where skills are kept (default: <workdir>/skills; --openvla keeps none)"
+    )
     parser.add_argument("--data_dir", default=None, help="override the run's data_dir (its tokenizer)")
     parser.add_argument("--max_batch", type=int, default=32)
     parser.add_argument("--max_wait_ms", type=float, default=5.0)
@@ -27,13 +35,24 @@ def main() -> None:
     args = parser.parse_args()
     from mosvla_jax.cli import run_main
     from mosvla_jax.policy import MoSVLAPolicy
+    from mosvla_jax.serving.servable import ServablePolicy, ServedOpenVLA
     from mosvla_jax.serving.server import PolicyServer
 
     def serve(_: list[str]) -> None:
-        policy = MoSVLAPolicy.load(args.workdir, data_dir=args.data_dir)
+        with contextlib.ExitStack() as stack:
+            policy: ServablePolicy
+            if args.openvla:
+                policy = ServedOpenVLA.load(args.openvla, dtype=args.dtype)
+                skills_dir = args.skills_dir or stack.enter_context(tempfile.TemporaryDirectory())
+            else:
+                policy = MoSVLAPolicy.load(args.workdir, data_dir=args.data_dir)
+                skills_dir = args.skills_dir or os.path.join(args.workdir, "skills")
+            run_server(policy, skills_dir)
+
+    def run_server(policy: ServablePolicy, skills_dir: str) -> None:
         server = PolicyServer(
             policy,
-            args.skills_dir or os.path.join(args.workdir, "skills"),
+            skills_dir,
             token=os.environ.get("MOSVLA_SERVE_TOKEN") or None,
             max_message_bytes=int(args.max_message_mb * 2**20),
             max_batch=args.max_batch,

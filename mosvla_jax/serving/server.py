@@ -27,7 +27,6 @@ from websockets.http11 import Request as HttpRequest
 from websockets.http11 import Response
 
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.policy import MoSVLAPolicy
 from mosvla_jax.policy.inputs import check_camera_images
 from mosvla_jax.policy.policy import bucket
 from mosvla_jax.serving.batcher import ActBatcher
@@ -39,6 +38,7 @@ from mosvla_jax.serving.protocol import (
     parse_request,
     reply,
 )
+from mosvla_jax.serving.servable import ServablePolicy
 from mosvla_jax.serving.skill_store import SkillStore
 
 log = logging.getLogger(__name__)
@@ -46,7 +46,7 @@ HEALTH_PATH = "/healthz"
 
 
 class PolicyServer:
-    """Serves `policy` with the skills in `skills_dir`.
+    """Serves `policy` (a MoSVLAPolicy, or a converted OpenVLA as a ServedOpenVLA) with the skills in `skills_dir`.
 
     token: when set, every request must carry it ("token"); max_message_bytes: the largest message decoded
     (websockets closes the connection, code 1009, on a message over twice that); max_batch / max_wait_ms:
@@ -57,7 +57,7 @@ class PolicyServer:
 
     def __init__(
         self,
-        policy: MoSVLAPolicy,
+        policy: ServablePolicy,
         skills_dir: str | Path,
         *,
         token: str | None = None,
@@ -70,13 +70,13 @@ class PolicyServer:
         self.policy, self.token, self.max_message_bytes = policy, token, max_message_bytes
         self.max_in_flight = max_in_flight
         self.skills = SkillStore(policy, skills_dir)
+        max_batch = min(max_batch, policy.forward_batch)  # a batch is one forward
         self.batcher = ActBatcher(policy.act, max_batch, max_wait_ms / 1000.0, batching)
 
     def warm_up(self, image_shape: tuple[int, int] | None = None) -> int:
         """Compile the act forward of every batch size up to max_batch (so no robot waits on a compile), with
         camera images of `image_shape` (H, W) (default: the model's resolution). Returns the sizes run."""
-        size = int(self.policy.config.model.image_size)
-        height, width = image_shape or (size, size)
+        height, width = image_shape or (self.policy.image_size, self.policy.image_size)
         skill = self.policy.datasets[0]
         sizes = sorted({bucket(n, self.policy.forward_batch) for n in range(1, self.batcher.max_batch + 1)})
         for n in sizes:
@@ -85,13 +85,12 @@ class PolicyServer:
 
     def hello(self) -> dict[str, Any]:
         """The metadata a client reads first."""
-        config = self.policy.config
         return {
             "model_id": self.policy.model_id,
             "method": self.policy.method,
             "action_dim": self.policy.action_dim,
             "num_basis": self.policy.num_basis,
-            "image_size": int(config.model.image_size),
+            "image_size": self.policy.image_size,
             "datasets": list(self.policy.datasets),
             "normalizes": bool(self.policy.normalizes),
             "max_message_bytes": self.max_message_bytes,

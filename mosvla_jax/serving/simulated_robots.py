@@ -225,7 +225,7 @@ def _joined(parts: list[Rollouts]) -> Rollouts:
 
 def main() -> None:
     """Parse the flags, serve the run here unless --url is given, drive the robots, print and write the table."""
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--workdir", required=True, help="the trained MoS-VLA run (its world, and served here)")
     parser.add_argument("--url", default=None, help="a running server (default: serve --workdir in this process)")
     parser.add_argument("--robots", default=DEFAULT_ROBOTS, help="lab:task,... (task by name or index)")

@@ -1,5 +1,6 @@
 """The server's skills on disk: one `<skill id>.json` per adaptation (policy.Skill's file), so skills survive a
-restart. A skill id is 16 hex digits of sha256 over the skill file's content, so the same skill gets the same id."""
+restart. A skill id is 16 hex digits of sha256 over the skill file's content without its timings, so adapting
+again from the same demonstration gives the same id (and keeps one file)."""
 
 from __future__ import annotations
 
@@ -10,21 +11,26 @@ import re
 from pathlib import Path
 
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.policy import MoSVLAPolicy, Skill
+from mosvla_jax.policy import Skill
+from mosvla_jax.serving.servable import ServablePolicy
 
 log = logging.getLogger(__name__)
 SKILL_ID = re.compile(r"^[0-9a-f]{16}$")
 
 
+TIMINGS = ("forward_s", "solve_s")  # how long this adaptation took: not part of what the skill is
+
+
 def skill_id(skill: Skill) -> str:
-    """16 hex digits of sha256 over the skill's JSON (sorted keys)."""
-    return hashlib.sha256(json.dumps(skill.to_json(), sort_keys=True).encode()).hexdigest()[:16]
+    """16 hex digits of sha256 over the skill's JSON (sorted keys) without its TIMINGS."""
+    record = {k: v for k, v in skill.to_json().items() if k not in TIMINGS}
+    return hashlib.sha256(json.dumps(record, sort_keys=True).encode()).hexdigest()[:16]
 
 
 class SkillStore:
     """Skills of one model kept in a folder. Skill files of another model there are left alone (logged)."""
 
-    def __init__(self, policy: MoSVLAPolicy, directory: str | Path):
+    def __init__(self, policy: ServablePolicy, directory: str | Path):
         """Open (or create) `directory` and read every skill of `policy`'s model in it."""
         self.policy, self.directory = policy, Path(directory)
         self.directory.mkdir(parents=True, exist_ok=True)

@@ -4,6 +4,7 @@ that vanishes mid-request."""
 
 from __future__ import annotations
 
+import asyncio
 import threading
 import urllib.request
 
@@ -16,7 +17,7 @@ from websockets.sync.client import connect
 
 from mosvla_jax import MoSVLAPolicy
 from mosvla_jax.data.loading import load_split
-from mosvla_jax.serving.client import PolicyClient, ServerError
+from mosvla_jax.serving.client import AsyncPolicyClient, PolicyClient, ServerError
 from mosvla_jax.serving.protocol import decode, encode
 from mosvla_jax.serving.server import PolicyServer, ServerThread
 
@@ -74,6 +75,28 @@ def test_every_verb_round_trips(served, policy, frames):
     http = served.url.replace("ws://", "http://") + "/healthz"
     with urllib.request.urlopen(http, timeout=10) as response:
         assert (response.status, response.read()) == (200, b"ok\n")
+
+
+def test_the_asyncio_client_has_the_same_verbs_and_answers(served, frames):
+    """AsyncPolicyClient on one loop: hello, adapt and act give what PolicyClient gets; an error reply raises."""
+    images, instruction, actions = _demo(frames, 2)
+    with PolicyClient(served.url) as sync:
+        expected_id = sync.adapt(images, instruction, actions)["skill_id"]
+        expected = sync.act(images[3], instruction, expected_id)
+
+    async def go() -> tuple[dict, str, np.ndarray]:
+        async with await AsyncPolicyClient.connect(served.url) as client:
+            info = await client.hello()
+            adapted = await client.adapt(images, instruction, actions)
+            action = await client.act(images[3], instruction, adapted["skill_id"])
+            with pytest.raises(ServerError, match="unknown skill id"):
+                await client.act(images[3], instruction, "0123456789abcdef")
+            return info, adapted["skill_id"], action
+
+    info, skill_id, action = asyncio.run(go())
+    assert info["action_dim"] == 7
+    assert skill_id == expected_id  # the same demonstration: the same skill
+    np.testing.assert_array_equal(action, expected)
 
 
 def test_a_restart_keeps_the_skills(policy, frames, tmp_path):
