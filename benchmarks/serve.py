@@ -49,7 +49,7 @@ def robots_demos(frames, count: int) -> list[tuple[np.ndarray, str, np.ndarray]]
 
 def load(url: str, skills: list[str], demos: list, requests: int, max_seconds: float) -> dict[str, float]:
     """len(skills) robots acting at once through `url`, each up to `requests` times within `max_seconds`:
-    {"p50_ms", "p99_ms", "actions_per_s", "actions"}."""
+    {"p50_ms", "p99_ms", "max_ms", "actions_per_s", "actions"}."""
     return asyncio.run(_load(url, skills, demos, requests, max_seconds))
 
 
@@ -78,6 +78,7 @@ async def _load(url: str, skills: list[str], demos: list, requests: int, max_sec
     return {
         "p50_ms": float(np.percentile(every, 50)),
         "p99_ms": float(np.percentile(every, 99)),
+        "max_ms": float(every.max()),
         "actions_per_s": float(len(every) / wall),
         "actions": len(every),
     }
@@ -202,15 +203,16 @@ def main() -> None:
         f"{args.max_seconds} s, medians of {args.trials} trials"
     )
     print(
-        "| robots | batching p50 / p99 (ms) | actions/s | rows per forward | no batching p50 / p99 (ms) | actions/s "
-        "| one forward of that many rows (ms) |"
+        "| robots | batching p50 / p99 / max (ms) | actions/s | rows per forward | no batching p50 / p99 / max (ms) "
+        "| actions/s | one forward of that many rows (ms) |"
     )
     print("|---:|---:|---:|---:|---:|---:|---:|")
     for n, r in results.items():
         b, u = r["batching"], r["no_batching"]
         print(
-            f"| {n} | {b['p50_ms']:.1f} / {b['p99_ms']:.1f} | {b['actions_per_s']:.0f} | {b['mean_batch']:.1f} | "
-            f"{u['p50_ms']:.1f} / {u['p99_ms']:.1f} | {u['actions_per_s']:.0f} | {forwards[n]:.2f} |"
+            f"| {n} | {b['p50_ms']:.1f} / {b['p99_ms']:.1f} / {b['max_ms']:.0f} | {b['actions_per_s']:.0f} | "
+            f"{b['mean_batch']:.1f} | {u['p50_ms']:.1f} / {u['p99_ms']:.1f} / {u['max_ms']:.0f} | "
+            f"{u['actions_per_s']:.0f} | {forwards[n]:.2f} |"
         )
     one, most = results[str(min(counts))]["batching"], results[str(max(counts))]["batching"]
     throughput = most["actions_per_s"] / one["actions_per_s"]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import gc
 import os
 import tempfile
 
@@ -62,6 +63,11 @@ def main() -> None:
 
         if args.warm_up is not None:
             print(f"compiled {server.warm_up(tuple(args.warm_up))} batch sizes", flush=True)
+        # Everything loaded so far (jax, TensorFlow, the model) lives as long as the server: out of the cyclic
+        # collector's sight, a full collection no longer walks it, which stalled every robot for ~0.6 s
+        # (benchmarks/README.md, "Policy server").
+        gc.collect()
+        gc.freeze()
 
         async def forever() -> None:
             listening = await server.start(args.host, args.port)
