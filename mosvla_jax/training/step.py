@@ -147,8 +147,9 @@ def bind_basis_fn(graphdef: nnx.GraphDef, state: nnx.State) -> Callable[[Batch],
     """jit(basis) with `state` bound: batch -> basis outputs (B, k, d_a).
 
     The state's arrays are flattened once here and every call passes that flat list, which jax's C++ dispatch
-    takes as it is; passing the nnx.State itself walks its Variables in Python on every call, which was a tenth of
-    a served policy's time per request (benchmarks/README.md, "Policy server").
+    takes as it is. Passing the nnx.State itself walks its Variables in Python on every call: a one-row
+    `MoSVLAPolicy.act` took 0.85-0.96 ms that way and takes 0.60-0.68 ms this way (benchmarks/README.md,
+    "Policy server").
     """
     leaves, treedef = jax.tree.flatten(state)
 
