@@ -15,24 +15,11 @@ from hypothesis import strategies as st
 from websockets.exceptions import ConnectionClosedError
 from websockets.sync.client import connect
 
-from mosvla_jax import MoSVLAPolicy
-from mosvla_jax.data.loading import load_split
 from mosvla_jax.serving.client import AsyncPolicyClient, PolicyClient, ServerError
 from mosvla_jax.serving.protocol import decode, encode
 from mosvla_jax.serving.server import PolicyServer, ServerThread
 
 pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")]
-LAB = "heldout_rot45"
-
-
-@pytest.fixture(scope="module")
-def policy(trained_runs) -> MoSVLAPolicy:
-    return MoSVLAPolicy.load(trained_runs["mos_vla"]["workdir"])
-
-
-@pytest.fixture(scope="module")
-def frames(policy):
-    return load_split(policy.config, [LAB], "train")[0]
 
 
 def _demo(frames, episode: int) -> tuple[np.ndarray, str, np.ndarray]:

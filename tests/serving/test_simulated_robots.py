@@ -8,18 +8,12 @@ import sys
 import numpy as np
 import pytest
 
-from mosvla_jax import MoSVLAPolicy
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.serving import simulated_robots
 from mosvla_jax.serving.server import PolicyServer, ServerThread
 from mosvla_jax.serving.simulated_robots import Robot, in_process_rollouts, parse_robots, run_robots
 
 pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")]
-
-
-@pytest.fixture(scope="module")
-def policy(trained_runs) -> MoSVLAPolicy:
-    return MoSVLAPolicy.load(trained_runs["mos_vla"]["workdir"])
 
 
 def test_robots_through_the_server_act_as_the_policy_in_process(policy, tmp_path):

@@ -11,23 +11,11 @@ from websockets.frames import Frame, Opcode
 from websockets.sync.client import connect
 
 from mosvla_jax import MoSVLAPolicy
-from mosvla_jax.data.loading import load_split
 from mosvla_jax.serving.client import PolicyClient
 from mosvla_jax.serving.protocol import decode, encode
 from mosvla_jax.serving.server import PolicyServer, ServerThread
 
 pytestmark = pytest.mark.slow
-LAB = "heldout_rot45"
-
-
-@pytest.fixture(scope="module")
-def policy(trained_runs) -> MoSVLAPolicy:
-    return MoSVLAPolicy.load(trained_runs["mos_vla"]["workdir"])
-
-
-@pytest.fixture(scope="module")
-def frames(policy):
-    return load_split(policy.config, [LAB], "train")[0]
 
 
 def _act(image: np.ndarray, instruction: str, skill: str, request_id: int) -> bytes:
