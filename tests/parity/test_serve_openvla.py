@@ -73,9 +73,13 @@ def test_the_command_serves_a_converted_openvla(two_lab_checkpoint: Path, tmp_pa
 
 
 def test_two_robots_share_a_decode_each_in_its_own_datasets_units(two_lab_checkpoint: Path, tmp_path: Path) -> None:
+    """Both decodes are compiled first: a robot that waited over a second (a compile) for its first action is no
+    longer counted as active (serving/batcher.py), and the other's batch would not wait for it."""
     served = ServedOpenVLA.load(two_lab_checkpoint)
-    running = ServerThread(PolicyServer(served, tmp_path / "skills", max_wait_ms=300.0))
     images, results = _images(), {}
+    for rows in (1, 2):
+        served.act(images[:1].repeat(rows, axis=0), [INSTRUCTION] * rows, "tiny_lab")
+    running = ServerThread(PolicyServer(served, tmp_path / "skills", max_wait_ms=300.0))
     try:
         keys = ["tiny_lab", "other_lab"]
         barrier = threading.Barrier(2)

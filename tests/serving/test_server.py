@@ -124,12 +124,12 @@ def test_malformed_messages_get_an_error_reply_and_the_server_goes_on(served, me
 def test_two_robots_share_one_forward_each_with_its_own_skill(policy, frames, tmp_path):
     """Two robots that act at once (each active since its first action) share one forward of 2 rows within
     the 300-ms window, and each gets its own skill's action: the one the policy computes for it alone."""
-    running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=300.0))
+    running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=300.0, max_batch=2))
     try:
         demos = [_demo(frames, e) for e in (0, 3)]
         with PolicyClient(running.url) as setup:
             ids = [setup.adapt(*demo)["skill_id"] for demo in demos]
-            setup.act(demos[0][0][0], demos[0][1], ids[0])  # compiles the batch of one
+        running.server.warm_up(demos[0][0].shape[1:3])  # no robot may sit out a compile: over 1 s is inactive
         image, instruction = demos[0][0][4], demos[0][1]
         results: dict[int, np.ndarray] = {}
         barrier = threading.Barrier(2)
