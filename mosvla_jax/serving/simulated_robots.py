@@ -118,6 +118,22 @@ def served_policy(client: PolicyClient, skill_id: str, round_trips: list[float])
     return policy
 
 
+def one_robot_rollouts(
+    policy: Policy, robot: Robot, config: ConfigDict, episodes: int, seed: int, bar=None
+) -> Rollouts:
+    """`episodes` closed-loop episodes of the robot's task in its lab, one scene at a time (a robot is in one
+    scene), the first one's frames recorded; `bar` (a tqdm) advances per episode."""
+    lab = config.data.datasets[robot.lab]
+    size, max_steps = int(config.data.image_size), int(config.eval.closed_loop_max_steps)
+    scenes = sample_scenes(lab, config.data.generator, robot.task, episodes, seed, robot.lab)
+    parts = []
+    for episode, (world, view) in enumerate(zip(*scenes, strict=True)):
+        parts.append(rollout_lockstep(policy, [world], [view], lab, size, max_steps, record=episode == 0))
+        if bar is not None:
+            bar.update(1)
+    return _joined(parts)
+
+
 def drive_robot(
     url: str, robot: Robot, config: ConfigDict, episodes: int, seed: int, token: str | None = None, bar=None
 ) -> RobotResult:
@@ -130,12 +146,7 @@ def drive_robot(
     with PolicyClient(url, token=token) as client:
         adapted = client.adapt(demo.images, demo.instruction, demo.actions)
         policy = served_policy(client, adapted["skill_id"], round_trips)
-        served = []
-        scenes = sample_scenes(lab, generator, robot.task, episodes, seed, robot.lab)
-        for episode, (world, view) in enumerate(zip(*scenes, strict=True)):  # one at a time: a robot is in one scene
-            served.append(rollout_lockstep(policy, [world], [view], lab, size, max_steps, record=episode == 0))
-            if bar is not None:
-                bar.update(1)
+        served = one_robot_rollouts(policy, robot, config, episodes, seed, bar)
     worlds, views = sample_scenes(lab, generator, robot.task, episodes, seed, robot.lab)
     expert = rollout_lockstep(expert_policy(lab, np.random.default_rng(seed)), worlds, views, lab, size, max_steps)
     return RobotResult(
@@ -143,7 +154,7 @@ def drive_robot(
         skill_id=str(adapted["skill_id"]),
         relative_residual=float(adapted["relative_residual"]),
         demo_steps=len(demo.actions),
-        served=_joined(served),
+        served=served,
         expert=expert,
         act_ms=float(np.median(round_trips) * 1000) if round_trips else float("nan"),
     )
@@ -152,7 +163,6 @@ def drive_robot(
 def in_process_rollouts(policy_run, robot: Robot, config: ConfigDict, episodes: int, seed: int) -> Rollouts:
     """The same robot with the policy called directly (MoSVLAPolicy.adapt on the same demonstration, act one
     image at a time): what the server's rollouts must equal (the first episode's frames recorded, as there)."""
-    lab = config.data.datasets[robot.lab]
     demo = record_demonstration(config, robot, seed)
     skill = policy_run.adapt(images=demo.images, instruction=demo.instruction, actions=demo.actions)
 
@@ -161,14 +171,7 @@ def in_process_rollouts(policy_run, robot: Robot, config: ConfigDict, episodes: 
             [policy_run.act(images[i : i + 1], instructions[i : i + 1], skill) for i in range(len(images))]
         )
 
-    size, max_steps = int(config.data.image_size), int(config.eval.closed_loop_max_steps)
-    scenes = sample_scenes(lab, config.data.generator, robot.task, episodes, seed, robot.lab)
-    return _joined(
-        [
-            rollout_lockstep(policy, [world], [view], lab, size, max_steps, record=episode == 0)
-            for episode, (world, view) in enumerate(zip(*scenes, strict=True))
-        ]
-    )
+    return one_robot_rollouts(policy, robot, config, episodes, seed)
 
 
 def run_robots(
