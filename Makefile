@@ -2,6 +2,8 @@
 #   make run    set up .venv, generate the default dataset, train MoS-VLA and the baseline, evaluate both
 #   make test   set up .venv, lint (ruff check, ruff format, pyright), run the test suite (make test-fast: the
 #               inner-loop tier)
+#   make table1 set up .venv with robosuite, write its datasets, train both methods, and act in robosuite: the
+#               paper's Table 1 (runs/table1/table1.md)
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
@@ -12,7 +14,7 @@ export PYTHONUNBUFFERED := 1
 
 SEEDS ?= 0 1 2
 
-.PHONY: run test test-fast venv venv-test data train eval lint clean seeds
+.PHONY: run test test-fast venv venv-test venv-sim data train eval lint clean seeds table1 table1-seeds
 
 # make run needs the package's own dependencies only; make test adds the [test] extras (the PyTorch references
 # of the parity tests, pytest, ruff, the notebook runner), which would double the download of a fresh make run
@@ -28,9 +30,18 @@ $(VENV)/.installed-test: $(VENV)/.installed
 	$(PY) -c "import pytest, hypothesis; import tests.parity.torch_setup"  # timm needs the torchvision workaround there
 	touch $@
 
+# robosuite (the sim extra): its dependencies from the extra, robosuite itself without its numpy < 2 pin of mink
+$(VENV)/.installed-sim: $(VENV)/.installed
+	$(PY) -m pip install --quiet -e '.[sim]' 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -m pip install --quiet --no-deps robosuite==1.5.2 2>&1 | grep -v "^WARNING: Location" || true
+	$(PY) -c "from mosvla_jax.sim.robosuite.install import import_robosuite; import_robosuite()"
+	touch $@
+
 venv: $(VENV)/.installed
 
 venv-test: $(VENV)/.installed-test
+
+venv-sim: $(VENV)/.installed-sim
 
 data: venv
 	$(PY) -m mosvla_jax.data.world.generate --config $(CONFIG)
@@ -53,7 +64,27 @@ seeds: data
 	    --closed_loop --output_dir runs/seeds/$$seed/eval || exit 1; \
 	done
 
-lint: venv-test
+# the paper's Table 1 in robosuite (configs/robosuite.py): datasets, both methods, the closed loop; runs/table1/
+TABLE1_CONFIG ?= configs/robosuite.py
+TABLE1 ?= runs/table1
+
+table1: venv-sim
+	$(PY) -m mosvla_jax.sim.robosuite.generate --config $(TABLE1_CONFIG)
+	$(PY) train.py --config $(TABLE1_CONFIG):mos_vla --config.workdir=$(TABLE1)/mos_vla
+	$(PY) train.py --config $(TABLE1_CONFIG):baseline --config.workdir=$(TABLE1)/baseline
+	$(PY) eval.py --workdirs $(TABLE1)/mos_vla,$(TABLE1)/baseline --calibration both --closed_loop --output_dir $(TABLE1)
+
+# Table 1 over several training seeds (benchmarks/README.md, "Table 1 in robosuite"): runs/table1_seeds/<seed>/
+table1-seeds: venv-sim
+	$(PY) -m mosvla_jax.sim.robosuite.generate --config $(TABLE1_CONFIG)
+	for seed in $(SEEDS); do \
+	  $(PY) train.py --config $(TABLE1_CONFIG):mos_vla --config.seed=$$seed --config.workdir=runs/table1_seeds/$$seed/mos_vla && \
+	  $(PY) train.py --config $(TABLE1_CONFIG):baseline --config.seed=$$seed --config.workdir=runs/table1_seeds/$$seed/baseline && \
+	  $(PY) eval.py --workdirs runs/table1_seeds/$$seed/mos_vla,runs/table1_seeds/$$seed/baseline --calibration both \
+	    --closed_loop --output_dir runs/table1_seeds/$$seed || exit 1; \
+	done
+
+lint: venv-test venv-sim
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/pyright -p .  # this folder's pyproject.toml, not a pyrightconfig.json of a folder above
@@ -67,4 +98,4 @@ test-fast: lint
 	$(PY) -m pytest -q -m "not slow"
 
 clean:
-	rm -rf $(RUNS) data/generated
+	rm -rf $(RUNS) data/generated $(TABLE1) data/robosuite

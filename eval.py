@@ -25,7 +25,9 @@ flags.DEFINE_bool(
     False,
     "Also act in the generated world (needs --calibration both or one_shot): "
     "expert, baseline, MoS-VLA one-shot and with the largest sample set, eval.closed_loop_episodes "
-    "per lab and task; writes closed_loop.csv and closed_loop.png.",
+    "per lab and task; writes closed_loop.csv and closed_loop.png. Runs of configs/robosuite.py act in "
+    "robosuite instead (expert, baseline, MoS-VLA adapted to one demonstration per episode, judged by "
+    "_check_success()) and also write table1.md, table1.csv, table1.png and table1_filmstrip.png.",
 )
 flags.DEFINE_list("datasets", None, "Labs to evaluate (default: all labs of the config).")
 flags.DEFINE_string("data_dir", None, "Override the data_dir the runs were trained with.")
@@ -69,6 +71,15 @@ def main(argv: list[str]) -> None:
     print(f"tables: {paths['csv']} and {paths['markdown']}\nplots: {paths['plot']}, {paths['calibration_plot']}")
     if "filmstrip" in paths:
         print(f"closed loop: {paths['closed_loop_csv']}, filmstrip {paths['filmstrip']}")
+    if result.one_shot_fits:  # the closed loop acted in robosuite: the paper's Table 1
+        from mosvla_jax.evaluation.table1 import span_table, write_table1
+
+        table1 = write_table1(
+            result.closed_loop, result.rollouts, result.one_shot_fits, main_rows(result.rows, fit), output_dir
+        )
+        print("\nThe span diagnostic of the one-shot fits\n")
+        print(span_table(result.one_shot_fits))
+        print(f"\nTable 1: {table1['table1.md']}, {table1['table1.csv']}, {table1['table1.png']}")
 
 
 if __name__ == "__main__":

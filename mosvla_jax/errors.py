@@ -42,3 +42,7 @@ class CheckpointError(MosVlaError, RuntimeError):
 
 class ConfigMismatchError(MosVlaError, ValueError):
     """A resumed run's config differs from the one its checkpoints were trained with."""
+
+
+class SimulatorNotInstalledError(MosVlaError, ImportError):
+    """An optional simulator (the `sim` extra) is not installed; the message says how to install it."""

@@ -15,6 +15,7 @@ from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
 from mosvla_jax.evaluation.openvla_rows import openvla_row
+from mosvla_jax.evaluation.robosuite_closed_loop import OneShotFits, robosuite_closed_loop
 from mosvla_jax.policy import MoSVLAPolicy
 from mosvla_jax.policy.openvla import PretrainedPolicy
 
@@ -32,6 +33,8 @@ class Evaluation:
     rollouts: dict[str, dict[str, list[Rollouts]]]
     fit: str  # the main fit (config.eval.fit of the MoS-VLA run; "lad" without one)
     weights: dict[str, float] = dataclasses.field(default_factory=dict)  # mixture weight of each dataset
+    # robosuite closed loop only: {(setting, task): the one-shot fits of its episodes (the span diagnostic)}
+    one_shot_fits: dict[tuple[str, str], OneShotFits] = dataclasses.field(default_factory=dict)
 
 
 def run_labels(methods: list[str], workdirs: list[str | Path]) -> list[str]:
@@ -102,6 +105,8 @@ def evaluate_runs(
     loop_run = mos or baseline
     assert loop_run is not None  # runs is not empty (runs[0] was read above)
     loop_config = loop_run.config
+    # a config of simulator settings (configs/robosuite.py) acts in that simulator, the others in the generated world
+    in_robosuite = loop_config.data.generator.get("simulator", "") == "robosuite"
     rows, loop_rows, recorded = [], [], {}
     pretrained = PretrainedPolicy.load(openvla) if openvla is not None else None
 
@@ -110,7 +115,7 @@ def evaluate_runs(
             return LabBasis.compute(run, frames(run, name, "train"), frames(run, name, "val"))
         ev = run.config.eval
         plan = [(calibration, draw_count(calibration, ev)) for calibration in sets]
-        if closed_loop and run is mos:
+        if closed_loop and run is mos and not in_robosuite:
             plan.append((CalibrationSet(demos=1), closed_loop_demo_draws(loop_config)))
         return LabBasis.stream(run, name, plan)
 
@@ -141,7 +146,7 @@ def evaluate_runs(
                         adapted[calibration.name] = result
         if pretrained is not None:
             rows.append(openvla_row(pretrained, loop_config, name, held_out, int(loop_config.eval.batch_size)))
-        if closed_loop and "one_shot" in adapted:
+        if closed_loop and "one_shot" in adapted and not in_robosuite:
             # adapted is filled only by the MoS-VLA run
             assert mos is not None
             assert mos_lab is not None
@@ -167,5 +172,9 @@ def evaluate_runs(
             loop_rows += lab_rows
             if held_out:
                 recorded[name] = rollouts
+    fits = {}
+    if closed_loop and in_robosuite:
+        loop_rows, recorded, fits = robosuite_closed_loop(loop_config, mos, baseline)
     weights = {n: float(entry.weight) for n, entry in data_config.datasets.items()}
-    return Evaluation(rows, loop_rows, recorded, mos.config.eval.fit if mos is not None else "lad", weights)
+    fit = mos.config.eval.fit if mos is not None else "lad"
+    return Evaluation(rows, loop_rows, recorded, fit, weights, fits)

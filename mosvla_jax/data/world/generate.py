@@ -124,24 +124,44 @@ def _write_lab(name: str, lab: ConfigDict, data_config: ConfigDict, fingerprint:
         split: lab_episodes(name, lab, data_config.generator, data_config.image_size, split)
         for split in ("train", "val")
     }
+    description = f"mosvla_jax generated lab '{name}': {json.dumps(lab.to_dict(), default=list)}"
+    write_rlds_dataset(name, lab, splits, data_config.image_size, fingerprint, data_dir, description)
+
+
+def write_rlds_dataset(
+    name: str,
+    settings: ConfigDict,
+    splits: dict[str, list[Episode]],
+    image_size: int,
+    fingerprint: str,
+    data_dir: Path,
+    description: str,
+) -> None:
+    """Write episodes as the RLDS/TFDS dataset `data_dir/name/VERSION`, atomically, with its fingerprint.
+
+    Args:
+      settings: the dataset's settings (recorded beside the fingerprint); splits: {split: episodes}, each
+        Episode's images (T, image_size, image_size, 3) uint8, states (T, 7) and actions (T, 7).
+    A temporary folder is built and moved into place only when complete, so nothing half-written is left.
+    """
     with tempfile.TemporaryDirectory(dir=data_dir, prefix=f".tmp_{name}_") as tmp:
         builder = tfds.dataset_builders.AdhocBuilder(
             name=name,
             version=VERSION,
-            features=episode_features(data_config.image_size),
+            features=episode_features(image_size),
             split_datasets={
                 split: [(f"{split}_{i}", _rlds_episode(e, i, name)) for i, e in enumerate(eps)]
                 for split, eps in splits.items()
             },
             data_dir=tmp,
             disable_shuffling=True,  # keep episodes in generation order
-            description=f"mosvla_jax generated lab '{name}': {json.dumps(lab.to_dict(), default=list)}",
+            description=description,
         )
         with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
             builder.download_and_prepare()
         built = Path(tmp) / name / VERSION
         (built / FINGERPRINT_FILE).write_text(
-            json.dumps({"fingerprint": fingerprint, "lab": lab.to_dict()}, default=list, indent=1)
+            json.dumps({"fingerprint": fingerprint, "lab": settings.to_dict()}, default=list, indent=1)
         )
         target = data_dir / name / VERSION
         if target.exists():
@@ -167,6 +187,12 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
     Returns:
       The names of the labs that were (re)written; empty when everything was up to date.
     """
+    simulated = sorted(n for n, lab in data_config.datasets.items() if lab.get("simulator", ""))
+    if simulated:
+        raise InvalidInputError(
+            f"config.data.datasets names simulator settings ({simulated[:4]}...), not generated-world labs; "
+            "write them with `python -m mosvla_jax.sim.robosuite.generate --config ...`"
+        )
     real = sorted(n for n, lab in data_config.datasets.items() if "rotation_deg" not in lab)
     if real:
         raise InvalidInputError(
@@ -186,9 +212,11 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
     return [name for name, _, _ in todo]
 
 
-def write_tokenizer(data_dir: Path, vocab_size: int) -> Path:
-    """Write `data_dir/tokenizer.model`, a BPE model of the scene's prompts, unless an identical one exists."""
-    model = train_prompt_tokenizer([t.format(color=c) for t in TASKS for c in COLORS], vocab_size)
+def write_tokenizer(data_dir: Path, vocab_size: int, instructions: list[str] | None = None) -> Path:
+    """Write `data_dir/tokenizer.model`, a BPE model of the prompts of `instructions` (default: the generated
+    world's), unless an identical one exists."""
+    instructions = instructions or [t.format(color=c) for t in TASKS for c in COLORS]
+    model = train_prompt_tokenizer(instructions, vocab_size)
     path = data_dir / TOKENIZER_FILE
     if not path.exists() or path.read_bytes() != model:
         tmp = path.with_suffix(".tmp")

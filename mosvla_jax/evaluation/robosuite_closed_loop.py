@@ -1,0 +1,217 @@
+"""Closed loop in robosuite (the paper's Table 1): the expert, the baseline and one-shot MoS-VLA act in the
+held-out settings, and robosuite's own `_check_success()` judges.
+
+Per (setting, task), `eval.closed_loop_episodes` seeded scenes. The expert acts in each (its success is the
+expert row), and its episode in scene e + 1 is the one demonstration MoS-VLA adapts to for scene e: every
+episode has a demonstration of its own, in the same setting and task, from another scene. The baseline acts with
+its single head. A policy sees only the front camera's frame and the instruction; the setting's robot executes
+the inverse of its convention. Success is `_check_success()` at any step within `eval.closed_loop_max_steps`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import warnings
+import zlib
+
+import numpy as np
+from ml_collections import ConfigDict
+from tqdm import tqdm
+
+from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
+from mosvla_jax.policy import MoSVLAPolicy, PoorFitWarning
+from mosvla_jax.sim.robosuite.conventions import canonical_action
+from mosvla_jax.sim.robosuite.episodes import run_expert
+from mosvla_jax.sim.robosuite.scenes import TaskScene, sample_look
+
+
+@dataclasses.dataclass
+class OneShotFits:
+    """The one-shot fits of one (setting, task): per episode, the demonstration's relative residual
+    sum|y - G alpha| / sum|y| and its unexplained share (adaptation.unexplained_share: the span diagnostic)."""
+
+    relative_residual: np.ndarray
+    unexplained: np.ndarray
+
+
+def closed_loop_settings(config: ConfigDict) -> list[str]:
+    """The settings the closed loop acts in: the held-out ones, or all (`eval.closed_loop_datasets`)."""
+    which = str(config.eval.get("closed_loop_datasets", "held_out"))
+    return sorted(n for n, s in config.data.datasets.items() if which == "all" or bool(s.held_out))
+
+
+def _scene_rng(config: ConfigDict, name: str, task_name: str, episode: int) -> np.random.Generator:
+    return np.random.default_rng(
+        [int(config.seed) + 2, zlib.crc32(name.encode()), zlib.crc32(task_name.encode()), episode]
+    )
+
+
+def policy_episode(
+    scene: TaskScene,
+    setting: ConfigDict,
+    policy: MoSVLAPolicy,
+    coefficients: np.ndarray,
+    rng: np.random.Generator,
+    max_steps: int,
+    record: bool,
+) -> tuple[bool, int, list[np.ndarray]]:
+    """One closed-loop episode of a trained run: reset `scene` from `rng`, then act with alpha . g(s) until
+    `_check_success()` holds or `max_steps` actions. Returns (success, actions taken until success or
+    max_steps, frames (each (S, S, 3) uint8) when `record`)."""
+    scene.reset(rng, sample_look(rng, setting, scene_generator(policy.config)))
+    frames = [scene.image()] if record else []
+    if scene.success():
+        return True, 0, frames
+    instruction = scene.task.instruction
+    for step in range(1, max_steps + 1):
+        reported = policy.act_with_coefficients(scene.image()[None], [instruction], coefficients[None])[0]
+        if not np.all(np.isfinite(reported)):
+            return False, max_steps, frames  # a robot never executes a non-finite action
+        scene.step(canonical_action(reported, setting))
+        if record:
+            frames.append(scene.image())
+        if scene.success():
+            return True, step, frames
+    return False, max_steps, frames
+
+
+def scene_generator(config: ConfigDict) -> ConfigDict:
+    """The generator section whose look distribution the evaluation scenes draw from."""
+    return config.data.generator
+
+
+def _rollouts(success: list[bool], steps: list[int], frames: list[np.ndarray], max_steps: int, instruction: str):
+    padded = frames + [frames[-1]] * (max_steps + 1 - len(frames)) if frames else []
+    return Rollouts(
+        success=np.array(success),
+        steps_to_success=np.where(success, steps, -1),
+        frames=np.stack(padded)[None] if padded else None,
+        instructions=[instruction] * len(success),
+    )
+
+
+def setting_task_closed_loop(
+    name: str,
+    task_name: str,
+    config: ConfigDict,
+    scene: TaskScene,
+    mos: MoSVLAPolicy | None,
+    baseline: MoSVLAPolicy | None,
+    record: bool,
+    bar: tqdm | None = None,
+) -> tuple[dict[str, Rollouts], OneShotFits | None]:
+    """Every method on `eval.closed_loop_episodes` seeded scenes of one (setting, task).
+
+    Returns ({method label: Rollouts (frames of episode 0 only, when `record`)}, the one-shot fits or None).
+    """
+    setting = config.data.datasets[name]
+    episodes, max_steps = int(config.eval.closed_loop_episodes), int(config.eval.closed_loop_max_steps)
+    instruction = scene.task.instruction
+    experts = []
+    for e in range(episodes):
+        rng = _scene_rng(config, name, task_name, e)
+        experts.append(run_expert(scene, setting, rng, sample_look(rng, setting, config.data.generator), 0.0))
+        if bar is not None:
+            bar.update(1)
+    out = {
+        "expert": _rollouts(
+            [r.success for r in experts],
+            [len(r.episode.actions) for r in experts],
+            list(experts[0].episode.images) if record else [],
+            max_steps,
+            instruction,
+        )
+    }
+    fits = None
+    runs: list[tuple[str, MoSVLAPolicy, list[np.ndarray]]] = []
+    if baseline is not None:
+        runs.append(("baseline", baseline, [np.ones(baseline.num_basis, np.float32)] * episodes))
+    if mos is not None:
+        demos = [r.episode for r in experts if r.success and len(r.episode.actions)]
+        if not demos:
+            raise RuntimeError(f"the {task_name} expert succeeded in none of the {episodes} scenes of {name}")
+        alphas, residuals, unexplained = [], [], []
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", PoorFitWarning)  # the out-of-span setting fits poorly by design
+            for e in range(episodes):
+                # the demonstration of scene e: the next successful expert episode after it (another scene)
+                demo = next(
+                    experts[(e + k) % episodes].episode
+                    for k in range(1, episodes + 1)
+                    if experts[(e + k) % episodes].success and len(experts[(e + k) % episodes].episode.actions)
+                )
+                skill = mos.adapt(images=demo.images, instruction=instruction, actions=demo.actions)
+                alphas.append(skill.coefficients)
+                residuals.append(skill.relative_residual)
+                unexplained.append(skill.unexplained)
+        fits = OneShotFits(np.array(residuals), np.array(unexplained))
+        runs.append(("mos_vla (one_shot)", mos, alphas))
+    for label, policy, coefficients in runs:
+        success, steps, frames = [], [], []
+        for e in range(episodes):
+            ok, taken, shown = policy_episode(
+                scene,
+                setting,
+                policy,
+                np.asarray(coefficients[e], np.float32),
+                _scene_rng(config, name, task_name, e),
+                max_steps,
+                record and e == 0,
+            )
+            success.append(ok)
+            steps.append(taken)
+            frames = frames or shown
+            if bar is not None:
+                bar.update(1)
+        out[label] = _rollouts(success, steps, frames, max_steps, instruction)
+    return out, fits
+
+
+METHODS = {
+    "expert": ("expert", "none"),
+    "baseline": ("baseline", "none"),
+    "mos_vla (one_shot)": ("mos_vla", "one_shot"),
+}
+
+
+def robosuite_closed_loop(
+    config: ConfigDict, mos: MoSVLAPolicy | None, baseline: MoSVLAPolicy | None, names: list[str] | None = None
+) -> tuple[list[ClosedLoopRow], dict[str, dict[str, list[Rollouts]]], dict[tuple[str, str], OneShotFits]]:
+    """The closed loop of every setting in `names` (default `closed_loop_settings(config)`) and task.
+
+    Returns (ClosedLoopRows, {setting: {method label: Rollouts per task}} of held-out settings, {(setting, task):
+    the one-shot fits}).
+    """
+    from mosvla_jax.sim.robosuite.settings import is_robosuite_setting
+
+    names = names or closed_loop_settings(config)
+    assert all(is_robosuite_setting(config.data.datasets[n]) for n in names)
+    tasks = list(config.data.generator.tasks)
+    per_pair = int(config.eval.closed_loop_episodes) * (1 + (mos is not None) + (baseline is not None))
+    rows, recorded, fits = [], {}, {}
+    with tqdm(total=per_pair * len(names) * len(tasks), desc="robosuite closed loop", unit="episode") as bar:
+        for task_name in tasks:
+            scene = TaskScene(task_name, int(config.data.image_size))
+            for name in names:
+                held_out = bool(config.data.datasets[name].held_out)
+                bar.set_postfix_str(f"{name} / {task_name}")
+                rollouts, fit = setting_task_closed_loop(name, task_name, config, scene, mos, baseline, held_out, bar)
+                if fit is not None:
+                    fits[(name, task_name)] = fit
+                for label, result in rollouts.items():
+                    method, calibration = METHODS[label]
+                    rows.append(
+                        ClosedLoopRow(
+                            name,
+                            held_out,
+                            task_name,
+                            method,
+                            calibration,
+                            len(result.success),
+                            float(np.mean(result.success)),
+                        )
+                    )
+                    if held_out:
+                        recorded.setdefault(name, {}).setdefault(label, []).append(result)
+            scene.close()
+    return rows, recorded, fits

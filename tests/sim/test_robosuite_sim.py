@@ -1,0 +1,133 @@
+"""robosuite as a dataset source and a closed-loop evaluator: the experts, the datasets through the pipeline,
+a short training on them and closed-loop episodes through the policy (skipped without the sim extra)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mosvla_jax.sim.robosuite.settings import default_settings
+from tests.sim.conftest import require_robosuite, small_robosuite_config
+
+
+@pytest.fixture(scope="module")
+def scenes():
+    require_robosuite()
+    from mosvla_jax.sim.robosuite.scenes import TaskScene
+
+    made = {name: TaskScene(name, 64) for name in ("lift", "door")}
+    yield made
+    for scene in made.values():
+        scene.close()
+
+
+@pytest.mark.parametrize("task_name", ["lift", "door"])
+def test_the_expert_succeeds_by_robosuites_own_check_in_a_turned_setting(scenes, task_name) -> None:
+    from configs.robosuite import get_config
+    from mosvla_jax.sim.robosuite.episodes import run_expert
+    from mosvla_jax.sim.robosuite.scenes import sample_look
+
+    generator = get_config().data.generator
+    lab = default_settings()["rs_rot090_g10_inv"]
+    for seed in range(3):
+        rng = np.random.default_rng([seed, 99])
+        run = run_expert(scenes[task_name], lab, rng, sample_look(rng, lab, generator), execution_noise=0.15)
+        assert run.success, (task_name, seed)
+        assert scenes[task_name].success()  # robosuite's _check_success() holds in the final state
+        steps = len(run.episode.actions)
+        assert 10 <= steps <= scenes[task_name].task.max_steps
+        assert run.episode.images.shape == (steps, 64, 64, 3)
+        assert run.episode.images.dtype == np.uint8
+        # the labels are in the setting's convention: turned 90 degrees, sideways shows up in reported x
+        assert np.abs(run.episode.actions[:, 0]).max() > 0.3
+
+
+def test_the_front_camera_sees_the_task_move(scenes) -> None:
+    from mosvla_jax.sim.robosuite.experts import make_expert
+    from mosvla_jax.sim.robosuite.scenes import Look
+
+    scene = scenes["lift"]
+    scene.reset(np.random.default_rng(0), Look(np.ones(3), np.zeros(3)))
+    first = scene.image()
+    expert = make_expert("lift")
+    for _ in range(12):
+        scene.step(expert.act(scene))
+    moved = scene.image()
+    assert first.std() > 10  # not a blank frame
+    assert np.abs(moved.astype(int) - first.astype(int)).mean() > 1.0  # the arm moved in view
+    scene.reset(np.random.default_rng(0), Look(np.array([0.5, 1.0, 1.0]), np.zeros(3)))
+    tinted = scene.image()
+    assert tinted[..., 0].mean() < 0.6 * first[..., 0].mean() + 1  # the episode's tint reaches the frame
+
+
+def test_the_datasets_round_trip_through_the_pipeline(robosuite_data, tmp_path) -> None:
+    from mosvla_jax.data.loading import load_split
+    from mosvla_jax.data.rlds import open_builder, read_episodes
+    from mosvla_jax.sim.robosuite.episodes import run_expert
+    from mosvla_jax.sim.robosuite.generate import episode_rng, generate_robosuite_datasets
+    from mosvla_jax.sim.robosuite.scenes import TaskScene, sample_look
+
+    config = small_robosuite_config("mos_vla", robosuite_data, tmp_path)
+    name = "rs_rot090_g10_inv"
+    lab, generator = config.data.datasets[name], config.data.generator
+    stored = read_episodes(open_builder(robosuite_data, name), "train")
+    assert len(stored) == generator.train_episodes
+    # episode 0 does the first task; the same seed gives the same episode again
+    rng = episode_rng(generator, name, "train", 0)
+    scene = TaskScene(generator.tasks[0], config.data.image_size)
+    again = run_expert(scene, lab, rng, sample_look(rng, lab, generator), float(generator.execution_noise))
+    scene.close()
+    np.testing.assert_array_equal(stored[0]["observation"]["image"], again.episode.images)
+    np.testing.assert_allclose(stored[0]["action"], again.episode.actions)
+    assert stored[0]["language_instruction"][0].decode() == "lift the red block"
+    assert stored[1]["language_instruction"][0].decode() == "open the door"
+    frames = load_split(config, [name], "val")[0]
+    assert len(frames) > 0
+    # written once: a second call finds every setting up to date
+    assert generate_robosuite_datasets(config.data) == []
+
+
+def test_a_short_training_adapts_from_one_demonstration_and_acts_in_robosuite(robosuite_data, tmp_path) -> None:
+    from mosvla_jax.evaluation.robosuite_closed_loop import robosuite_closed_loop
+    from mosvla_jax.policy import MoSVLAPolicy
+    from mosvla_jax.training.loop import train
+
+    runs = {}
+    for method in ("mos_vla", "baseline"):
+        config = small_robosuite_config(method, robosuite_data, tmp_path / method)
+        train(config.copy_and_resolve_references())
+        runs[method] = MoSVLAPolicy.load(tmp_path / method)
+    config = runs["mos_vla"].config
+    rows, recorded, fits = robosuite_closed_loop(config, runs["mos_vla"], runs["baseline"], ["heldout_rot45"])
+    assert {(r.task, r.method, r.calibration) for r in rows} == {
+        (t, m, c)
+        for t in ("lift", "door")
+        for m, c in (("expert", "none"), ("baseline", "none"), ("mos_vla", "one_shot"))
+    }
+    assert all(r.episodes == 2 and r.held_out and r.dataset == "heldout_rot45" for r in rows)
+    # the expert succeeds in its scenes (each is also the other episode's demonstration); 4 actions are too few
+    # for an untrained policy, whose episodes must end in failure at the horizon with frames recorded
+    assert all(r.success_rate == 1.0 for r in rows if r.method == "expert")
+    for label in ("baseline", "mos_vla (one_shot)"):
+        for result in recorded["heldout_rot45"][label]:
+            frames, ok = result.episode(0)
+            assert len(frames) == (result.steps_to_success[0] + 1 if ok else 5)
+    for fit in fits.values():
+        assert fit.relative_residual.shape == (2,)
+        assert np.all(np.isfinite(fit.unexplained))
+
+
+def test_two_scenes_in_one_process_render_as_one_alone(scenes) -> None:
+    from mosvla_jax.sim.robosuite.scenes import Look, TaskScene
+
+    look = Look(np.ones(3), np.zeros(3))
+    scenes["door"].reset(np.random.default_rng(5), look)
+    scenes["lift"].reset(np.random.default_rng(5), look)
+    scenes["door"].step(np.array([0, 0, 0, 0, 0, 0, 1.0]))  # the door scene's context was made current last
+    scenes["lift"].step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    beside = scenes["lift"].image()
+    alone = TaskScene("lift", 64)
+    alone.reset(np.random.default_rng(5), look)
+    alone.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
+    np.testing.assert_array_equal(beside, alone.image())
+    alone.close()
