@@ -44,5 +44,7 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     # closed loop (eval.py --closed_loop on these runs): robosuite acts, its `_check_success()` judges
     c.eval.closed_loop_episodes = 50  # per (setting, task); each MoS-VLA episode adapts to a demonstration of its own
     c.eval.closed_loop_max_steps = 80  # actions per closed-loop episode (the experts need 30-50, 80 at most)
+    # (setting, task) pairs acted in at once, one process each (loading the runs itself); results do not depend on it
+    c.eval.closed_loop_workers = 2
     c.eval.closed_loop_datasets = "held_out"  # "held_out" or "all": the settings the closed loop acts in
     return c

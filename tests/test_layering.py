@@ -35,14 +35,19 @@ ALLOWED = {
         "mosvla_jax.training",
         "mosvla_jax.errors",
     ),
-    # evaluation acts through mosvla_jax.policy and never reaches into training/ or models/
+    # evaluation acts through mosvla_jax.policy and never reaches into training/ or models/; it acts in the
+    # simulators of mosvla_jax.sim
     "mosvla_jax.evaluation": (
         "mosvla_jax.evaluation",
         "mosvla_jax.policy",
         "mosvla_jax.data",
+        "mosvla_jax.sim",
         "mosvla_jax.skills",
         "mosvla_jax.errors",
     ),
+    # simulators are sources of datasets (written through data/) and closed-loop worlds; they know no model (cli:
+    # the generator's command line)
+    "mosvla_jax.sim": ("mosvla_jax.sim", "mosvla_jax.data", "mosvla_jax.errors", "mosvla_jax.cli"),
 }
 # models/ is used by training and conversion; only its command-line entry point reads a run config
 MODELS_ALLOWED = ("mosvla_jax.models", "mosvla_jax.errors")

@@ -174,7 +174,9 @@ def evaluate_runs(
                 recorded[name] = rollouts
     fits = {}
     if closed_loop and in_robosuite:
-        loop_rows, recorded, fits = robosuite_closed_loop(loop_config, mos, baseline)
+        run_dirs = {id(r): str(w) for r, w in zip(runs, workdirs, strict=True)}
+        loop_dirs = (run_dirs[id(mos)] if mos else None, run_dirs[id(baseline)] if baseline else None)
+        loop_rows, recorded, fits = robosuite_closed_loop(loop_config, mos, baseline, workdirs=loop_dirs)
     weights = {n: float(entry.weight) for n, entry in data_config.datasets.items()}
     fit = mos.config.eval.fit if mos is not None else "lad"
     return Evaluation(rows, loop_rows, recorded, fit, weights, fits)

@@ -10,7 +10,9 @@ the inverse of its convention. Success is `_check_success()` at any step within 
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
+import multiprocessing
 import warnings
 import zlib
 
@@ -174,44 +176,92 @@ METHODS = {
 }
 
 
+_POLICIES: dict[str, MoSVLAPolicy] = {}  # runs loaded by a worker process, by workdir
+_SCENES: dict[tuple[str, int], TaskScene] = {}  # one scene per task and image size in each worker process
+
+
+def _job(
+    config: ConfigDict, mos_dir: str | None, baseline_dir: str | None, name: str, task_name: str
+) -> tuple[str, str, dict[str, Rollouts], OneShotFits | None]:
+    """One (setting, task) in a worker process: the runs loaded from their workdirs once per process."""
+    for workdir in (mos_dir, baseline_dir):
+        if workdir is not None and workdir not in _POLICIES:
+            _POLICIES[workdir] = MoSVLAPolicy.load(workdir)
+    key = (task_name, int(config.data.image_size))
+    if key not in _SCENES:
+        _SCENES[key] = TaskScene(task_name, key[1])
+    mos = _POLICIES[mos_dir] if mos_dir is not None else None
+    baseline = _POLICIES[baseline_dir] if baseline_dir is not None else None
+    held_out = bool(config.data.datasets[name].held_out)
+    rollouts, fits = setting_task_closed_loop(name, task_name, config, _SCENES[key], mos, baseline, held_out)
+    return name, task_name, rollouts, fits
+
+
 def robosuite_closed_loop(
-    config: ConfigDict, mos: MoSVLAPolicy | None, baseline: MoSVLAPolicy | None, names: list[str] | None = None
+    config: ConfigDict,
+    mos: MoSVLAPolicy | None,
+    baseline: MoSVLAPolicy | None,
+    names: list[str] | None = None,
+    workdirs: tuple[str | None, str | None] | None = None,
 ) -> tuple[list[ClosedLoopRow], dict[str, dict[str, list[Rollouts]]], dict[tuple[str, str], OneShotFits]]:
     """The closed loop of every setting in `names` (default `closed_loop_settings(config)`) and task.
+
+    With `workdirs` (the MoS-VLA and baseline runs' workdirs, None for a missing one) and
+    `eval.closed_loop_workers` > 1, the (setting, task) pairs run in that many processes at once, each loading the
+    runs itself; the results are those of one process (every episode is seeded by its setting, task and index).
 
     Returns (ClosedLoopRows, {setting: {method label: Rollouts per task}} of held-out settings, {(setting, task):
     the one-shot fits}).
     """
-    from mosvla_jax.sim.robosuite.settings import is_robosuite_setting
-
     names = names or closed_loop_settings(config)
-    assert all(is_robosuite_setting(config.data.datasets[n]) for n in names)
     tasks = list(config.data.generator.tasks)
-    per_pair = int(config.eval.closed_loop_episodes) * (1 + (mos is not None) + (baseline is not None))
-    rows, recorded, fits = [], {}, {}
-    with tqdm(total=per_pair * len(names) * len(tasks), desc="robosuite closed loop", unit="episode") as bar:
-        for task_name in tasks:
-            scene = TaskScene(task_name, int(config.data.image_size))
-            for name in names:
-                held_out = bool(config.data.datasets[name].held_out)
+    jobs = [(name, task_name) for task_name in tasks for name in names]
+    workers = min(int(config.eval.get("closed_loop_workers", 1)), len(jobs)) if workdirs is not None else 1
+    results: dict[tuple[str, str], tuple[dict[str, Rollouts], OneShotFits | None]] = {}
+    if workers > 1:
+        assert workdirs is not None
+        context = multiprocessing.get_context("spawn")  # fresh interpreters: no forked jax, renderer or TF state
+        bar = tqdm(total=len(jobs), desc=f"robosuite closed loop ({workers} processes)", unit="setting x task")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context) as pool:
+            futures = [pool.submit(_job, config, *workdirs, name, task_name) for name, task_name in jobs]
+            for future in concurrent.futures.as_completed(futures):
+                name, task_name, rollouts, fits = future.result()
+                results[(name, task_name)] = (rollouts, fits)
                 bar.set_postfix_str(f"{name} / {task_name}")
-                rollouts, fit = setting_task_closed_loop(name, task_name, config, scene, mos, baseline, held_out, bar)
-                if fit is not None:
-                    fits[(name, task_name)] = fit
-                for label, result in rollouts.items():
-                    method, calibration = METHODS[label]
-                    rows.append(
-                        ClosedLoopRow(
-                            name,
-                            held_out,
-                            task_name,
-                            method,
-                            calibration,
-                            len(result.success),
-                            float(np.mean(result.success)),
-                        )
+                bar.update(1)
+        bar.close()
+    else:
+        per_pair = int(config.eval.closed_loop_episodes) * (1 + (mos is not None) + (baseline is not None))
+        with tqdm(total=per_pair * len(jobs), desc="robosuite closed loop", unit="episode") as bar:
+            for task_name in tasks:
+                scene = TaskScene(task_name, int(config.data.image_size))
+                for name in names:
+                    bar.set_postfix_str(f"{name} / {task_name}")
+                    held_out = bool(config.data.datasets[name].held_out)
+                    results[(name, task_name)] = setting_task_closed_loop(
+                        name, task_name, config, scene, mos, baseline, held_out, bar
                     )
-                    if held_out:
-                        recorded.setdefault(name, {}).setdefault(label, []).append(result)
-            scene.close()
-    return rows, recorded, fits
+                scene.close()
+    rows, recorded, all_fits = [], {}, {}
+    for task_name in tasks:
+        for name in names:
+            rollouts, fits = results[(name, task_name)]
+            held_out = bool(config.data.datasets[name].held_out)
+            if fits is not None:
+                all_fits[(name, task_name)] = fits
+            for label, result in rollouts.items():
+                method, calibration = METHODS[label]
+                rows.append(
+                    ClosedLoopRow(
+                        name,
+                        held_out,
+                        task_name,
+                        method,
+                        calibration,
+                        len(result.success),
+                        float(np.mean(result.success)),
+                    )
+                )
+                if held_out:
+                    recorded.setdefault(name, {}).setdefault(label, []).append(result)
+    return rows, recorded, all_fits

@@ -92,26 +92,24 @@ def test_a_short_training_adapts_from_one_demonstration_and_acts_in_robosuite(ro
     from mosvla_jax.policy import MoSVLAPolicy
     from mosvla_jax.training.loop import train
 
-    runs = {}
-    for method in ("mos_vla", "baseline"):
-        config = small_robosuite_config(method, robosuite_data, tmp_path / method)
-        train(config.copy_and_resolve_references())
-        runs[method] = MoSVLAPolicy.load(tmp_path / method)
-    config = runs["mos_vla"].config
-    rows, recorded, fits = robosuite_closed_loop(config, runs["mos_vla"], runs["baseline"], ["heldout_rot45"])
+    config = small_robosuite_config("mos_vla", robosuite_data, tmp_path)
+    train(config.copy_and_resolve_references())
+    mos = MoSVLAPolicy.load(tmp_path)
+    # the run as its own "baseline" too (alpha = 1): the baseline's path through the loop, without a second training
+    rows, recorded, fits = robosuite_closed_loop(mos.config, mos, mos, ["heldout_rot45"])
+    methods = (("expert", "none"), ("baseline", "none"), ("mos_vla", "one_shot"))
     assert {(r.task, r.method, r.calibration) for r in rows} == {
-        (t, m, c)
-        for t in ("lift", "door")
-        for m, c in (("expert", "none"), ("baseline", "none"), ("mos_vla", "one_shot"))
+        (t, m, c) for t in ("lift", "door") for m, c in methods
     }
     assert all(r.episodes == 2 and r.held_out and r.dataset == "heldout_rot45" for r in rows)
     # the expert succeeds in its scenes (each is also the other episode's demonstration); 4 actions are too few
-    # for an untrained policy, whose episodes must end in failure at the horizon with frames recorded
+    # for a 12-step policy, whose episodes end at the horizon with every frame recorded
     assert all(r.success_rate == 1.0 for r in rows if r.method == "expert")
     for label in ("baseline", "mos_vla (one_shot)"):
         for result in recorded["heldout_rot45"][label]:
             frames, ok = result.episode(0)
             assert len(frames) == (result.steps_to_success[0] + 1 if ok else 5)
+    assert set(fits) == {("heldout_rot45", "lift"), ("heldout_rot45", "door")}
     for fit in fits.values():
         assert fit.relative_residual.shape == (2,)
         assert np.all(np.isfinite(fit.unexplained))
