@@ -26,6 +26,8 @@ def import_robosuite() -> ModuleType:
     """
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    logger = logging.getLogger("robosuite_logs")
+    logger.propagate = False  # its banner would reach the root logger's handler, where absl or jax configured one
     try:
         # its import logs a banner of missing optional parts (macros file, robosuite_models, mink) through a
         # handler made on the spot; make it on a buffer, then keep only errors on stderr
@@ -33,7 +35,6 @@ def import_robosuite() -> ModuleType:
             import robosuite
     except ImportError as error:  # robosuite itself, or one of its dependencies (mujoco, numba, cv2)
         raise SimulatorNotInstalledError(f"robosuite cannot be imported ({error}); {INSTALL_HINT}") from error
-    logger = logging.getLogger("robosuite_logs")
     logger.setLevel(logging.ERROR)
     for handler in logger.handlers:
         if isinstance(handler, logging.StreamHandler) and isinstance(handler.stream, io.StringIO):
