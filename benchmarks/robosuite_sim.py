@@ -31,10 +31,8 @@ MODES = ("physics", "collision", "collision+shadows", "visual+shadows")
 
 def _set_mode(scene: Any, mode: str) -> None:
     """Switch the scene's camera: off (physics), collision geoms (ours), with robosuite's shadows / meshes."""
-    from mosvla_jax.sim.robosuite.scenes import CAMERA
-
     env = scene.env
-    env.modify_observable(f"{CAMERA}_image", "enabled", mode != "physics")
+    env.modify_observable(f"{scene._camera_name}_image", "enabled", mode != "physics")
     model = env.sim.model._model
     shadows = mode.endswith("+shadows")
     model.vis.quality.shadowsize, model.vis.quality.offsamples = (4096, 4) if shadows else (0, 0)

@@ -24,7 +24,7 @@ from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.policy import MoSVLAPolicy, PoorFitWarning
 from mosvla_jax.sim.robosuite.conventions import canonical_action
 from mosvla_jax.sim.robosuite.episodes import run_expert
-from mosvla_jax.sim.robosuite.scenes import TaskScene, sample_look
+from mosvla_jax.sim.robosuite.scenes import TaskScene, sample_look, scene_camera
 
 
 @dataclasses.dataclass
@@ -189,7 +189,7 @@ def _job(
             _POLICIES[workdir] = MoSVLAPolicy.load(workdir)
     key = (task_name, int(config.data.image_size))
     if key not in _SCENES:
-        _SCENES[key] = TaskScene(task_name, key[1])
+        _SCENES[key] = TaskScene(task_name, key[1], scene_camera(config.data.generator, task_name))
     mos = _POLICIES[mos_dir] if mos_dir is not None else None
     baseline = _POLICIES[baseline_dir] if baseline_dir is not None else None
     held_out = bool(config.data.datasets[name].held_out)
@@ -234,7 +234,8 @@ def robosuite_closed_loop(
         per_pair = int(config.eval.closed_loop_episodes) * (1 + (mos is not None) + (baseline is not None))
         with tqdm(total=per_pair * len(jobs), desc="robosuite closed loop", unit="episode") as bar:
             for task_name in tasks:
-                scene = TaskScene(task_name, int(config.data.image_size))
+                camera = scene_camera(config.data.generator, task_name)
+                scene = TaskScene(task_name, int(config.data.image_size), camera)
                 for name in names:
                     bar.set_postfix_str(f"{name} / {task_name}")
                     held_out = bool(config.data.datasets[name].held_out)

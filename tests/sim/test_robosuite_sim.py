@@ -129,3 +129,26 @@ def test_two_scenes_in_one_process_render_as_one_alone(scenes) -> None:
     alone.step(np.array([0, 0, 0, 0, 0, 0, 1.0]))
     np.testing.assert_array_equal(beside, alone.image())
     alone.close()
+
+
+def test_the_wrist_camera_sees_the_block_grow_as_the_hand_descends() -> None:
+    require_robosuite()
+    from mosvla_jax.errors import InvalidInputError
+    from mosvla_jax.sim.robosuite.experts import make_expert
+    from mosvla_jax.sim.robosuite.scenes import Look, TaskScene
+
+    with pytest.raises(InvalidInputError, match="unknown camera 'side'"):
+        TaskScene("lift", 32, "side")
+    scene = TaskScene("lift", 32, "wrist")
+    scene.reset(np.random.default_rng(1), Look(np.ones(3), np.zeros(3)))
+    expert = make_expert("lift")
+
+    def red_pixels() -> int:
+        image = scene.image().astype(int)
+        return int(np.sum((image[..., 0] > 120) & (image[..., 1] < 60)))
+
+    before = red_pixels()
+    while expert.phase == "approach":
+        scene.step(expert.act(scene))
+    assert red_pixels() > 3 * max(before, 1)  # the block fills far more of the view at grasp height
+    scene.close()

@@ -26,7 +26,7 @@ from mosvla_jax.data.world.generate import FINGERPRINT_FILE, VERSION, is_generat
 from mosvla_jax.data.world.scene import Episode
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.sim.robosuite.episodes import run_expert
-from mosvla_jax.sim.robosuite.scenes import TASKS, TaskScene, sample_look
+from mosvla_jax.sim.robosuite.scenes import TASKS, TaskScene, sample_look, scene_camera
 from mosvla_jax.sim.robosuite.settings import is_robosuite_setting
 
 GENERATOR_REVISION = 1  # bump when a code change alters the generated data, so stale settings are rewritten
@@ -111,7 +111,9 @@ def write_setting(name: str, setting: dict, generator: dict, image_size: int, fi
     scenes = {}
     for task_name in generator_config.tasks:
         if (task_name, image_size) not in _SCENES:
-            _SCENES[(task_name, image_size)] = TaskScene(task_name, image_size)
+            _SCENES[(task_name, image_size)] = TaskScene(
+                task_name, image_size, scene_camera(generator_config, task_name)
+            )
         scenes[task_name] = _SCENES[(task_name, image_size)]
     start = time.perf_counter()
     bar = tqdm(disable=True)

@@ -21,7 +21,9 @@ from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.sim.robosuite.conventions import ACTION_DIM, robosuite_action
 from mosvla_jax.sim.robosuite.install import import_robosuite
 
-CAMERA = "frontview"  # robosuite's front camera, moved onto the workspace at every reset
+# the cameras a scene can see through (robosuite's names): "front", robosuite's front camera moved onto the task's
+# workspace at every reset (the paper's), or "wrist", the camera in the Panda's hand, looking down past the fingers
+CAMERAS = {"front": "frontview", "wrist": "robot0_eye_in_hand"}
 CONTROL_FREQ = 20  # robosuite's default control rate (Hz)
 HOLD_GAIN = 1.0  # the robot's own correction of forward/backward drift and orientation, per step
 POSITION_LIMIT, ROTATION_LIMIT = 0.05, 0.5  # OSC_POSE's largest step (m, rad) for an input of 1
@@ -31,7 +33,7 @@ POSITION_LIMIT, ROTATION_LIMIT = 0.05, 0.5  # OSC_POSE's largest step (m, rad) f
 class Task:
     """One task: robosuite environment, instruction, camera aim, horizon.
 
-    env_name: robosuite's environment; instruction: the prompt; look_at / eye: the camera's aim and position
+    env_name: robosuite's environment; instruction: the prompt; look_at / eye: the front camera's aim and position
     (world metres) before the episode's jitter; fovy: its vertical field of view (degrees); wrist_yaw: radians
     added to the Panda's last joint at reset (the door's handle is hooked with the hand turned a quarter);
     max_steps: the closed-loop horizon (actions) and the longest expert episode.
@@ -110,10 +112,15 @@ class TaskScene:
     """One robosuite task, reset per episode; every method is for a single episode at a time.
 
     Args:
-      task_name: a key of TASKS; image_size: side of the square camera image (pixels).
+      task_name: a key of TASKS; image_size: side of the square camera image (pixels); camera: a key of CAMERAS.
+      The episode's camera offset moves the front camera in the world, the wrist camera within the hand.
     """
 
-    def __init__(self, task_name: str, image_size: int) -> None:
+    def __init__(self, task_name: str, image_size: int, camera: str = "front") -> None:
+        if camera not in CAMERAS:
+            raise InvalidInputError(f"unknown camera {camera!r} for {task_name}; choose from {sorted(CAMERAS)}")
+        self.camera = camera
+        self._camera_name = CAMERAS[camera]
         suite = import_robosuite()
         from robosuite.utils.placement_samplers import UniformRandomSampler
 
@@ -149,7 +156,7 @@ class TaskScene:
             has_renderer=False,
             has_offscreen_renderer=True,
             use_camera_obs=True,
-            camera_names=CAMERA,
+            camera_names=self._camera_name,
             camera_heights=self.image_size,
             camera_widths=self.image_size,
             render_collision_mesh=True,
@@ -170,7 +177,8 @@ class TaskScene:
         self.env.sim._render_context_offscreen._set_mujoco_context_and_buffers()
         robot = self.env.robots[0]
         robot.init_qpos = np.asarray(robot.init_qpos, np.float64) + np.eye(7)[6] * self.task.wrist_yaw
-        self._camera = self.env.sim.model.camera_name2id(CAMERA)
+        self._camera = self.env.sim.model.camera_name2id(self._camera_name)
+        self._camera_mount = np.array(self.env.sim.model.cam_pos[self._camera])  # where the wrist camera sits
         self._handle = None
         if self.task.env_name == "Door":
             model = self.env.sim.model
@@ -198,10 +206,13 @@ class TaskScene:
             self.env.sim.data.set_joint_qpos(joint, qpos)
         self.look = look
         model = self.env.sim.model
-        eye = np.asarray(self.task.eye) + look.camera_offset
-        model.cam_pos[self._camera] = eye
-        model.cam_quat[self._camera] = _look_at_quaternion(eye, np.asarray(self.task.look_at) + look.camera_offset)
-        model.cam_fovy[self._camera] = self.task.fovy
+        if self.camera == "front":
+            eye = np.asarray(self.task.eye) + look.camera_offset
+            model.cam_pos[self._camera] = eye
+            model.cam_quat[self._camera] = _look_at_quaternion(eye, np.asarray(self.task.look_at) + look.camera_offset)
+            model.cam_fovy[self._camera] = self.task.fovy
+        else:
+            model.cam_pos[self._camera] = self._camera_mount + look.camera_offset
         self.env.sim.forward()
         self._obs = self.env._get_observations(force_update=True)
 
@@ -217,8 +228,8 @@ class TaskScene:
         self._obs, _, _, _ = self.env.step(action)
 
     def image(self) -> np.ndarray:
-        """The front camera's current frame (S, S, 3) uint8, upright, with the episode's tint."""
-        frame = np.asarray(self._obs[f"{CAMERA}_image"])[::-1].astype(np.float64)
+        """The camera's current frame (S, S, 3) uint8, upright, with the episode's tint."""
+        frame = np.asarray(self._obs[f"{self._camera_name}_image"])[::-1].astype(np.float64)
         return np.clip(np.round(frame * self.look.tint), 0, 255).astype(np.uint8)
 
     def success(self) -> bool:
@@ -248,4 +259,10 @@ class TaskScene:
         self.env.close()
 
 
-__all__ = ["ACTION_DIM", "TASKS", "Look", "Task", "TaskScene", "sample_look", "task"]
+def scene_camera(generator: ConfigDict, task_name: str) -> str:
+    """The camera `config.data.generator.cameras` gives a task (a key of CAMERAS; "front" when it names none)."""
+    cameras = generator.get("cameras", None)
+    return str(cameras.get(task_name, "front")) if cameras is not None else "front"
+
+
+__all__ = ["ACTION_DIM", "CAMERAS", "TASKS", "Look", "Task", "TaskScene", "sample_look", "scene_camera", "task"]
