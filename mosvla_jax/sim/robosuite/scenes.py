@@ -262,7 +262,9 @@ class TaskScene:
 def scene_camera(generator: ConfigDict, task_name: str) -> str:
     """The camera `config.data.generator.cameras` gives a task (a key of CAMERAS; "front" when it names none)."""
     cameras = generator.get("cameras", None)
-    return str(cameras.get(task_name, "front")) if cameras is not None else "front"
+    if not isinstance(cameras, ConfigDict | dict):
+        return "front"
+    return str(cameras.get(task_name, "front"))
 
 
 __all__ = ["ACTION_DIM", "CAMERAS", "TASKS", "Look", "Task", "TaskScene", "sample_look", "scene_camera", "task"]
