@@ -31,8 +31,11 @@ def get_config(method: str = "mos_vla") -> ConfigDict:
     c.data.generator.simulator = "robosuite"  # these datasets come from mosvla_jax.sim.robosuite.generate
     c.data.generator.seed = 4321  # the datasets are a pure function of this seed and the settings
     c.data.generator.tasks = ("lift", "door")  # mosvla_jax/sim/robosuite/scenes.py, TASKS
-    # the camera of each task's frames (scenes.py, CAMERAS): "front" (the paper's) or "wrist" (in the hand)
-    c.data.generator.cameras = ConfigDict(dict(lift="front", door="front"))
+    # the camera of each task's frames (scenes.py, CAMERAS): "front" (the paper's) or "wrist" (in the hand). Lift
+    # through the front camera needs the block within ~1.5 px of the model's 32 px sideways, and one-shot MoS-VLA
+    # lifted in 36% / 22% of the in-span settings' episodes; through the wrist camera the block fills the view as
+    # the hand descends (benchmarks/README.md, "Table 1 in robosuite"). Door's hook works from the front (96-98%).
+    c.data.generator.cameras = ConfigDict(dict(lift="wrist", door="front"))
     c.data.generator.train_episodes = 40  # successful expert episodes per setting in the train split (tasks alternate)
     c.data.generator.val_episodes = 8  # ... and in the val split
     c.data.generator.workers = 2  # settings generated at once, one process each (the data does not depend on it)

@@ -65,7 +65,7 @@ def test_the_datasets_round_trip_through_the_pipeline(robosuite_data, tmp_path) 
     from mosvla_jax.data.rlds import open_builder, read_episodes
     from mosvla_jax.sim.robosuite.episodes import run_expert
     from mosvla_jax.sim.robosuite.generate import episode_rng, generate_robosuite_datasets
-    from mosvla_jax.sim.robosuite.scenes import TaskScene, sample_look
+    from mosvla_jax.sim.robosuite.scenes import TaskScene, sample_look, scene_camera
 
     config = small_robosuite_config("mos_vla", robosuite_data, tmp_path)
     name = "rs_rot090_g10_inv"
@@ -74,7 +74,7 @@ def test_the_datasets_round_trip_through_the_pipeline(robosuite_data, tmp_path) 
     assert len(stored) == generator.train_episodes
     # episode 0 does the first task; the same seed gives the same episode again
     rng = episode_rng(generator, name, "train", 0)
-    scene = TaskScene(generator.tasks[0], config.data.image_size)
+    scene = TaskScene(generator.tasks[0], config.data.image_size, scene_camera(generator, generator.tasks[0]))
     again = run_expert(scene, lab, rng, sample_look(rng, lab, generator), float(generator.execution_noise))
     scene.close()
     np.testing.assert_array_equal(stored[0]["observation"]["image"], again.episode.images)
@@ -87,14 +87,21 @@ def test_the_datasets_round_trip_through_the_pipeline(robosuite_data, tmp_path) 
     assert generate_robosuite_datasets(config.data) == []
 
 
-def test_a_short_training_adapts_from_one_demonstration_and_acts_in_robosuite(robosuite_data, tmp_path) -> None:
-    from mosvla_jax.evaluation.robosuite_closed_loop import robosuite_closed_loop
-    from mosvla_jax.policy import MoSVLAPolicy
+@pytest.fixture(scope="module")
+def small_run(robosuite_data, tmp_path_factory):
+    """A 12-step MoS-VLA run on the small robosuite data: its workdir."""
     from mosvla_jax.training.loop import train
 
-    config = small_robosuite_config("mos_vla", robosuite_data, tmp_path)
-    train(config.copy_and_resolve_references())
-    mos = MoSVLAPolicy.load(tmp_path)
+    workdir = tmp_path_factory.mktemp("robosuite_run")
+    train(small_robosuite_config("mos_vla", robosuite_data, workdir).copy_and_resolve_references())
+    return workdir
+
+
+def test_a_short_training_adapts_from_one_demonstration_and_acts_in_robosuite(small_run) -> None:
+    from mosvla_jax.evaluation.robosuite_closed_loop import robosuite_closed_loop
+    from mosvla_jax.policy import MoSVLAPolicy
+
+    mos = MoSVLAPolicy.load(small_run)
     # the run as its own "baseline" too (alpha = 1): the baseline's path through the loop, without a second training
     rows, recorded, fits = robosuite_closed_loop(mos.config, mos, mos, ["heldout_rot45"])
     methods = (("expert", "none"), ("baseline", "none"), ("mos_vla", "one_shot"))
@@ -152,3 +159,18 @@ def test_the_wrist_camera_sees_the_block_grow_as_the_hand_descends() -> None:
         scene.step(expert.act(scene))
     assert red_pixels() > 3 * max(before, 1)  # the block fills far more of the view at grasp height
     scene.close()
+
+
+def test_the_failure_diagnosis_reports_every_episode(small_run, tmp_path) -> None:
+    from benchmarks import robosuite_failures
+
+    output = tmp_path / "failures.json"
+    result = robosuite_failures.main(
+        ["--workdir", str(small_run), "--setting", "heldout_rot45", "--task", "lift", "--episodes", "2",
+         "--output", str(output)]
+    )  # fmt: skip
+    assert [r["episode"] for r in result["episodes"]] == [0, 1]
+    for record in result["episodes"]:
+        assert 1 <= record["steps"] <= 4  # the small config's horizon
+        assert abs(record["final_sideways_m"]) < 0.3
+        assert record["first_close"] is None or 0 <= record["first_close"]["step"] < record["steps"]
