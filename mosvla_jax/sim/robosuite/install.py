@@ -31,12 +31,12 @@ def import_robosuite() -> ModuleType:
     try:
         # its import logs a banner of missing optional parts (macros file, robosuite_models, mink) through a
         # handler made on the spot; make it on a buffer, then keep only errors on stderr
-        with contextlib.redirect_stderr(io.StringIO()):
+        with contextlib.redirect_stderr(io.StringIO()) as banner:
             import robosuite
     except ImportError as error:  # robosuite itself, or one of its dependencies (mujoco, numba, cv2)
         raise SimulatorNotInstalledError(f"robosuite cannot be imported ({error}); {INSTALL_HINT}") from error
     logger.setLevel(logging.ERROR)
-    for handler in logger.handlers:
-        if isinstance(handler, logging.StreamHandler) and isinstance(handler.stream, io.StringIO):
+    for handler in logger.handlers:  # only the handler robosuite made on the buffer (a test runner has its own)
+        if isinstance(handler, logging.StreamHandler) and handler.stream is banner:
             handler.setStream(sys.stderr)
     return robosuite
