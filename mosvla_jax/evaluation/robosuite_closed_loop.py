@@ -60,7 +60,7 @@ def policy_episode(
     """One closed-loop episode of a trained run: reset `scene` from `rng`, then act with alpha . g(s) until
     `_check_success()` holds or `max_steps` actions. Returns (success, actions taken until success or
     max_steps, frames (each (S, S, 3) uint8) when `record`)."""
-    scene.reset(rng, sample_look(rng, setting, scene_generator(policy.config)))
+    scene.reset(rng, sample_look(rng, setting, policy.config.data.generator))
     frames = [scene.image()] if record else []
     if scene.success():
         return True, 0, frames
@@ -75,11 +75,6 @@ def policy_episode(
         if scene.success():
             return True, step, frames
     return False, max_steps, frames
-
-
-def scene_generator(config: ConfigDict) -> ConfigDict:
-    """The generator section whose look distribution the evaluation scenes draw from."""
-    return config.data.generator
 
 
 def _rollouts(success: list[bool], steps: list[int], frames: list[np.ndarray], max_steps: int, instruction: str):
