@@ -9,6 +9,15 @@ class InvalidInputError(MosVlaError, ValueError):
     """Bad array input: NaN/inf values, wrong shapes, empty masks."""
 
 
+class NonFiniteActionError(InvalidInputError):
+    """A forward gave NaN/inf actions (a robot never receives them). rows: the rows of the batch that did;
+    actions: the batch's actions (B, d_a), whose other rows are finite and may be used."""
+
+    def __init__(self, message: str, rows: list[int] | None = None, actions: object = None):
+        super().__init__(message)
+        self.rows, self.actions = list(rows or []), actions
+
+
 class DataNotFoundError(MosVlaError, FileNotFoundError):
     """A data directory or dataset that should exist does not."""
 

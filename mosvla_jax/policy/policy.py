@@ -29,9 +29,9 @@ from mosvla_jax.data.loading import prompt_encoder
 from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.data.pipeline.statistics import action_statistics, normalize_bounds_q99, unnormalize_bounds_q99
 from mosvla_jax.data.prompts import PromptEncoder
-from mosvla_jax.errors import InvalidInputError, UnknownDatasetError
+from mosvla_jax.errors import InvalidInputError, NonFiniteActionError, UnknownDatasetError
 from mosvla_jax.policy.inputs import check_camera_images, check_demo_actions, check_instruction, check_instructions
-from mosvla_jax.policy.skill import Skill, check_action_statistics, statistics_record
+from mosvla_jax.policy.skill import Skill, check_action_statistics, check_coefficients, statistics_record
 from mosvla_jax.policy.trained_run import TrainedRun, load_trained_run
 from mosvla_jax.skills import combine
 from mosvla_jax.skills.fits import FITS, fit_alpha, unexplained_share
@@ -328,6 +328,9 @@ class MoSVLAPolicy:
             raise InvalidInputError(
                 f"{where} has {len(skill.coefficients)} coefficients; this model has k={self.num_basis}"
             )
+        check_coefficients(skill.coefficients, where)
+        if skill.action_statistics is not None:
+            check_action_statistics(skill.action_statistics, self.action_dim, where)
 
     def _resolve(self, skill: SkillLike) -> Skill:
         if isinstance(skill, Skill):
@@ -393,6 +396,10 @@ class MoSVLAPolicy:
 
         Takes checked images (B, H, W, 3) uint8, B instructions and coefficients (B, k). pad_to: forward in
         batches padded to exactly this size (a rollout whose batch shrinks as episodes end keeps one shape).
+
+        Raises:
+          NonFiniteActionError (naming the rows, and holding the batch's actions) if a row's action is NaN/inf:
+          a robot never receives one.
         """
         pixels = resize_images(np.asarray(images), int(self.config.model.image_size))
         basis = self._forward(pixels, instructions, pad_to)
@@ -400,4 +407,13 @@ class MoSVLAPolicy:
         for row, stats in enumerate(statistics or []):
             if stats is not None:
                 actions[row] = unnormalize_bounds_q99(actions[row], stats, np.asarray(stats["mask"], bool))
+        bad = np.flatnonzero(~np.isfinite(actions).all(axis=1))
+        if len(bad):
+            raise NonFiniteActionError(
+                f"the model's actions for row(s) {bad.tolist()} of {len(actions)} are NaN/inf (its basis outputs "
+                "or the skill's coefficients overflow); not acted. Check the image and the skill, and restore the "
+                "checkpoint again if it persists",
+                rows=bad.tolist(),
+                actions=actions,
+            )
         return actions

@@ -18,6 +18,26 @@ from mosvla_jax.errors import InvalidInputError
 SKILL_FORMAT = "mosvla_jax.skill"
 SKILL_VERSION = 1
 STATISTICS_KEYS = ("q01", "q99", "min", "max", "mask")  # what un-normalising a skill's actions reads
+# The largest |coefficient| a skill may hold. The fits of the shipped runs stay below 1 (largest table entry
+# measured: 0.83, configs/robosuite.py and configs/tiny.py), and a coefficient scales with the ratio of a robot's
+# action units to the training data's, so 1e4 leaves a robot in units 1000x smaller room; far above it a value is
+# not a fit of this model, and it brings alpha . g(s) towards float32's overflow.
+MAX_COEFFICIENT = 1e4
+# The largest |value| of the statistics a skill un-normalises with (robot units: metres, radians, gripper 0-1).
+MAX_STATISTIC = 1e6
+FIELD_TYPES: dict[str, tuple[type, ...]] = {  # what each field of a skill file must be (JSON types)
+    "model_id": (str,),
+    "instruction": (str,),
+    "source": (str,),
+    "fit": (str,),
+    "solver": (str,),
+    "samples": (int,),
+    "relative_residual": (int, float, type(None)),
+    "unexplained": (int, float, type(None)),
+    "forward_s": (int, float),
+    "solve_s": (int, float),
+    "action_statistics": (dict, type(None)),
+}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)  # compare skills by to_json(): a field is an array
@@ -82,16 +102,18 @@ class Skill:
         missing = sorted({"model_id", "coefficients"} - set(record))
         if missing:
             raise InvalidInputError(f"{where} lacks the field(s) {missing}")
-        coefficients = np.asarray(record["coefficients"], np.float64)
-        if coefficients.ndim != 1 or not len(coefficients) or not np.isfinite(coefficients).all():
-            raise InvalidInputError(f"{where}: 'coefficients' must be a non-empty list of finite numbers")
         values = {k: v for k, v in record.items() if k in names}
-        values["coefficients"] = coefficients.astype(np.float32)
+        values["coefficients"] = check_coefficients(record["coefficients"], where)
+        for key, kinds in FIELD_TYPES.items():
+            if key in values and not (isinstance(values[key], kinds) and not isinstance(values[key], bool)):
+                expected = " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
+                raise InvalidInputError(f"{where}: field {key!r} must be {expected}, got {type(values[key]).__name__}")
         for key in ("relative_residual", "unexplained"):
             values[key] = float("nan") if values.get(key) is None else float(values[key])
         statistics = values.get("action_statistics")
         if statistics is not None:
-            check_action_statistics(statistics, len(np.asarray(statistics.get("q01", []))), where)
+            q01 = statistics.get("q01") if isinstance(statistics, dict) else None
+            check_action_statistics(statistics, len(q01) if isinstance(q01, list) else -1, where)
         return cls(**values)
 
     @classmethod
@@ -105,16 +127,50 @@ class Skill:
             record = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise InvalidInputError(f"{str(path)!r} is not a skill file (not JSON: {error})") from None
+        except RecursionError:
+            raise InvalidInputError(f"{str(path)!r} is not a skill file (JSON nested too deeply)") from None
         return cls.from_json(record, repr(str(path)))
 
 
+def check_coefficients(values: Any, where: str = "the skill") -> np.ndarray:
+    """`values` as the (k,) float32 coefficients of a skill. Raises InvalidInputError unless they are a non-empty
+    list of numbers, finite in float32 and within +-MAX_COEFFICIENT."""
+    try:
+        coefficients = np.asarray(values, np.float64)
+    except (TypeError, ValueError, OverflowError, RecursionError):
+        raise InvalidInputError(f"{where}: 'coefficients' must be a non-empty list of numbers") from None
+    if coefficients.ndim != 1 or not len(coefficients) or not np.isfinite(coefficients).all():
+        raise InvalidInputError(f"{where}: 'coefficients' must be a non-empty list of finite numbers")
+    with np.errstate(over="ignore"):
+        if not np.isfinite(coefficients.astype(np.float32)).all():
+            raise InvalidInputError(f"{where}: 'coefficients' must be finite numbers in float32 (|c| < 3.4e38)")
+    if np.abs(coefficients).max() > MAX_COEFFICIENT:
+        raise InvalidInputError(
+            f"{where}: a coefficient of {np.abs(coefficients).max():.3g} is beyond +-{MAX_COEFFICIENT:g}, which "
+            "no fit of a model gives; adapt again from the demonstration"
+        )
+    return coefficients.astype(np.float32)
+
+
 def check_action_statistics(statistics: Any, action_dim: int, where: str = "action_statistics") -> None:
-    """Raise InvalidInputError unless `statistics` has every STATISTICS_KEYS entry, each of `action_dim` values."""
+    """Raise InvalidInputError unless `statistics` has every STATISTICS_KEYS entry, each of `action_dim` values,
+    finite numbers within +-MAX_STATISTIC (the mask: booleans)."""
     if not isinstance(statistics, dict):
         raise InvalidInputError(f"{where}: action_statistics must be a dict of {STATISTICS_KEYS}")
     for key in STATISTICS_KEYS:
-        if key not in statistics or np.shape(statistics[key]) != (action_dim,):
+        try:
+            values = np.asarray(statistics.get(key), bool if key == "mask" else np.float64)
+        except (TypeError, ValueError, OverflowError, RecursionError):
+            values = np.zeros(0)
+        if key not in statistics or values.shape != (action_dim,):
             raise InvalidInputError(f"{where}: action_statistics[{key!r}] must hold {action_dim} values")
+        if key == "mask":
+            if not all(isinstance(v, bool | np.bool_) for v in statistics[key]):
+                raise InvalidInputError(f"{where}: action_statistics['mask'] must hold booleans")
+        elif not (np.isfinite(values).all() and np.abs(values).max() <= MAX_STATISTIC):
+            raise InvalidInputError(
+                f"{where}: action_statistics[{key!r}] must be finite numbers within +-{MAX_STATISTIC:g}"
+            )
 
 
 def statistics_record(statistics: dict[str, Any]) -> dict[str, list]:

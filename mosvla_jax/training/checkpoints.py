@@ -1,4 +1,10 @@
-"""orbax checkpoints of a run: model + optimizer state, coefficient table, step and the run's metadata."""
+"""orbax checkpoints of a run: model + optimizer state, coefficient table, step and the run's metadata.
+
+Every checkpoint a run writes is sealed once its save has finished: its arrays are checked finite before the save
+and a digest of all its files (`mosvla_jax.file_digest`) is written into its folder after it. A restore checks the
+digest before it reads anything and the values after, so a flipped byte or a NaN never restores silently; and
+retention is done here, never deleting the newest sealed checkpoint before a newer one is sealed.
+"""
 
 from __future__ import annotations
 
@@ -15,11 +21,13 @@ from pathlib import Path
 from typing import Any
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 from flax import nnx
 from ml_collections import ConfigDict
 
+from mosvla_jax import file_digest
 from mosvla_jax.errors import CheckpointError, CheckpointNotFoundError, InvalidInputError
 
 DAMAGED_DIR = "damaged_checkpoints"  # where a training run moves the checkpoints that fail to restore
@@ -33,25 +41,37 @@ def checkpoint_dir(workdir: str | Path) -> Path:
 def make_manager(
     workdir: str | Path, train_config: ConfigDict, *, create: bool = True, asynchronous: bool = True
 ) -> ocp.CheckpointManager:
-    """CheckpointManager keeping the last `train_config.keep_checkpoints` checkpoints and every
-    `train_config.keep_every`-th step (0: none); asynchronous saves unless `asynchronous=False`.
-    `create=False` for readers.
+    """The orbax CheckpointManager of `workdir`'s checkpoints, which deletes none (retention is
+    `apply_retention`'s, after each seal); asynchronous saves unless `asynchronous=False`. `create=False` for
+    readers.
 
     Raises:
-      InvalidInputError if keep_checkpoints < 1 (orbax would then delete every checkpoint, a resumed run's too).
+      InvalidInputError if keep_checkpoints < 1 (retention would then delete every checkpoint, a resumed run's too).
     """
     if int(train_config.keep_checkpoints) < 1:
         raise InvalidInputError(
             f"config.train.keep_checkpoints={train_config.keep_checkpoints} would delete every "
             "checkpoint; keep at least 1"
         )
-    options = ocp.CheckpointManagerOptions(
-        max_to_keep=train_config.keep_checkpoints,
-        create=create,
-        keep_period=train_config.keep_every or None,
-        enable_async_checkpointing=asynchronous,
-    )
+    options = ocp.CheckpointManagerOptions(max_to_keep=None, create=create, enable_async_checkpointing=asynchronous)
     return ocp.CheckpointManager(checkpoint_dir(workdir), options=options)
+
+
+def all_finite(tree: Any) -> bool:
+    """Whether every floating-point leaf of `tree` (numpy or jax arrays, sharded or not) is free of NaN and inf
+    (host leaves checked with numpy, device leaves in one jitted reduction; integer leaves are finite)."""
+    leaves = [x if hasattr(x, "dtype") else np.asarray(x) for x in jax.tree.leaves(tree)]
+    leaves = [x for x in leaves if jnp.issubdtype(x.dtype, jnp.inexact)]
+    host = [x for x in leaves if not isinstance(x, jax.Array)]
+    device = [x for x in leaves if isinstance(x, jax.Array)]
+    if not all(np.isfinite(x).all() for x in host):
+        return False
+    return not device or bool(_device_all_finite(device))
+
+
+@jax.jit
+def _device_all_finite(leaves: list[jax.Array]) -> jax.Array:
+    return jnp.all(jnp.stack([jnp.isfinite(x).all() for x in leaves]))
 
 
 def save(
@@ -120,10 +140,20 @@ def restore(
 
 
 def restore_with_calibration_state(
-    manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State
+    manager: ocp.CheckpointManager, step: int, abstract_state: nnx.State, *, check_digest: bool = True
 ) -> tuple[nnx.State, np.ndarray, dict[str, Any], dict[str, np.ndarray]]:
     """`restore` (see there for the shardings), and the calibrator's arrays that `save` was given as
-    calibration_state ({} if none)."""
+    calibration_state ({} if none).
+
+    The checkpoint's files are checked against its digest before they are read, and the restored arrays after;
+    a checkpoint without a digest (written before digests, or by a run stopped between its save and its seal) is
+    restored with a warning that its bytes are unchecked. `check_digest=False`: the caller has just checked it.
+
+    Raises:
+      CheckpointError if a file differs from its digest or a restored array is not finite.
+    """
+    if check_digest:
+        verify(Path(manager.directory) / str(step), step)
     local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
     abstract_state = jax.tree.map(
         lambda x: (
@@ -140,7 +170,124 @@ def restore_with_calibration_state(
         ),
     )
     arrays = {key: np.asarray(value) for key, value in restored["coefficients"].items()}
+    if not all_finite(arrays):
+        raise CheckpointError(f"checkpoint step {step}: its coefficient table or calibration arrays hold NaN/inf")
+    if not all_finite(restored["state"]):
+        raise CheckpointError(f"checkpoint step {step}: its parameters or optimizer state hold NaN/inf")
     return restored["state"], arrays.pop("table"), restored["meta"], arrays
+
+
+def verify(folder: str | Path, step: int) -> None:
+    """Check checkpoint `step`'s folder against its digest (see `restore_with_calibration_state`).
+
+    Raises:
+      CheckpointError naming the file that differs.
+    """
+    try:
+        facts = file_digest.verify_digest(folder)
+    except FileNotFoundError:
+        print(
+            f"warning: checkpoint step {step} in {str(Path(folder).parent)!r} has no digest (written before "
+            "digests, or its run stopped before sealing it); its files are not verified",
+            file=sys.stderr,
+        )
+        return
+    except (file_digest.DigestMismatchError, OSError) as error:
+        raise CheckpointError(f"checkpoint step {step} is damaged: {error}") from None
+    if facts.get("finite") is not True:
+        raise CheckpointError(f"checkpoint step {step} was sealed without finite arrays")
+
+
+def is_sealed(workdir: str | Path, step: int) -> bool:
+    """Whether checkpoint `step` of `workdir` has its digest (see `CheckpointWriter`)."""
+    return file_digest.has_digest(checkpoint_dir(workdir) / str(step))
+
+
+def newest_sealed_step(workdir: str | Path) -> int | None:
+    """The newest checkpoint step of `workdir` that has its digest, or None."""
+    return next((step for step in checkpoint_steps(workdir) if is_sealed(workdir, step)), None)
+
+
+def apply_retention(workdir: str | Path, keep_checkpoints: int, keep_every: int) -> list[int]:
+    """Delete the checkpoints of `workdir` that retention does not keep: it keeps the `keep_checkpoints` newest
+    steps, every step divisible by `keep_every` (0: none) and, whatever their count, the newest sealed step.
+    Returns the deleted steps."""
+    steps = checkpoint_steps(workdir)
+    keep = set(steps[: max(1, int(keep_checkpoints))])
+    if keep_every:
+        keep |= {step for step in steps if step % int(keep_every) == 0}
+    sealed = newest_sealed_step(workdir)
+    if sealed is not None:
+        keep.add(sealed)
+    deleted = [step for step in steps if step not in keep]
+    for step in deleted:
+        shutil.rmtree(checkpoint_dir(workdir) / str(step), ignore_errors=True)
+    return deleted
+
+
+class CheckpointWriter:
+    """The checkpoints a training run writes: saves (asynchronous unless told otherwise), each sealed with its
+    digest once it has finished, then retention (`apply_retention` with the run's keep_checkpoints and
+    keep_every). Only process 0 seals and deletes; every process saves its shards."""
+
+    def __init__(self, workdir: str | Path, train_config: ConfigDict, *, asynchronous: bool = True):
+        self.workdir, self.train_config = Path(workdir), train_config
+        self.manager = make_manager(workdir, train_config, asynchronous=asynchronous)
+        self.unsealed: list[int] = []
+
+    def save(
+        self,
+        step: int,
+        state: nnx.State,
+        coefficients: np.ndarray,
+        meta: dict[str, Any],
+        calibration_state: dict[str, np.ndarray] | None = None,
+    ) -> None:
+        """Start saving checkpoint `step` (see `save`).
+
+        Raises:
+          CheckpointError if an array is not finite (nothing is written) or the save cannot start.
+        """
+        if not (all_finite(state) and all_finite(coefficients) and all_finite(calibration_state or {})):
+            raise CheckpointError(
+                f"the state at step {step} holds NaN/inf; not saved. The last sealed checkpoint is step "
+                f"{newest_sealed_step(self.workdir)} in {str(checkpoint_dir(self.workdir))!r}"
+            )
+        save(self.manager, step, state, coefficients, meta, calibration_state)
+        self.unsealed.append(step)
+
+    def poll(self) -> bool:
+        """Raise CheckpointError at once if an asynchronous save failed; once none is in flight, seal what
+        finished. Returns True when nothing is left to seal (call it every step while it returns False)."""
+        if not raise_if_save_failed(self.manager, self.workdir):
+            return False
+        self._seal()
+        return True
+
+    def finish(self) -> None:
+        """Wait for the pending saves, then seal them; raise CheckpointError (one line) if one failed."""
+        finish_saves(self.manager, self.workdir)
+        self._seal()
+
+    def newest_sealed(self) -> int | None:
+        """The newest sealed checkpoint step of the run (None if none)."""
+        return newest_sealed_step(self.workdir)
+
+    def close(self) -> None:
+        """Close the orbax manager (pending saves are waited for, not sealed: call `finish` first)."""
+        self.manager.close()
+
+    def _seal(self) -> None:
+        if jax.process_index() == 0:
+            for step in self.unsealed:
+                folder = checkpoint_dir(self.workdir) / str(step)
+                if folder.is_dir():
+                    file_digest.write_digest(folder, {"finite": True, "step": step})
+            if self.unsealed:
+                apply_retention(
+                    self.workdir, int(self.train_config.keep_checkpoints), int(self.train_config.keep_every or 0)
+                )
+        self.unsealed = []
 
 
 @dataclasses.dataclass
@@ -201,6 +348,12 @@ def restore_newest_intact(
     checked = False
     for step in steps:
         try:
+            verify(checkpoint_dir(workdir) / str(step), step)
+        except CheckpointError as error:
+            skipped[step] = str(error)
+            on_skip(step, skipped[step])
+            continue
+        try:
             meta = read_meta(workdir, step)
         except (OSError, ValueError) as error:
             skipped[step] = f"unreadable metadata, {_reason(error)}"
@@ -213,7 +366,7 @@ def restore_newest_intact(
             with _native_stderr_held() as held:
                 try:
                     state, coefficients, meta, calibration_state = restore_with_calibration_state(
-                        manager, step, abstract_state
+                        manager, step, abstract_state, check_digest=False
                     )
                 except Exception:
                     held.discard()

@@ -13,7 +13,7 @@ from ml_collections import ConfigDict
 from tqdm import tqdm
 
 from mosvla_jax.data.tf_setup import tf
-from mosvla_jax.errors import InvalidInputError
+from mosvla_jax.errors import InvalidInputError, TrainingDivergedError
 from mosvla_jax.training import checkpoints, distributed
 from mosvla_jax.training.calibrators import CoefficientTable, make_calibrator
 from mosvla_jax.training.config_changes import check_resume_config
@@ -101,7 +101,7 @@ def _train_in_workdir(
             f"and config.train.steps={config.train.steps}; nothing to train"
         )
         return _summary(workdir, restored.step, {}, restored.step, 0.0, start_time, already_complete=True)
-    manager = checkpoints.make_manager(workdir, config.train)
+    saver = checkpoints.CheckpointWriter(workdir, config.train)
     restored_step = restored.step if restored is not None else None
     if restored is not None:  # no initialisation: the checkpoint filled the arrays
         train_state, step = TrainState(abstract.graphdef, restored.state), restored.step
@@ -148,9 +148,12 @@ def _train_in_workdir(
     writer = tf.summary.create_file_writer(str(workdir / "tensorboard")) if lead else tf.summary.create_noop_writer()
 
     def last_good_checkpoint(step: int) -> str:  # the guard calls it before it stops the run
-        checkpoints.finish_saves(manager, workdir)
+        saver.finish()
         where = checkpoints.checkpoint_dir(workdir)
-        return f"The last good checkpoint is intact in {where} (step {manager.latest_step()})"
+        sealed = saver.newest_sealed()
+        if sealed is None:
+            return f"No checkpoint in {where} is sealed (verified)"
+        return f"The last sealed (verified) checkpoint is step {sealed} in {where}"
 
     guard = DivergenceGuard(config.train.max_bad_steps_in_a_row, last_good_checkpoint)
     interval = IntervalMetrics(config.train.batch_size, start_time)
@@ -196,16 +199,20 @@ def _train_in_workdir(
                 table.final_refit(train_state.state, step)  # the saved table then fits the saved parameters
                 coefficients = table.values
             if step % config.train.checkpoint_every == 0 or step == config.train.steps:
+                if guard.every_step_bad:
+                    raise TrainingDivergedError(
+                        f"every one of the {guard.observed} steps run since step {step - guard.observed} had a "
+                        f"NaN/inf loss or gradient; nothing saved. {last_good_checkpoint(step)}; check the data "
+                        "and the checkpoint the run resumed from"
+                    )
                 calibration_state = table.state() if table is not None else {}
-                checkpoints.save(
-                    manager, step, train_state.state, coefficients, {**meta, "step": step}, calibration_state
-                )
+                saver.save(step, train_state.state, coefficients, {**meta, "step": step}, calibration_state)
                 save_pending = True
             if save_pending:  # only while a save is in flight: the step loop stays free of checkpoint work
-                save_pending = not checkpoints.raise_if_save_failed(manager, workdir)
+                save_pending = not saver.poll()
     finally:
         bar.close()
-    checkpoints.finish_saves(manager, workdir)
+    saver.finish()
     writer.flush()
     return _summary(
         workdir, step, logged, restored_step, interval.calibration_total, start_time, time.time() - loop_start

@@ -20,13 +20,20 @@ class DivergenceGuard:
 
     def __init__(self, max_in_a_row: int, on_stop: Callable[[int], str]):
         self.max_in_a_row, self.on_stop = int(max_in_a_row), on_stop
-        self.in_a_row, self.total = 0, 0
+        self.in_a_row, self.total, self.observed = 0, 0, 0
+
+    @property
+    def every_step_bad(self) -> bool:
+        """True when this process has run steps and the train step skipped every one of them (a run, e.g. one
+        resumed from a damaged state, that has learned nothing must not save)."""
+        return self.max_in_a_row > 0 and self.observed > 0 and self.in_a_row == self.observed
 
     def observe(self, metrics: dict, step: int) -> None:
         """Record the step's "skipped" flag; raises TrainingDivergedError after too many in a row."""
         if self.max_in_a_row <= 0:
             return
         skipped = bool(metrics["skipped"])
+        self.observed += 1
         self.in_a_row = self.in_a_row + 1 if skipped else 0
         self.total += int(skipped)
         if self.in_a_row > self.max_in_a_row:

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from mosvla_jax.errors import WorkdirLockedError
+from mosvla_jax.policy import MoSVLAPolicy
 from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.config_changes import config_differences
@@ -180,18 +181,31 @@ def test_a_lock_left_by_a_killed_process_is_taken_over(tmp_path):
     assert WorkdirLock(tmp_path).acquire().previous_holder is None
 
 
-def _damage(workdir: Path, step: int) -> None:
-    shutil.rmtree(checkpoints.checkpoint_dir(workdir) / str(step) / "state" / "ocdbt.process_0")
+def _damage(workdir: Path, step: int, how: str = "removed") -> None:
+    """Remove the state's array folder of checkpoint `step`, or flip 16 bytes in the middle of its largest array
+    file (which orbax alone restores without an error, as other numbers)."""
+    arrays = checkpoints.checkpoint_dir(workdir) / str(step) / "state" / "ocdbt.process_0"
+    if how == "removed":
+        shutil.rmtree(arrays)
+        return
+    largest = max((arrays / "d").iterdir(), key=lambda p: p.stat().st_size)
+    data = bytearray(largest.read_bytes())
+    for i in range(len(data) // 2, len(data) // 2 + 16):
+        data[i] ^= 0xFF
+    largest.write_bytes(bytes(data))
 
 
-def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tmp_path, capsys):
+@pytest.mark.parametrize("how", ["removed", "flipped"])
+def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tmp_path, capsys, how):
     run = _copy(finished_run, tmp_path)
-    _damage(run, STEPS)
-    restored = load_trained_run(run)
+    _damage(run, STEPS, how)
+    restored = MoSVLAPolicy.load(run).run
     assert restored.step == STEPS // 2
     warning = capsys.readouterr().err
     assert f"checkpoint step {STEPS} in" in warning
     assert "does not restore" in warning
+    if how == "flipped":
+        assert "changed after it was written" in warning
     manager = checkpoints.make_manager(run, restored.config.train, create=False)
     from mosvla_jax.training.state import abstract_train_state
 
@@ -199,9 +213,10 @@ def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tm
     np.testing.assert_array_equal(restored.coefficients, table)
 
 
-def test_resume_skips_a_damaged_checkpoint_and_ends_like_the_uninterrupted_run(finished_run, data_dir, tmp_path):
+@pytest.mark.parametrize("how", ["removed", "flipped"])
+def test_resume_skips_a_damaged_checkpoint_and_ends_like_the_uninterrupted_run(finished_run, data_dir, tmp_path, how):
     run = _copy(finished_run, tmp_path)
-    _damage(run, STEPS)
+    _damage(run, STEPS, how)
     result = train_cli(data_dir, run)
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"checkpoint step {STEPS}" in result.stderr
