@@ -33,6 +33,12 @@ def main() -> None:
         "--warm_up", type=int, nargs=2, metavar=("H", "W"), default=None, help="compile every batch size first"
     )
     parser.add_argument("--max_message_mb", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20)
+    parser.add_argument(
+        "--max_image_side", type=int, default=None, help="largest camera image side (default: 16x the model's)"
+    )
+    parser.add_argument(
+        "--max_image_pixels", type=int, default=None, help="largest camera image (default: 64x the model's pixels)"
+    )
     args = parser.parse_args()
     from mosvla_jax.cli import run_main
     from mosvla_jax.policy import MoSVLAPolicy
@@ -56,6 +62,8 @@ def main() -> None:
             skills_dir,
             token=os.environ.get("MOSVLA_SERVE_TOKEN") or None,
             max_message_bytes=int(args.max_message_mb * 2**20),
+            max_image_side=args.max_image_side,
+            max_image_pixels=args.max_image_pixels,
             max_batch=args.max_batch,
             max_wait_ms=args.max_wait_ms,
             batching=not args.no_batching,

@@ -133,24 +133,55 @@ class ActBatcher:
                 await self._forward(group)
 
     async def _forward(self, group: list[_Pending]) -> None:
-        images = np.stack([p.image for p in group])
+        """One forward of `group`; never raises. An error reaches only this group's requests: a group of one gets
+        it; a larger one acts on each row alone (one bad row must not fail the others), but where the error
+        holds the batch's actions and names its bad rows (the policy's NonFiniteActionError: `rows`, `actions`)
+        the other rows get their actions at once and only the bad rows are run again, alone."""
         loop = asyncio.get_running_loop()
         try:
+            images = np.stack([p.image for p in group])
             actions = await loop.run_in_executor(
                 None, self._act, images, [p.instruction for p in group], [p.skill for p in group]
             )
+            actions = np.asarray(actions, np.float32)
+            if actions.ndim != 2 or len(actions) != len(group):
+                raise RuntimeError(f"act returned actions of shape {actions.shape} for {len(group)} requests")
         except Exception as error:
-            if len(group) > 1:  # one bad row must not fail the others: act on each alone
-                for pending in group:
-                    await self._forward([pending])
+            if len(group) == 1:
+                _settle(group[0], error=error)
                 return
-            _settle(group[0], error=error)
+            good = _good_rows(error, len(group))
+            if good:
+                self._count(group, len(good))
+            for row, pending in enumerate(group):
+                if row in good:
+                    _settle(pending, result=good[row])
+                else:
+                    await self._forward([pending])
             return
-        self.stats.batches += 1
-        self.stats.rows += len(group)
-        self.stats.largest = max(self.stats.largest, len(group))
+        self._count(group, len(group))
         for pending, action in zip(group, actions, strict=True):
-            _settle(pending, result=np.asarray(action, np.float32))
+            _settle(pending, result=action)
+
+    def _count(self, group: list[_Pending], served: int) -> None:
+        self.stats.batches += 1
+        self.stats.rows += served
+        self.stats.largest = max(self.stats.largest, len(group))
+
+
+def _good_rows(error: Exception, rows: int) -> dict[int, np.ndarray]:
+    """{row: its action} for the rows of a failed batch of `rows` whose finite actions `error` holds and does not
+    name as bad: an error with `rows` and `actions` (rows, d_a), as NonFiniteActionError; none for any other."""
+    bad, actions = getattr(error, "rows", None), getattr(error, "actions", None)
+    if not isinstance(bad, list | tuple) or not all(isinstance(b, int) for b in bad):
+        return {}
+    if not isinstance(actions, np.ndarray) or actions.ndim != 2 or len(actions) != rows:
+        return {}
+    return {
+        row: actions[row].astype(np.float32)
+        for row in range(rows)
+        if row not in bad and bool(np.isfinite(actions[row]).all())
+    }
 
 
 def _by_image_shape(batch: list[_Pending]) -> list[list[_Pending]]:

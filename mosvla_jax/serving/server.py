@@ -5,8 +5,15 @@
 Verbs (serving/protocol.py): "hello" (metadata), "health", "adapt" (one demonstration -> a skill id and its
 diagnostics; the skill is written to disk and survives a restart) and "act" (one image, instruction and skill
 id or training dataset name -> an action in the robot's units; concurrent requests share a forward). GET
-/healthz answers 200 "ok" for process managers. Every request is answered on its own: a malformed one gets an
-error reply, and neither it nor a slow or vanished client holds up the others.
+/healthz answers 200 "ok" for process managers (no Server header: nothing about versions). Every request is
+answered on its own: a malformed one gets an error reply, and neither it nor a slow or vanished client holds up
+the others.
+
+A request is read in this order (`answer`): its size; its top-level map walked without decoding (protocol.peek);
+the token, compared as UTF-8 bytes; the camera images' declared shape against the limit the model's resolution
+gives (protocol.ImageLimit); only then is anything decoded and are the fields checked. So neither a stranger nor
+an oversized image costs the server more than walking the message's top level. Refused requests are logged at
+debug level, one line each; an unexpected error is logged at most once every UNEXPECTED_LOG_INTERVAL_S.
 """
 
 from __future__ import annotations
@@ -16,6 +23,7 @@ import contextlib
 import hmac
 import logging
 import threading
+import time
 from http import HTTPStatus
 from pathlib import Path
 from typing import Any
@@ -32,10 +40,12 @@ from mosvla_jax.policy.policy import bucket
 from mosvla_jax.serving.batcher import ActBatcher
 from mosvla_jax.serving.protocol import (
     DEFAULT_MAX_MESSAGE_BYTES,
+    Envelope,
+    ImageLimit,
     Request,
-    decode,
     error_reply,
     parse_request,
+    peek,
     reply,
 )
 from mosvla_jax.serving.servable import ServablePolicy
@@ -43,13 +53,17 @@ from mosvla_jax.serving.skill_store import SkillStore
 
 log = logging.getLogger(__name__)
 HEALTH_PATH = "/healthz"
+UNEXPECTED_LOG_INTERVAL_S = 10.0  # at most one log record (with its traceback) per this many seconds
+IMAGE_FIELDS = {"act": ("image", 3), "adapt": ("images", 4)}  # each verb's camera images and their dims
 
 
 class PolicyServer:
     """Serves `policy` (a MoSVLAPolicy, or a converted OpenVLA as a ServedOpenVLA) with the skills in `skills_dir`.
 
-    token: when set, every request must carry it ("token"); max_message_bytes: the largest message decoded
-    (websockets closes the connection, code 1009, on a message over twice that); max_batch / max_wait_ms:
+    token: when set, every request must carry it ("token"; any text, compared as UTF-8 bytes); max_message_bytes:
+    the largest message decoded (websockets closes the connection, code 1009, on a message over twice that);
+    max_image_side / max_image_pixels: the largest camera image taken (default: ImageLimit.for_model of the
+    policy's image_size, 16x its side and 64x its pixels; hello reports them); max_batch / max_wait_ms:
     act batching (`batching=False`: one forward per request); max_in_flight: requests of one connection being
     answered at once (beyond it the server stops reading that connection, so a client that sends without reading
     its replies is held back by TCP and costs the others nothing).
@@ -62,13 +76,18 @@ class PolicyServer:
         *,
         token: str | None = None,
         max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_image_side: int | None = None,
+        max_image_pixels: int | None = None,
         max_batch: int = 32,
         max_wait_ms: float = 5.0,
         batching: bool = True,
         max_in_flight: int = 8,
     ):
         self.policy, self.token, self.max_message_bytes = policy, token, max_message_bytes
+        self._token = None if token is None else _token_bytes(token)
+        self.image_limit = ImageLimit.for_model(int(policy.image_size), max_image_side, max_image_pixels)
         self.max_in_flight = max_in_flight
+        self._unexpected_logged_at, self._unexpected_unlogged = -float("inf"), 0
         self.skills = SkillStore(policy, skills_dir)
         max_batch = min(max_batch, policy.forward_batch)  # a batch is one forward
         self.batcher = ActBatcher(policy.act, max_batch, max_wait_ms / 1000.0, batching)
@@ -94,12 +113,35 @@ class PolicyServer:
             "datasets": list(self.policy.datasets),
             "normalizes": bool(self.policy.normalizes),
             "max_message_bytes": self.max_message_bytes,
+            "max_image_side": self.image_limit.max_side,
+            "max_image_pixels": self.image_limit.max_pixels,
             "batching": self.batcher.max_batch > 1,
         }
 
-    async def _dispatch(self, request: Request, client: Any = None) -> dict[str, Any]:
-        if self.token is not None and not hmac.compare_digest(str(request.token or ""), self.token):
+    def authorise(self, envelope: Envelope) -> None:
+        """Raise InvalidInputError ("unauthorised") unless the server has no token or the message's "token" is
+        text whose UTF-8 bytes equal the server's (hmac.compare_digest). A token that is absent, not text, too
+        long or not decodable is refused the same way; nothing else of the message is decoded."""
+        if self._token is None:
+            return
+        try:
+            token = envelope.field("token")
+        except InvalidInputError:
+            token = None
+        if not isinstance(token, str) or not hmac.compare_digest(token.encode("utf-8", "surrogatepass"), self._token):
             raise InvalidInputError("unauthorised: the request's token does not match the server's")
+
+    def check_images(self, envelope: Envelope) -> None:
+        """Raise InvalidInputError when the verb's camera images (act: "image", adapt: "images") declare a shape
+        beyond `image_limit`, read from the array header alone: before any of them is decoded or resized."""
+        try:
+            verb = envelope.field("verb")
+        except InvalidInputError:
+            return  # parse_request names the bad verb
+        if isinstance(verb, str) and verb in IMAGE_FIELDS:
+            self.image_limit.check(envelope, *IMAGE_FIELDS[verb])
+
+    async def _dispatch(self, request: Request, client: Any = None) -> dict[str, Any]:
         fields = request.fields
         if request.verb == "hello":
             return self.hello()
@@ -132,18 +174,36 @@ class PolicyServer:
 
     async def answer(self, message: Any, client: Any = None) -> bytes:
         """The reply to one message from `client` (any key of the connection; never raises: problems become an
-        error reply)."""
+        error reply). Checks, in order: size and map (peek), id, token, camera image sizes; then decodes."""
         request_id = None
         try:
-            decoded = decode(message, self.max_message_bytes)
-            request_id = decoded.get("id")
-            request = parse_request(decoded)
+            envelope = peek(message, self.max_message_bytes)
+            with contextlib.suppress(InvalidInputError):  # an id that does not decode (or is huge) is not echoed
+                request_id = envelope.field("id")
+            self.authorise(envelope)
+            self.check_images(envelope)
+            request = parse_request(envelope.decode())
             return reply(request_id, **await self._dispatch(request, client))
-        except InvalidInputError as error:
+        except InvalidInputError as error:  # the client's to fix: its reply says what; one short line here
+            log.debug("refused a request: %.200s", error)
             return error_reply(str(error), request_id)
-        except Exception as error:  # a bug must cost one reply, not the server
-            log.exception("request failed")
+        except Exception as error:  # a bug must cost one reply, not the server (nor its log)
+            self._log_unexpected(error)
             return error_reply(f"internal error: {type(error).__name__}: {error}", request_id)
+
+    def _log_unexpected(self, error: Exception) -> None:
+        now = time.monotonic()
+        if now - self._unexpected_logged_at < UNEXPECTED_LOG_INTERVAL_S:
+            self._unexpected_unlogged += 1
+            return
+        unlogged, self._unexpected_logged_at, self._unexpected_unlogged = self._unexpected_unlogged, now, 0
+        log.error(
+            "a request failed unexpectedly: %s: %.300s (%d more since the last record)",
+            type(error).__name__,
+            error,
+            unlogged,
+            exc_info=error,
+        )
 
     async def _connection(self, connection: ServerConnection) -> None:
         tasks: set[asyncio.Task] = set()
@@ -182,12 +242,22 @@ class PolicyServer:
             port,
             max_size=2 * self.max_message_bytes,
             process_request=self._health,
+            server_header=None,  # no "Server: Python/x websockets/y": versions are no one's business
             compression=None,  # arrays do not compress, and deflate would cost every act its latency
         )
 
     async def close(self) -> None:
         """Stop batching (the websockets server is closed by its owner)."""
         await self.batcher.close()
+
+
+def _token_bytes(token: str) -> bytes:
+    if not isinstance(token, str):
+        raise InvalidInputError(f"the server's token must be text, got {type(token).__name__}")
+    try:
+        return token.encode("utf-8")
+    except UnicodeEncodeError:  # e.g. an environment variable of bytes that are not UTF-8
+        raise InvalidInputError("the server's token (MOSVLA_SERVE_TOKEN) must be valid UTF-8 text") from None
 
 
 class ServerThread:

@@ -28,7 +28,8 @@ def skill_id(skill: Skill) -> str:
 
 
 class SkillStore:
-    """Skills of one model kept in a folder. Skill files of another model there are left alone (logged)."""
+    """Skills of one model kept in a folder. A file there that is not a skill of this model (another model's,
+    a damaged one, one that cannot be read) is left alone and not served: one warning line names it."""
 
     def __init__(self, policy: ServablePolicy, directory: str | Path):
         """Open (or create) `directory` and read every skill of `policy`'s model in it."""
@@ -38,8 +39,9 @@ class SkillStore:
         for path in sorted(self.directory.glob("*.json")):
             try:
                 skill = policy.load_skill(path)
-            except InvalidInputError as error:
-                log.warning("not serving %s: %s", path.name, error)
+            except Exception as error:  # whatever is wrong with one file, the others are served
+                reason = error if isinstance(error, InvalidInputError) else f"{type(error).__name__}: {error}"
+                log.warning("not serving skill file %s: %s", path.name, " ".join(str(reason).split())[:300])
                 continue
             self._skills[path.stem] = skill
 

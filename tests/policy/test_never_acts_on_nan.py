@@ -47,7 +47,7 @@ def test_a_bad_skill_file_is_one_clear_error(policy, skill_record, tmp_path, cha
     record = json.loads(json.dumps(skill_record))
     for key, value in change.items():
         if key == "coefficients" and isinstance(value, float):
-            record[key] = [value] + record[key][1:]
+            record[key] = [value, *record[key][1:]]
         else:
             record[key] = value
     path = tmp_path / "skill.json"

@@ -1,4 +1,5 @@
-"""The serving tests' policy: the tests' short MoS-VLA run, and the training frames of one held-out lab."""
+"""The serving tests' policy: the tests' short MoS-VLA run, the training frames of one held-out lab, and a server
+of that policy on loopback."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import pytest
 
 from mosvla_jax import MoSVLAPolicy
 from mosvla_jax.data.loading import load_split
+from mosvla_jax.serving.server import PolicyServer, ServerThread
 
 LAB = "heldout_rot45"
 
@@ -18,3 +20,11 @@ def policy(trained_runs) -> MoSVLAPolicy:
 @pytest.fixture(scope="module")
 def frames(policy):
     return load_split(policy.config, [LAB], "train")[0]
+
+
+@pytest.fixture
+def served(policy, tmp_path):
+    """A PolicyServer of `policy` (skills in tmp_path / "skills", no token) listening on a free loopback port."""
+    running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=5.0))
+    yield running
+    running.stop()

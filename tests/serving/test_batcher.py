@@ -1,5 +1,6 @@
 """The act batcher on its own, with a stand-in forward (so timings are the batcher's): robots in step share a
-forward, a robot out of phase neither waits for the others nor holds them up, a new robot is waited for."""
+forward, a robot out of phase neither waits for the others nor holds them up, a new robot is waited for, and an
+error in a batched forward reaches only the requests it concerns."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import time
 
 import numpy as np
 
+from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.serving.batcher import ActBatcher
 
 WINDOW_S = 0.2  # long against the loop's own latency, so waiting or not is unmistakable
@@ -80,3 +82,59 @@ def test_a_robot_without_a_period_yet_is_waited_for():
         return calls
 
     assert [size for _, size in asyncio.run(go())] == [2]
+
+
+class _DivergedError(InvalidInputError):
+    """As the policy's NonFiniteActionError: the batch's bad rows and its actions (the other rows usable)."""
+
+    def __init__(self, message: str, rows: list[int], actions: np.ndarray):
+        super().__init__(message)
+        self.rows, self.actions = rows, actions
+
+
+def test_an_error_in_a_batched_forward_reaches_only_the_rows_it_names():
+    """Three requests in one forward, the middle one's action NaN: the other two get their actions from that
+    forward (the error holds them), the bad one alone is run again and gets the error; the next batch is served.
+    An error without rows (any other) makes each row run alone; a forward returning the wrong number of rows
+    is an error for its requests, and the batcher goes on."""
+    forwards: list[list[str]] = []
+
+    def act(images: np.ndarray, instructions: list[str], skills: list) -> np.ndarray:
+        forwards.append(list(instructions))
+        actions = np.array([[float(s)] * 2 for s in skills], np.float32)
+        if "broken" in instructions:
+            raise RuntimeError("the forward failed")
+        if "short" in instructions:
+            return actions[:-1]
+        bad = [row for row, text in enumerate(instructions) if text == "diverge"]
+        if bad:
+            actions[bad] = np.nan
+            raise _DivergedError(f"rows {bad} are NaN", bad, actions)
+        return actions
+
+    async def go() -> None:
+        batcher = ActBatcher(act, max_batch=8, max_wait_s=WINDOW_S)
+        image = np.zeros((4, 4, 3), np.uint8)
+
+        async def batch(*texts: str) -> list:
+            return await asyncio.gather(
+                *(batcher.act(image, text, row, f"robot{row}") for row, text in enumerate(texts)),
+                return_exceptions=True,
+            )
+
+        first, diverged, third = await batch("go", "diverge", "go")
+        assert (first.tolist(), third.tolist()) == ([0.0, 0.0], [2.0, 2.0])
+        assert isinstance(diverged, _DivergedError)
+        assert forwards == [["go", "diverge", "go"], ["diverge"]]
+        assert [a.tolist() for a in await batch("go", "go")] == [[0.0, 0.0], [1.0, 1.0]]
+        forwards.clear()
+        failed, fine = await batch("broken", "go")
+        assert (isinstance(failed, RuntimeError), fine.tolist()) == (True, [1.0, 1.0])
+        assert forwards == [["broken", "go"], ["broken"], ["go"]]
+        short = await batch("short")
+        assert isinstance(short[0], RuntimeError)
+        assert "shape (0, 2) for 1 requests" in str(short[0])
+        assert [a.tolist() for a in await batch("go")] == [[0.0, 0.0]]
+        await batcher.close()
+
+    asyncio.run(go())

@@ -1,11 +1,13 @@
 """The server's wire format (serving/protocol.py): arrays and maps round-trip exactly, anything else a client
 can send (random bytes, mutated messages, pickles, oversized or deep messages, wrong fields) comes back as one
-ProtocolError, never another exception."""
+ProtocolError, never another exception; the envelope (peek) reads the top level as decode does, and the image
+limit is checked from an array's header alone."""
 
 from __future__ import annotations
 
 import contextlib
 import pickle
+import tracemalloc
 
 import msgpack
 import numpy as np
@@ -18,11 +20,14 @@ from mosvla_jax.serving.protocol import (
     ARRAY_EXT,
     DTYPES,
     MAX_DEPTH,
+    MAX_REQUEST_VALUES,
+    ImageLimit,
     ProtocolError,
     decode,
     encode,
     error_reply,
     parse_request,
+    peek,
     reply,
 )
 
@@ -55,11 +60,34 @@ def test_messages_round_trip_exactly(message):
             assert back[key].dtype.isnative
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.dictionaries(st.text(max_size=8), values, max_size=4))
+def test_the_envelope_reads_the_top_level_as_decode_does(message):
+    """peek finds every field where decode does: each decodes alone to the same value, an array's header gives
+    its dtype and shape, and anything else is not taken for an array."""
+    envelope = peek(encode(message))
+    assert envelope.spans.keys() == message.keys()
+    for key, value in message.items():
+        assert _equal(value, envelope.field(key, max_bytes=2**20)), key
+        header = envelope.array(key)
+        if isinstance(value, np.ndarray):
+            assert header is not None
+            assert (header.dtype.name, header.shape) == (value.dtype.name, value.shape)
+        else:
+            assert header is None
+
+
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300))
 def test_random_bytes_are_a_protocol_error_or_a_map(data):
     with contextlib.suppress(ProtocolError):
         assert isinstance(decode(data), dict)
+    with contextlib.suppress(ProtocolError):
+        envelope = peek(data)
+        for key in envelope.spans:
+            with contextlib.suppress(ProtocolError):
+                envelope.field(key)
+                envelope.array(key)
 
 
 @settings(max_examples=300, deadline=None)
@@ -71,6 +99,12 @@ def test_mutated_requests_are_a_protocol_error_or_a_map(data):
         position = data.draw(st.integers(0, len(raw) - 1))
         raw[position] = data.draw(st.integers(0, 255))
     raw = raw[: data.draw(st.integers(0, len(raw)))] + data.draw(st.binary(max_size=8))
+    with contextlib.suppress(ProtocolError):
+        envelope = peek(bytes(raw))
+        for key in envelope.spans:
+            with contextlib.suppress(ProtocolError):
+                envelope.field(key)
+                ImageLimit.for_model(32).check(envelope, key, 3)
     try:
         message = decode(bytes(raw))
     except ProtocolError:
@@ -109,6 +143,52 @@ def test_size_text_and_depth_limits():
         decode(encode({"deep": deep}))
     with pytest.raises(ProtocolError, match="must be a msgpack map"):
         decode(msgpack.packb([1, 2]))
+
+
+def test_the_envelope_bounds_its_work_and_small_fields():
+    """A request of more than MAX_REQUEST_VALUES values is refused by peek; field() decodes nothing larger than
+    its limit; a payload that does not hold what its header declares is refused from the header."""
+    with pytest.raises(ProtocolError, match=f"at most {MAX_REQUEST_VALUES} values"):
+        peek(encode({"verb": "hello", "pad": list(range(MAX_REQUEST_VALUES + 1))}))
+    envelope = peek(encode({"verb": "hello", "id": "x" * 5000, "token": "s3cret"}))
+    assert envelope.field("token") == "s3cret"
+    assert envelope.field("absent") is None
+    with pytest.raises(ProtocolError, match="field 'id' takes 5003 bytes; at most 4096"):
+        envelope.field("id")
+    lying = msgpack.ExtType(ARRAY_EXT, msgpack.packb(["uint8", [1, 1000, 3]]) + b"\x00" * 8)
+    with pytest.raises(ProtocolError, match="needs 1 bytes per value"):
+        peek(msgpack.packb({"image": lying})).array("image")
+    with pytest.raises(ProtocolError, match="bytes after the map"):
+        peek(encode({"verb": "hello"}) + b"\x00")
+
+
+def test_the_image_limit_is_checked_from_the_header_without_allocating():
+    """An act image of 1 x 4,000,000 pixels (12 MB; the issue's was 1 x 40,000,000) is refused by the limit of a
+    32-pixel model (16 x 32 a side, 64 x 32 ** 2 pixels) with the limit and the fix in the message, and checking
+    it allocates under 64 KB: nothing of the payload is copied or decoded. Images within the limit pass."""
+    limit = ImageLimit.for_model(32)
+    assert (limit.max_side, limit.max_pixels) == (512, 65536)
+    message = encode({"verb": "act", "image": np.zeros((1, 4_000_000, 3), np.uint8), "instruction": "go"})
+    tracemalloc.start()
+    try:
+        envelope = peek(message)
+        with pytest.raises(ProtocolError, match=r"1 x 4000000 pixels is over .* 512 pixels a side .* resize it"):
+            limit.check(envelope, "image", 3)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 64 * 1024
+    for shape, allowed in (((256, 256, 3), True), ((512, 8, 3), True), ((513, 8, 3), False), ((300, 300, 3), False)):
+        envelope = peek(encode({"image": np.zeros(shape, np.uint8)}))
+        if allowed:
+            limit.check(envelope, "image", 3)
+        else:
+            with pytest.raises(ProtocolError, match="over this server's limit"):
+                limit.check(envelope, "image", 3)
+    with pytest.raises(ProtocolError, match="must have 4 dims"):
+        limit.check(peek(encode({"images": np.zeros((8, 8, 3), np.uint8)})), "images", 4)
+    limit.check(peek(encode({"image": "not an array"})), "image", 3)  # parse_request names that
+    assert ImageLimit.for_model(32, max_side=1024, max_pixels=10**6).max_side == 1024
 
 
 def test_requests_are_checked_field_by_field():

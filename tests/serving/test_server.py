@@ -27,13 +27,6 @@ def _demo(frames, episode: int) -> tuple[np.ndarray, str, np.ndarray]:
     return frames.images[rows], frames.instructions[frames.prompt_ids[rows[0]]], frames.actions[rows]
 
 
-@pytest.fixture
-def served(policy, tmp_path):
-    running = ServerThread(PolicyServer(policy, tmp_path / "skills", max_wait_ms=5.0))
-    yield running
-    running.stop()
-
-
 def test_every_verb_round_trips(served, policy, frames):
     """hello's metadata, health (verb and HTTP), adapt's skill and diagnostics, act with the skill id and with a
     dataset name equal to the policy's own actions."""
@@ -115,6 +108,7 @@ def test_malformed_messages_get_an_error_reply_and_the_server_goes_on(served, me
         answer = decode(raw.recv(timeout=30))
         assert answer["ok"] is False
         assert answer["error"]
+        assert not answer["error"].startswith("internal error")  # the client's error, named as such
         raw.send("text, not msgpack")
         assert "binary frame" in decode(raw.recv(timeout=30))["error"]
     with PolicyClient(served.url) as client:
