@@ -61,3 +61,21 @@ def test_regenerates_only_changed_labs(tmp_path):
     actions = read_episodes(open_builder(tmp_path, "heldout_mirror"), "train")[0]["action"]
     assert np.abs(actions[:, :3]).max() <= 0.5 + 0.3  # gain applied (noise std 0.05)
     assert not list(tmp_path.glob(".tmp_*")), "temporary folders must not be left behind"
+
+
+def test_a_damaged_file_is_found_and_its_lab_regenerated(tmp_path, capsys):
+    """A truncated tfrecord, or one byte changed in any file, is not reported up to date: that lab (only) is
+    written again, whole."""
+    config = _config(tmp_path)
+    generate_default_dataset(config.data)
+    record = sorted(dataset_path(tmp_path, "heldout_mirror").glob("*-train.tfrecord*"))[0]
+    whole = record.read_bytes()
+    record.write_bytes(whole[:-10])
+    assert generate_default_dataset(config.data) == ["heldout_mirror"]
+    assert "regenerating lab 'heldout_mirror'" in capsys.readouterr().out
+    assert record.read_bytes() == whole
+    info = dataset_path(tmp_path, "lab_rot000_g10") / "dataset_info.json"
+    info.write_text(info.read_text().replace('"', "'", 1))
+    assert generate_default_dataset(config.data) == ["lab_rot000_g10"]
+    assert "changed after it was written" in capsys.readouterr().out
+    assert generate_default_dataset(config.data) == []

@@ -23,6 +23,8 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
 
+from mosvla_jax import file_digest
+from mosvla_jax.data.damaged_files import is_truncated, tfrecord_files
 from mosvla_jax.data.prompts import TOKENIZER_FILE, train_prompt_tokenizer
 from mosvla_jax.data.tf_setup import tfds
 from mosvla_jax.data.world.scene import ACTION_DIM, COLORS, TASKS, Episode, rollout
@@ -163,6 +165,7 @@ def write_rlds_dataset(
         (built / FINGERPRINT_FILE).write_text(
             json.dumps({"fingerprint": fingerprint, "lab": settings.to_dict()}, default=list, indent=1)
         )
+        file_digest.write_digest(built, {"fingerprint": fingerprint})  # what `stale_reason` checks
         target = data_dir / name / VERSION
         if target.exists():
             shutil.rmtree(target)
@@ -170,10 +173,33 @@ def write_rlds_dataset(
         built.rename(target)
 
 
+def stale_reason(data_dir: Path, name: str, fingerprint: str) -> str | None:
+    """Why `data_dir/name` must be (re)generated: missing, written with another fingerprint, or damaged (a file
+    that differs from the digest written with it; for data written before digests, a tfrecord file cut inside a
+    record, the check a training run makes when TensorFlow reports lost data). None when it is intact."""
+    folder = data_dir / name / VERSION
+    marker = folder / FINGERPRINT_FILE
+    if not marker.exists():
+        return "not generated yet"
+    try:
+        written = json.loads(marker.read_text()).get("fingerprint")
+    except (ValueError, AttributeError):
+        return f"its {FINGERPRINT_FILE} is damaged"
+    if written != fingerprint:
+        return "its settings changed"
+    try:
+        file_digest.verify_digest(folder)
+    except FileNotFoundError:
+        truncated = [path.name for path in tfrecord_files(data_dir, name) if is_truncated(path)]
+        return f"damaged: {truncated[0]} is truncated" if truncated else None
+    except (file_digest.DigestMismatchError, OSError) as error:
+        return f"damaged: {error}"
+    return None
+
+
 def is_generated(data_dir: Path, name: str, fingerprint: str) -> bool:
-    """True if `data_dir/name` holds a complete generated dataset with this fingerprint."""
-    marker = data_dir / name / VERSION / FINGERPRINT_FILE
-    return marker.exists() and json.loads(marker.read_text()).get("fingerprint") == fingerprint
+    """True if `data_dir/name` holds a complete, intact generated dataset with this fingerprint."""
+    return stale_reason(data_dir, name, fingerprint) is None
 
 
 def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | None = None) -> list[str]:
@@ -204,7 +230,10 @@ def generate_default_dataset(data_config: ConfigDict, data_dir: str | Path | Non
     todo = []
     for name, lab in sorted(data_config.datasets.items()):
         fingerprint = lab_fingerprint(name, lab, data_config.generator, data_config.image_size)
-        if not is_generated(root, name, fingerprint):
+        reason = stale_reason(root, name, fingerprint)
+        if reason is not None:
+            if reason.startswith("damaged"):
+                print(f"regenerating lab {name!r} in {str(root)!r}: {reason}")
             todo.append((name, lab, fingerprint))
     for name, lab, fingerprint in tqdm(todo, desc="generating labs", unit="lab", disable=not todo):
         _write_lab(name, lab, data_config, fingerprint, root)

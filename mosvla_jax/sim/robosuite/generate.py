@@ -22,7 +22,13 @@ import numpy as np
 from ml_collections import ConfigDict
 from tqdm import tqdm
 
-from mosvla_jax.data.world.generate import FINGERPRINT_FILE, VERSION, is_generated, write_rlds_dataset, write_tokenizer
+from mosvla_jax.data.world.generate import (
+    FINGERPRINT_FILE,
+    VERSION,
+    stale_reason,
+    write_rlds_dataset,
+    write_tokenizer,
+)
 from mosvla_jax.data.world.scene import Episode
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.sim.robosuite.episodes import run_expert
@@ -148,7 +154,10 @@ def generate_robosuite_datasets(data_config: ConfigDict, data_dir: str | Path | 
     todo = []
     for name, setting in sorted(data_config.datasets.items()):
         fingerprint = setting_fingerprint(name, setting, generator, size)
-        if not is_generated(root, name, fingerprint):
+        reason = stale_reason(root, name, fingerprint)
+        if reason is not None:
+            if reason.startswith("damaged"):
+                print(f"regenerating setting {name!r} in {str(root)!r}: {reason}")
             todo.append((name, setting.to_dict(), generator.to_dict(), size, fingerprint, str(root.resolve())))
     workers = max(1, min(int(generator.get("workers", 1)), len(todo)))
     bar = tqdm(total=len(todo), desc=f"robosuite settings ({workers} processes)", unit="setting", disable=not todo)
