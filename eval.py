@@ -9,7 +9,8 @@ from pathlib import Path
 
 from absl import app, flags
 
-from mosvla_jax.cli import parse_flags, run_main
+from mosvla_jax.cli import output_folder, parse_flags, run_main
+from mosvla_jax.errors import InvalidInputError
 
 flags.DEFINE_list("workdirs", ["runs/tiny/mos_vla", "runs/tiny/baseline"], "Run directories to evaluate.")
 flags.DEFINE_enum(
@@ -56,10 +57,15 @@ def main(argv: list[str]) -> None:
     from mosvla_jax.evaluation.report import main_rows, markdown_table, write_report
 
     f = flags.FLAGS
+    workdirs = [w for w in f.workdirs if w.strip()]
+    if not workdirs:
+        raise InvalidInputError(
+            "--workdirs names no run; pass one or more run folders, e.g. --workdirs runs/tiny/mos_vla"
+        )
+    output_dir = output_folder(f.output_dir or Path(workdirs[0]).parent / "eval", "output_dir")  # before the work
     calibration = "one_shot" if f.one_shot else f.calibration
     calibrations = ("samples", "one_shot") if calibration == "both" else (calibration,)
-    result = evaluate_runs(f.workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop, source=f.source)
-    output_dir = Path(f.output_dir or Path(f.workdirs[0]).parent / "eval")
+    result = evaluate_runs(workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop, source=f.source)
     fit = result.fit
     paths = write_report(result.rows, output_dir, fit, result.closed_loop, result.rollouts, result.weights)
     print(f"\nMean L1 action error on the val split (lower is better; median over draws, fit {fit})\n")
@@ -67,7 +73,7 @@ def main(argv: list[str]) -> None:
     if result.closed_loop:
         print("\nClosed-loop success\n")
         print(closed_loop_markdown(result.closed_loop))
-    print(f"\ncheckpoints: {', '.join(str(Path(w) / 'checkpoints') for w in f.workdirs)}")
+    print(f"\ncheckpoints: {', '.join(str(Path(w) / 'checkpoints') for w in workdirs)}")
     print(f"tables: {paths['csv']} and {paths['markdown']}\nplots: {paths['plot']}, {paths['calibration_plot']}")
     if "filmstrip" in paths:
         print(f"closed loop: {paths['closed_loop_csv']}, filmstrip {paths['filmstrip']}")

@@ -6,9 +6,10 @@ import os
 import re
 import sys
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
-from mosvla_jax.errors import MosVlaError
+from mosvla_jax.errors import InvalidInputError, MosVlaError
 
 
 def quiet_logs() -> None:
@@ -127,3 +128,20 @@ def run_main(main: Callable[[list[str]], None]) -> Callable[[list[str]], None]:
             _fail(str(error))
 
     return wrapped
+
+
+def output_folder(path: str | Path, flag: str) -> Path:
+    """The folder `path` given by `--<flag>`, created (with its parents) and checked writable before any long
+    work. Raises InvalidInputError (one line) when it is a file, or cannot be created or written."""
+    folder = Path(path)
+    if folder.exists() and not folder.is_dir():
+        raise InvalidInputError(f"--{flag}={str(folder)!r} is a file, not a folder; pass a folder for the results")
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise InvalidInputError(
+            f"--{flag}={str(folder)!r} cannot be created ({error.strerror or error}); choose a writable folder"
+        ) from None
+    if not os.access(folder, os.W_OK | os.X_OK):
+        raise InvalidInputError(f"--{flag}={str(folder)!r} is not writable; choose a writable folder")
+    return folder
