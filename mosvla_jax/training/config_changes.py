@@ -80,12 +80,16 @@ def _listing(changes: dict[str, tuple[Any, Any]]) -> str:
     return "; ".join(f"{field}: {old!r} -> {new!r}" for field, (old, new) in changes.items())
 
 
-def check_resume_config(meta: dict[str, Any], config: ConfigDict, step: int) -> list[dict[str, Any]]:
+def check_resume_config(
+    meta: dict[str, Any], config: ConfigDict, step: int, *, finished: bool = False
+) -> list[dict[str, Any]]:
     """The config history to save with the resumed run's checkpoints, after checking the config may resume.
 
     Args:
       meta: the restored checkpoint's metadata ("config", optional "config_history"); config: the new run's;
-      step: the restored step.
+      step: the restored step; finished: the checkpoint has reached config.train.steps, so nothing will train:
+        only the fields that change what was learned are checked (the run is restored into the new config's
+        architecture to be reported).
     Returns:
       the stored history, plus {"step": step, "changes": {field: [old, new]}} when changes were accepted.
     Raises:
@@ -102,6 +106,8 @@ def check_resume_config(meta: dict[str, Any], config: ConfigDict, step: int) -> 
             f"the checkpoint at step {step} was trained with another config, and these fields cannot change on "
             f"resume: {_listing(incompatible)}. Use the original values, or a new --config.workdir for a new run"
         )
+    if finished:
+        return history
     if not bool(config.train.allow_config_change):
         raise ConfigMismatchError(
             f"the checkpoint at step {step} was trained with another config: {_listing(changes)}. To resume with "

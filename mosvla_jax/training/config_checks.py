@@ -3,12 +3,13 @@
 `validate_config(config)` raises one InvalidInputError naming the first bad field, its value and what it
 accepts. train() calls it first thing, and eval calls it on each run's stored config. Checks
 that need the devices (the batch against the mesh) are in `validate_against_devices`, which runs right after
-the distributed start-up, still before the data.
+the distributed start-up, still before the data, with `check_batch_memory` (a batch too large for the machine).
 """
 
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any, NoReturn
@@ -410,3 +411,86 @@ def validate_against_devices(config: ConfigDict, device_count: int, process_coun
         )
     if batch % process_count:
         raise InvalidInputError(f"config.train.batch_size={batch} does not split over {process_count} processes")
+    check_batch_memory(config, process_count, device_count=device_count)
+
+
+def batch_bytes_per_sample(config: ConfigDict) -> tuple[int, int]:
+    """A lower bound of the memory one training sample takes, as (host bytes, device bytes).
+
+    Host: its uint8 model.image_size^2 x 3 image, as the data pipeline assembles a batch. Device: that image in
+    float32 and one residual stream (tokens x width in model.dtype) of each vision encoder and of the llm; the
+    whole model keeps one per layer and much more besides, so a batch that needs more than this cannot fit.
+    """
+    size = int(config.model.image_size)
+    pixels = size * size * 3
+    itemsize = 2 if config.model.dtype == "bfloat16" else 4
+    device = 4 * pixels
+    patch_tokens = []
+    for encoder in config.model.vision.values():
+        patches = (size // int(encoder.patch_size)) ** 2
+        patch_tokens.append(patches)
+        tokens = patches + int(encoder.num_registers) + int(bool(encoder.class_token))
+        device += tokens * int(encoder.width) * itemsize
+    llm_tokens = min(patch_tokens, default=0) + int(config.data.max_prompt_tokens) + int(config.model.proprio_dim > 0)
+    device += llm_tokens * int(config.model.llm.width) * itemsize
+    return pixels, device
+
+
+def host_memory_bytes() -> int | None:
+    """This machine's physical memory in bytes, or None where the OS does not say."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_batch_memory(
+    config: ConfigDict,
+    process_count: int = 1,
+    *,
+    device_count: int = 1,
+    host_memory: int | None = None,
+    devices_share_host_memory: bool | None = None,
+) -> None:
+    """Refuse a config.train.batch_size whose one batch (this process's share) cannot fit in memory, before
+    any data is read (`batch_bytes_per_sample`, a lower bound, against the machine's physical memory).
+
+    Args:
+      process_count / device_count: the run's processes and devices (the suggested batch is a multiple of the
+        devices). host_memory: bytes (default: this machine's). devices_share_host_memory: whether the devices
+        are the host's CPUs, whose activations take host memory too (default: asked of jax). On accelerators
+        only the host's part is checked: their own memory holds the activations.
+    Raises:
+      InvalidInputError naming config.train.batch_size, the estimate and the memory, with a smaller batch.
+    """
+    memory = host_memory if host_memory is not None else host_memory_bytes()
+    if not memory:
+        return
+    if devices_share_host_memory is None:
+        import jax
+
+        devices_share_host_memory = all(d.platform == "cpu" for d in jax.local_devices())
+    host, device = batch_bytes_per_sample(config)
+    per_sample = host + device if devices_share_host_memory else host
+    batch = int(config.train.batch_size)
+    needed = -(-batch // max(process_count, 1)) * per_sample
+    if needed <= memory:
+        return
+    fits = memory // per_sample * max(process_count, 1)
+    fits -= fits % max(device_count, 1)
+    advice = (
+        f"use a smaller value, at most about {fits}"
+        if fits >= max(device_count, 1)
+        else "even the smallest batch does not fit: lower config.model.image_size or use a larger machine"
+    )
+    what = "images and activations" if devices_share_host_memory else "images"
+    size = int(config.model.image_size)
+    raise InvalidInputError(
+        f"config.train.batch_size={batch} cannot fit in memory: one batch of {size}x{size}x3 {what} needs at "
+        f"least {_gib(needed)} per process (about {per_sample} bytes a sample), but this machine has "
+        f"{_gib(memory)}; {advice}"
+    )
+
+
+def _gib(count: int) -> str:
+    return f"{count / 1024**3:.1f} GiB"

@@ -229,8 +229,10 @@ def _restore(
 
     def check_stored_config(stored_meta: dict[str, Any], stored_step: int) -> None:
         nonlocal config_history
-        if stored_step < config.train.steps:  # a finished run is only reported, whatever the config
-            config_history = check_resume_config(stored_meta, config, stored_step)
+        # a finished run is only reported, whatever its schedule; but it is restored into this config's
+        # architecture, so a change of what was learned is named here rather than failing every restore
+        finished = stored_step >= config.train.steps
+        config_history = check_resume_config(stored_meta, config, stored_step, finished=finished)
 
     restored = checkpoints.restore_newest_intact(workdir, config.train, targets, check_meta=check_stored_config)
     if restored is not None and restored.step < config.train.steps and restored.skipped:

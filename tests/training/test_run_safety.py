@@ -94,16 +94,20 @@ def test_a_finished_run_says_so_and_exits_0(finished_run, data_dir, tmp_path):
     assert _snapshot(run) == before
 
 
-def test_resuming_with_another_architecture_is_refused_with_the_fields(finished_run, data_dir, tmp_path):
+@pytest.mark.parametrize("steps", [STEPS + 4, STEPS])  # a run that trains on, and one already finished
+def test_resuming_with_another_architecture_is_refused_with_the_fields(finished_run, data_dir, tmp_path, steps):
+    """Named as a config change (not as checkpoints that do not restore, with advice to train from scratch),
+    also for a finished run, which is restored into the new config's architecture to be reported."""
     run = _copy(finished_run, tmp_path)
     before = _snapshot(run)
     result = train_cli(
         data_dir,
         run,
-        **{"train.steps": STEPS + 4, "model.head.hidden": 64, "seed": 3, "train.allow_config_change": True},
+        **{"train.steps": steps, "model.head.hidden": 64, "seed": 3, "train.allow_config_change": True},
     )
     assert_clear_error(result, "cannot change on resume", "model.head.hidden: 128 -> 64", "seed: 0 -> 3")
     assert "train.steps" not in result.stderr  # compatible with the flag: not listed among the refused
+    assert "restores" not in result.stderr
     assert _snapshot(run) == before
 
 
