@@ -156,3 +156,58 @@ def test_garbage_in_a_field_is_exit_2_or_a_run_never_a_traceback(data_dir, tmp_p
         assert result.stderr.strip().splitlines()[-1].startswith("error:")
     else:
         assert "trained mos_vla" in result.stdout or "already complete" in result.stdout
+
+
+def test_a_batch_too_large_for_memory_is_refused_before_any_data(tmp_path):
+    """The batch is checked against the machine's memory right after start-up, before the data is opened (the data
+    directory here does not even exist) or the workdir written."""
+    result = run_cli(
+        "train.py",
+        "--config",
+        "configs/tiny.py",
+        "--config.train.batch_size=100000000",
+        f"--config.workdir={tmp_path / 'run'}",
+        f"--config.data.data_dir={tmp_path / 'no_data'}",
+    )
+    assert_clear_error(result, "config.train.batch_size=100000000", "cannot fit in memory", "GiB", "smaller value")
+    assert not (tmp_path / "run").exists()
+
+
+def test_no_shipped_config_is_refused_by_the_batch_memory_check():
+    """The check is a lower bound: the configs of configs/ fit in 4 GiB even with the activations in host memory;
+    a batch over the memory is refused with the largest batch that the estimate allows."""
+    import importlib
+
+    from mosvla_jax.errors import InvalidInputError
+    from mosvla_jax.training.config_checks import batch_bytes_per_sample, check_batch_memory
+
+    for module in sorted(p.stem for p in (ROOT / "configs").glob("*.py") if p.stem not in ("__init__", "common")):
+        for method in ("mos_vla", "baseline"):
+            config = importlib.import_module(f"configs.{module}").get_config(method)
+            check_batch_memory(config, host_memory=4 * 1024**3, devices_share_host_memory=True)
+    config = importlib.import_module("configs.tiny").get_config()
+    config.train.batch_size = 4096
+    host, device = batch_bytes_per_sample(config)
+    memory = 4096 * host  # the images of the batch, and not a byte more
+    check_batch_memory(config, host_memory=memory, devices_share_host_memory=False)  # accelerators: images only
+    fits = memory // (host + device)
+    with pytest.raises(InvalidInputError, match=rf"config.train.batch_size=4096 .* at most about {fits}$"):
+        check_batch_memory(config, host_memory=memory, devices_share_host_memory=True)
+
+
+def test_a_damaged_features_json_is_one_error_line_naming_it(data_dir, tmp_path):
+    """train.py on a copy of the test data whose features.json is garbage: one line naming the file."""
+    import shutil
+
+    copy = tmp_path / "data"
+    shutil.copytree(data_dir, copy)
+    features = next(copy.glob("lab_rot000_g10/*/features.json"))
+    features.write_bytes(b"\x00 garbage")
+    result = run_cli(
+        "train.py",
+        "--config",
+        "configs/tiny.py",
+        f"--config.data.data_dir={copy}",
+        f"--config.workdir={tmp_path / 'run'}",
+    )
+    assert_clear_error(result, str(features), "regenerate the dataset")

@@ -204,8 +204,10 @@ def convert_openvla(
 def _read_json(path: Path, what: str) -> dict[str, Any]:
     """The JSON object in `path`; InvalidInputError naming the file if it is not one."""
     try:
-        value = json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        value = json.loads(path.read_bytes().decode("utf-8"))
+    except OSError as error:
+        raise InvalidInputError(f"{path} cannot be read ({error.strerror or error}); SRC must hold {what}") from None
+    except (ValueError, RecursionError) as error:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
         raise InvalidInputError(f"{path} is not valid JSON ({error}); SRC must hold {what}") from None
     if not isinstance(value, dict):
         raise InvalidInputError(f"{path} holds a JSON {type(value).__name__}, not an object; SRC must hold {what}")

@@ -13,7 +13,7 @@ from mosvla_jax.data.frame_set import FrameSet, materialise
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.trajectories import dataset_statistics
 from mosvla_jax.data.prompts import TOKENIZER_FILE, PromptEncoder, Tokenizer
-from mosvla_jax.data.rlds import GENERATE_HINT, require_data_dir
+from mosvla_jax.data.rlds import GENERATE_HINT, check_datasets, require_data_dir
 from mosvla_jax.data.samples import episode_index, steps_of_frames
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
 
@@ -58,6 +58,7 @@ def dataset_statistics_for(config: ConfigDict, names: Sequence[str]) -> dict[str
     Actions are normalised with them when `config.data.normalize_actions` is on; the train loop saves them with
     every checkpoint either way, so a run's policy can be un-normalised for deployment."""
     cfg = PipelineConfig.from_config(config, names)
+    check_datasets(cfg.data_dir, names)
     return {name: dataset_statistics(cfg.single(name), name) for name in names}
 
 

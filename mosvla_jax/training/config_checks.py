@@ -487,10 +487,10 @@ def check_batch_memory(
     size = int(config.model.image_size)
     raise InvalidInputError(
         f"config.train.batch_size={batch} cannot fit in memory: one batch of {size}x{size}x3 {what} needs at "
-        f"least {_gib(needed)} per process (about {per_sample} bytes a sample), but this machine has "
-        f"{_gib(memory)}; {advice}"
+        f"least {_size_text(needed)} per process (about {per_sample} bytes a sample), but this machine has "
+        f"{_size_text(memory)}; {advice}"
     )
 
 
-def _gib(count: int) -> str:
-    return f"{count / 1024**3:.1f} GiB"
+def _size_text(count: int) -> str:
+    return f"{count / 1024**3:.1f} GiB" if count >= 1024**3 else f"{count / 1024**2:.1f} MiB"

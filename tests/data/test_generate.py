@@ -5,7 +5,13 @@ import json
 import numpy as np
 
 from mosvla_jax.data.rlds import dataset_path, open_builder, read_episodes
-from mosvla_jax.data.world.generate import generate_default_dataset, lab_episodes
+from mosvla_jax.data.world.generate import (
+    FINGERPRINT_FILE,
+    generate_default_dataset,
+    lab_episodes,
+    stale_reason,
+    write_rlds_dataset,
+)
 from tests.conftest import small_config
 
 
@@ -79,3 +85,46 @@ def test_a_damaged_file_is_found_and_its_lab_regenerated(tmp_path, capsys):
     assert generate_default_dataset(config.data) == ["lab_rot000_g10"]
     assert "changed after it was written" in capsys.readouterr().out
     assert generate_default_dataset(config.data) == []
+
+
+def test_a_damaged_generation_json_is_stale_and_its_lab_regenerated(tmp_path, capsys):
+    """Garbage, a non-object or no fingerprint in a lab's generation.json (or one that cannot be read): that lab
+    is written again, with one line saying why, never a traceback."""
+    config = _config(tmp_path)
+    generate_default_dataset(config.data)
+    marker = dataset_path(tmp_path, "heldout_mirror") / FINGERPRINT_FILE
+    good = marker.read_bytes()
+    for damage, why in [
+        (b"\xff\xfe garbage", "is not JSON"),
+        (b'{"fingerprint": ', "is not JSON"),
+        (b"[1, 2]", "holds no fingerprint"),
+        (b"{}", "holds no fingerprint"),
+        (b'{"fingerprint": 7}', "holds no fingerprint"),
+        (None, "cannot be read"),  # a folder where the file should be
+    ]:
+        capsys.readouterr()
+        if damage is None:
+            marker.unlink()
+            marker.mkdir()
+        else:
+            marker.write_bytes(damage)
+        assert generate_default_dataset(config.data) == ["heldout_mirror"]
+        assert f"regenerating lab 'heldout_mirror' in {str(tmp_path)!r}: damaged: its generation.json {why}" in (
+            capsys.readouterr().out
+        )
+        assert marker.read_bytes() == good
+    assert generate_default_dataset(config.data) == []
+
+
+def test_facts_recorded_in_generation_json_are_under_the_digest(tmp_path):
+    """What a generator records beside the fingerprint (the robosuite one: failed expert episodes, frames,
+    seconds) is written before the digest: the dataset then reads as up to date, not as damaged."""
+    config = _config(tmp_path)
+    lab, generator = config.data.datasets.heldout_mirror, config.data.generator
+    splits = {s: lab_episodes("heldout_mirror", lab, generator, config.data.image_size, s) for s in ("train", "val")}
+    facts = {"failed_expert_episodes": 2, "frames": 40, "seconds": 1.5}
+    write_rlds_dataset("heldout_mirror", lab, splits, config.data.image_size, "f00d", tmp_path, "test", facts)
+    record = json.loads((dataset_path(tmp_path, "heldout_mirror") / FINGERPRINT_FILE).read_text())
+    assert record["fingerprint"] == "f00d"
+    assert {k: record[k] for k in facts} == facts
+    assert stale_reason(tmp_path, "heldout_mirror", "f00d") is None

@@ -19,6 +19,7 @@ from mosvla_jax.data.pipeline.frames import dataset_frames, decode_frames
 from mosvla_jax.data.pipeline.trajectories import dataset_statistics, declared_image_size
 from mosvla_jax.data.pipeline.validate import SkipCounter, pipeline_error
 from mosvla_jax.data.prompts import PromptEncoder
+from mosvla_jax.data.rlds import check_datasets
 from mosvla_jax.data.tf_setup import tf
 from mosvla_jax.errors import InvalidInputError
 
@@ -64,6 +65,7 @@ def build_mixture(
     cfg = dataclasses.replace(cfg, datasets=tuple(unique_entries(cfg.datasets)))  # first of duplicates kept
     names = [name for name, _ in cfg.datasets]
     specs = specs or {}
+    check_datasets(cfg.data_dir, names)
     statistics = {n: dataset_statistics(cfg, n, counter=counter, spec=specs.get(n), progress=progress) for n in names}
     by_name = mixture_probabilities(cfg.datasets, {n: statistics[n]["num_transitions"] for n in names})
     probabilities = np.asarray([by_name[n] for n in names])

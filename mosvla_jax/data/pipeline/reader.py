@@ -11,7 +11,7 @@ import logging
 from pathlib import Path
 from typing import Any, cast
 
-from mosvla_jax.data.rlds import open_builder
+from mosvla_jax.data.rlds import damaged_metadata_error, open_builder
 from mosvla_jax.data.tf_setup import tf, tfds
 from mosvla_jax.errors import DataNotFoundError
 
@@ -35,13 +35,35 @@ def split_names(builder: tfds.core.DatasetBuilder) -> dict[str, str]:
 def image_features(builder: tfds.core.DatasetBuilder) -> list[str]:
     """Observation keys of the builder that are encoded images (tfds Image features)."""
     # an RLDS builder's features are a FeaturesDict of nested FeaturesDicts; tfds types them as the base class
-    observation = cast(Any, builder.info.features)["steps"]["observation"]
-    return [k for k, f in observation.items() if isinstance(f, tfds.features.Image)]
+    try:
+        observation = cast(Any, builder.info.features)["steps"]["observation"]
+        return [k for k, f in observation.items() if isinstance(f, tfds.features.Image)]
+    except (KeyError, TypeError, AttributeError) as error:
+        raise damaged_metadata_error(
+            Path(str(builder.data_dir)) / "features.json",
+            f"no RLDS steps/observation features: {type(error).__name__} {error}",
+        ) from None
 
 
 def _num_files(builder: tfds.core.DatasetBuilder, split: str) -> int:
-    base = split.split("[")[0].split("+")
-    return min(len(builder.info.splits[s].filenames) for s in base)
+    """The fewest data files of the splits that TFDS split string `split` reads ("train[:95%]", "train+val").
+
+    Raises InvalidInputError naming dataset_info.json when it gives one of them no files, or files that are not
+    in the dataset's folder (its name or file template damaged, or files missing from a copy).
+    """
+    folder = Path(str(builder.data_dir))
+    counts = []
+    for name in split.split("[")[0].split("+"):
+        files = [Path(f).name for f in builder.info.splits[name].filenames]
+        missing = [f for f in files if not (folder / f).is_file()]
+        if not files:
+            raise damaged_metadata_error(folder / "dataset_info.json", f"it gives split {name!r} no data files")
+        if missing:
+            raise damaged_metadata_error(
+                folder / "dataset_info.json", f"it names files of split {name!r} that are not there: {missing[:3]}"
+            )
+        counts.append(len(files))
+    return min(counts)
 
 
 def read_trajectories(
@@ -90,13 +112,16 @@ def read_trajectories(
             else None
         ),
     )
-    # the wrapt stubs drop `split` from the signature of the decorated as_dataset
-    ds = builder.as_dataset(
-        split=tfds_split,  # pyright: ignore[reportCallIssue]
-        shuffle_files=shuffle_files,
-        decoders=decoders,
-        read_config=read_config,
-    )
+    try:
+        # the wrapt stubs drop `split` from the signature of the decorated as_dataset
+        ds = builder.as_dataset(
+            split=tfds_split,  # pyright: ignore[reportCallIssue]
+            shuffle_files=shuffle_files,
+            decoders=decoders,
+            read_config=read_config,
+        )
+    except (ValueError, TypeError) as error:  # TFDS builds the decoding of every feature features.json declares
+        raise damaged_metadata_error(Path(str(builder.data_dir)) / "features.json", error) from None
     if process_count > 1 and not by_file:
         ds = ds.shard(process_count, process_index)
     ds = ds.map(_stack_steps, num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)

@@ -4,13 +4,16 @@ BOUNDS_Q99 normalisation with them (and its inverse for inference).
 The cache file is `dataset_statistics_<key>.json` in the dataset's own folder (`<data_dir>/<name>/<version>/`),
 or under `~/.cache/mosvla_jax/<name>/` when that folder is read-only. The key is a sha256 over the builder's
 dataset_info.json, the standardisation's description (its proprio keys and the source text of its transform)
-and STATISTICS_REVISION, so a change of the data or of its standardisation computes them anew.
+and STATISTICS_REVISION, so a change of the data or of its standardisation computes them anew. A cache file that
+is unreadable or not statistics (garbage, `{}`, wrong types) is computed anew too, with a one-line warning.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import logging
+import math
 import os
 import tempfile
 from collections.abc import Callable
@@ -27,6 +30,8 @@ STATISTICS_REVISION = (
     2  # 2: unlabelled episodes included, as OpenVLA; bump when the way statistics are computed changes
 )
 USER_CACHE = Path(os.environ.get("MOSVLA_CACHE", Path.home() / ".cache" / "mosvla_jax"))
+STATISTIC_KEYS = ("mean", "std", "max", "min", "q01", "q99")
+log = logging.getLogger(__name__)
 
 
 def action_statistics(actions: np.ndarray, num_trajectories: int) -> dict[str, np.ndarray | int]:
@@ -110,10 +115,9 @@ def compute_statistics(
         raise ValueError(f"dataset {name!r} has no trajectories to compute statistics on")
     action = action_statistics(np.concatenate(actions), count)
     proprio = action_statistics(np.concatenate(proprios), count)
-    keys = ("mean", "std", "max", "min", "q01", "q99")
     return {
-        "action": {k: np.asarray(action[k]).tolist() for k in keys},
-        "proprio": {k: np.asarray(proprio[k]).tolist() for k in keys},
+        "action": {k: np.asarray(action[k]).tolist() for k in STATISTIC_KEYS},
+        "proprio": {k: np.asarray(proprio[k]).tolist() for k in STATISTIC_KEYS},
         "num_transitions": int(action["num_transitions"]),
         "num_trajectories": count,
     }
@@ -128,6 +132,48 @@ def statistics_key(builder_dir: Path, standardization: str) -> str:
     return digest.hexdigest()
 
 
+def statistics_problem(stats: Any, action_dim: int = len(EEF_POS_MASK)) -> str | None:
+    """What makes `stats` (as read from a cache file) unusable as `compute_statistics` output, or None.
+
+    The layout it checks: {"action": {key: action_dim numbers}, "proprio": {key: P numbers}, "num_transitions",
+    "num_trajectories": integers >= 1} for every key of STATISTIC_KEYS, each number finite.
+    """
+    if not isinstance(stats, dict):
+        return f"a JSON {type(stats).__name__}, not an object"
+    for group, width in (("action", action_dim), ("proprio", None)):
+        entry = stats.get(group)
+        if not isinstance(entry, dict):
+            return f"no {group!r} object"
+        for key in STATISTIC_KEYS:
+            values = entry.get(key)
+            if not isinstance(values, list) or not all(_is_finite_number(v) for v in values):
+                return f"{group}.{key} is not a list of finite numbers"
+            width = len(values) if width is None else width
+            if len(values) != width:
+                return f"{group}.{key} has {len(values)} values, not {width}"
+    for key in ("num_transitions", "num_trajectories"):
+        value = stats.get(key)
+        if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+            return f"{key} is {value!r}, not an integer >= 1"
+    return None
+
+
+def _is_finite_number(value: Any) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _read_cache(path: Path) -> tuple[dict[str, Any] | None, str | None]:
+    """(statistics, None) from cache file `path`, or (None, why it cannot be used)."""
+    try:
+        stats = json.loads(path.read_bytes().decode("utf-8"))
+    except OSError as error:
+        return None, f"unreadable: {error.strerror or error}"
+    except (ValueError, RecursionError) as error:  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        return None, f"not JSON: {error}"
+    problem = statistics_problem(stats)
+    return (stats, None) if problem is None else (None, problem)
+
+
 def cached_statistics(
     builder_dir: Path,
     name: str,
@@ -139,7 +185,8 @@ def cached_statistics(
 
     Takes the builder's folder, the dataset name, a text that changes when the standardisation does, a
     function that computes the statistics, and optionally the one folder to cache in (instead of the
-    builder's folder, then the user cache). Returns the statistics dict.
+    builder's folder, then the user cache). Returns the statistics dict. A damaged cache file (unreadable, not
+    JSON, or not the layout `statistics_problem` checks) is logged in one line and replaced by computed ones.
     """
     file_name = f"dataset_statistics_{statistics_key(builder_dir, standardization)}.json"
     if cache_dir is not None:
@@ -148,7 +195,15 @@ def cached_statistics(
         places = [builder_dir / file_name, USER_CACHE / name / file_name]
     for path in places:
         if path.is_file():
-            return json.loads(path.read_text())
+            cached, problem = _read_cache(path)
+            if cached is not None:
+                return cached
+            log.warning(
+                "the statistics cache %s is damaged (%s); computing the statistics of %s again",
+                path,
+                " ".join(str(problem).split())[:200],
+                name,
+            )
     stats = compute()
     for path in places:
         try:

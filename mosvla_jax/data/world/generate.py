@@ -18,6 +18,7 @@ import tempfile
 import time
 import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from ml_collections import ConfigDict
@@ -138,12 +139,14 @@ def write_rlds_dataset(
     fingerprint: str,
     data_dir: Path,
     description: str,
+    facts: dict[str, Any] | None = None,
 ) -> None:
     """Write episodes as the RLDS/TFDS dataset `data_dir/name/VERSION`, atomically, with its fingerprint.
 
     Args:
       settings: the dataset's settings (recorded beside the fingerprint); splits: {split: episodes}, each
-        Episode's images (T, image_size, image_size, 3) uint8, states (T, 7) and actions (T, 7).
+        Episode's images (T, image_size, image_size, 3) uint8, states (T, 7) and actions (T, 7); facts: more
+        JSON fields for its generation.json (written before the digest, which then covers them).
     A temporary folder is built and moved into place only when complete, so nothing half-written is left.
     """
     with tempfile.TemporaryDirectory(dir=data_dir, prefix=f".tmp_{name}_") as tmp:
@@ -162,9 +165,8 @@ def write_rlds_dataset(
         with contextlib.redirect_stdout(io.StringIO()):  # tfds prints "Downloading and preparing ..."
             builder.download_and_prepare()
         built = Path(tmp) / name / VERSION
-        (built / FINGERPRINT_FILE).write_text(
-            json.dumps({"fingerprint": fingerprint, "lab": settings.to_dict()}, default=list, indent=1)
-        )
+        record = {"fingerprint": fingerprint, "lab": settings.to_dict(), **(facts or {})}
+        (built / FINGERPRINT_FILE).write_text(json.dumps(record, default=list, indent=1))
         file_digest.write_digest(built, {"fingerprint": fingerprint})  # what `stale_reason` checks
         target = data_dir / name / VERSION
         if target.exists():
@@ -174,18 +176,23 @@ def write_rlds_dataset(
 
 
 def stale_reason(data_dir: Path, name: str, fingerprint: str) -> str | None:
-    """Why `data_dir/name` must be (re)generated: missing, written with another fingerprint, or damaged (a file
-    that differs from the digest written with it; for data written before digests, a tfrecord file cut inside a
-    record, the check a training run makes when TensorFlow reports lost data). None when it is intact."""
+    """Why `data_dir/name` must be (re)generated: missing, written with another fingerprint, or damaged (a
+    generation.json that is not JSON or holds no fingerprint; a file that differs from the digest written with it;
+    for data written before digests, a tfrecord file cut inside a record, the check a training run makes when
+    TensorFlow reports lost data). None when it is intact; the reasons of damage start with "damaged"."""
     folder = data_dir / name / VERSION
     marker = folder / FINGERPRINT_FILE
     if not marker.exists():
         return "not generated yet"
     try:
-        written = json.loads(marker.read_text()).get("fingerprint")
-    except (ValueError, AttributeError):
-        return f"its {FINGERPRINT_FILE} is damaged"
-    if written != fingerprint:
+        record = json.loads(marker.read_bytes().decode("utf-8"))
+    except OSError as error:
+        return f"damaged: its {FINGERPRINT_FILE} cannot be read ({error.strerror or error})"
+    except (ValueError, RecursionError):  # UnicodeDecodeError and JSONDecodeError are ValueErrors
+        return f"damaged: its {FINGERPRINT_FILE} is not JSON"
+    if not isinstance(record, dict) or not isinstance(record.get("fingerprint"), str):
+        return f"damaged: its {FINGERPRINT_FILE} holds no fingerprint"
+    if record["fingerprint"] != fingerprint:
         return "its settings changed"
     try:
         file_digest.verify_digest(folder)

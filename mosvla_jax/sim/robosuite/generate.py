@@ -23,8 +23,6 @@ from ml_collections import ConfigDict
 from tqdm import tqdm
 
 from mosvla_jax.data.world.generate import (
-    FINGERPRINT_FILE,
-    VERSION,
     stale_reason,
     write_rlds_dataset,
     write_tokenizer,
@@ -126,12 +124,10 @@ def write_setting(name: str, setting: dict, generator: dict, image_size: int, fi
     splits, failed = setting_splits(name, setting_config, generator_config, scenes, bar)
     seconds = time.perf_counter() - start
     description = f"mosvla_jax robosuite setting '{name}': {json.dumps(setting, default=list)}"
-    write_rlds_dataset(name, setting_config, splits, image_size, fingerprint, Path(root), description)
-    marker = Path(root) / name / VERSION / FINGERPRINT_FILE
-    record = json.loads(marker.read_text())
     frames = sum(len(e.actions) for eps in splits.values() for e in eps)
-    record.update(failed_expert_episodes=failed, frames=frames, seconds=round(seconds, 1))
-    marker.write_text(json.dumps(record, indent=1))
+    # recorded in the generation.json as it is written: changed after the digest, it would read as damaged
+    facts = {"failed_expert_episodes": failed, "frames": frames, "seconds": round(seconds, 1)}
+    write_rlds_dataset(name, setting_config, splits, image_size, fingerprint, Path(root), description, facts)
     return name
 
 
