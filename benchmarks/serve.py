@@ -12,17 +12,28 @@ load generator: on a small machine the robots' own CPU time is taken from the se
 by --requests per robot and --max_seconds. Target: with batching, actions/s at 16 robots >= 4 x one robot's,
 and p99 at 16 robots <= 2 x one robot's p99. Writes benchmarks/results/serve.json:
 {"clients": {"<n>": {"batching": {"p50_ms", "p99_ms", "actions_per_s"}, "no_batching": {...}}}, ...}.
+
+    python benchmarks/serve.py --oversized                  # 16 robots, one of them sending oversized images
+
+--oversized: one batching server and 16 robots; in every trial the 16th robot first acts like the others, then
+sends, in a closed loop of its own process, act requests with a 1 x 40,000,000 x 3 image (120 MB, under the
+message limit: --oversized_shape), which the server refuses from the array's header. The table gives the other
+15 robots' latency in both runs. Target: their p99 with the oversized robot <= 2 x their p99 without it.
+Writes benchmarks/results/serve_oversized.json.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import multiprocessing
 import re
 import subprocess
 import sys
 import tempfile
 import time
+from multiprocessing.queues import Queue
+from multiprocessing.synchronize import Event
 from pathlib import Path
 
 if not __package__:
@@ -35,6 +46,7 @@ from benchmarks.common import RESULTS_DIR, ROOT, comma_separated, machine_info, 
 
 LAB = "heldout_rot45"
 THROUGHPUT_TARGET, LATENCY_TARGET = 4.0, 2.0  # at the most robots, against one robot
+OVERSIZED_TARGET = 2.0  # the other robots' p99 with one robot sending oversized images, against without it
 
 
 def robots_demos(frames, count: int) -> list[tuple[np.ndarray, str, np.ndarray]]:
@@ -47,13 +59,17 @@ def robots_demos(frames, count: int) -> list[tuple[np.ndarray, str, np.ndarray]]
     return demos
 
 
-def load(url: str, skills: list[str], demos: list, requests: int, max_seconds: float) -> dict[str, float]:
+def load(
+    url: str, skills: list[str], demos: list, requests: int, max_seconds: float, report: int | None = None
+) -> dict[str, float]:
     """len(skills) robots acting at once through `url`, each up to `requests` times within `max_seconds`:
-    {"p50_ms", "p99_ms", "max_ms", "actions_per_s", "actions"}."""
-    return asyncio.run(_load(url, skills, demos, requests, max_seconds))
+    {"p50_ms", "p99_ms", "max_ms", "actions_per_s", "actions"} of the first `report` robots (default: all)."""
+    return asyncio.run(_load(url, skills, demos, requests, max_seconds, report))
 
 
-async def _load(url: str, skills: list[str], demos: list, requests: int, max_seconds: float) -> dict[str, float]:
+async def _load(
+    url: str, skills: list[str], demos: list, requests: int, max_seconds: float, report: int | None = None
+) -> dict[str, float]:
     from mosvla_jax.serving.client import AsyncPolicyClient
 
     clients = [await AsyncPolicyClient.connect(url) for _ in skills]
@@ -74,7 +90,7 @@ async def _load(url: str, skills: list[str], demos: list, requests: int, max_sec
     wall = time.perf_counter() - start
     for client in clients:
         await client.close()
-    every = np.concatenate([np.asarray(x) for x in latencies]) * 1000
+    every = np.concatenate([np.asarray(x) for x in latencies[:report]]) * 1000
     return {
         "p50_ms": float(np.percentile(every, 50)),
         "p99_ms": float(np.percentile(every, 99)),
@@ -152,6 +168,109 @@ def measure(
     return medians, every
 
 
+def oversized_robot(
+    url: str, shape: tuple[int, ...], skill: str, instruction: str, ready: Event, stop: Event, out: Queue
+) -> None:
+    """A robot (in its own process) that acts with uint8 images of `shape` in a closed loop until `stop` is set:
+    one message, encoded once, sent again as soon as its reply comes. Sets `ready` once connected; puts
+    {"requests", "refused", "mean_ms", "message_mb", "error"} (the first reply's error) on the queue `out`."""
+    from websockets.sync.client import connect
+
+    from mosvla_jax.serving.protocol import decode, encode
+
+    image = np.zeros(shape, np.uint8)
+    message = encode({"verb": "act", "image": image, "instruction": instruction, "skill": skill, "id": 0})
+    del image
+    took, refused, error = [], 0, ""
+    with connect(url, max_size=None, compression=None, open_timeout=60) as raw:
+        ready.set()
+        while not stop.is_set():
+            start = time.perf_counter()
+            raw.send(message)
+            answer = decode(raw.recv(timeout=120))
+            took.append(time.perf_counter() - start)
+            refused += not answer["ok"]
+            error = error or str(answer.get("error", ""))
+    mean_ms = float(np.mean(took) * 1000) if took else float("nan")
+    out.put(
+        {
+            "requests": len(took),
+            "refused": refused,
+            "mean_ms": mean_ms,
+            "message_mb": len(message) / 1e6,
+            "error": error,
+        }
+    )
+
+
+def peak_rss_mb(pid: int) -> float | None:
+    """The peak resident memory (VmHWM) of process `pid` in MB, where the system reports it (Linux)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return None
+    match = re.search(r"VmHWM:\s+(\d+) kB", status)
+    return int(match.group(1)) / 1024 if match else None
+
+
+def measure_oversized(
+    workdir: str,
+    frames,
+    robots: int,
+    shape: tuple[int, ...],
+    requests: int,
+    max_seconds: float,
+    trials: int,
+    max_wait_ms: float,
+    max_batch: int,
+) -> dict:
+    """One batching server; every trial runs `robots` robots for `max_seconds` (the last acting like the others),
+    then the same with the last one sending images of `shape` from its own process. Returns {"without",
+    "with": medians over trials of the other robots' figures, "every_trial", "oversized_robot": its figures
+    (summed requests and refusals, mean round trip), "server_peak_rss_mb": {"before", "after"} oversized images}."""
+    from mosvla_jax.serving.client import PolicyClient
+
+    demos = robots_demos(frames, robots)
+    others = robots - 1
+    size = int(frames.images.shape[1])
+    every: dict[str, list[dict]] = {"without": [], "with": []}
+    sender: list[dict] = []
+    context = multiprocessing.get_context("spawn")  # a process of its own: its copies of 120 MB take no GIL here
+    with tempfile.TemporaryDirectory() as skills_dir:
+        process, url = start_server(workdir, skills_dir, True, max_wait_ms, size, max_batch)
+        try:
+            with PolicyClient(url) as setup:
+                skills = [setup.adapt(*demo)["skill_id"] for demo in demos]
+            load(url, skills, demos, min(requests, 5), max_seconds)  # the clients' own first calls
+            rss = {"before": peak_rss_mb(process.pid)}
+            for _ in tqdm(range(trials), desc="trials", unit="trial"):
+                every["without"].append(load(url, skills, demos, requests, max_seconds, report=others))
+                ready, stop, out = context.Event(), context.Event(), context.Queue()
+                robot = context.Process(
+                    target=oversized_robot, args=(url, shape, skills[-1], demos[-1][1], ready, stop, out)
+                )
+                robot.start()
+                if not ready.wait(timeout=120):
+                    raise SystemExit("error: the oversized robot did not connect within 120 s")
+                every["with"].append(load(url, skills[:others], demos, requests, max_seconds))
+                stop.set()
+                sender.append(out.get(timeout=300))
+                robot.join(timeout=60)
+            rss["after"] = peak_rss_mb(process.pid)
+        finally:
+            process.terminate()
+            process.wait(timeout=60)
+    medians = {mode: {key: float(np.median([t[key] for t in runs])) for key in runs[0]} for mode, runs in every.items()}
+    robot_figures = {
+        "requests": sum(s["requests"] for s in sender),
+        "refused": sum(s["refused"] for s in sender),
+        "mean_ms": float(np.mean([s["mean_ms"] for s in sender])),
+        "message_mb": sender[0]["message_mb"],
+        "error": sender[0]["error"],
+    }
+    return {**medians, "every_trial": every, "oversized_robot": robot_figures, "server_peak_rss_mb": rss}
+
+
 def forward_ms(workdir: str, frames, counts: list[int], repeats: int = 50) -> dict[str, float]:
     """The policy's own act (one forward, no server) on n rows, for every n in `counts`, in this process with the
     servers stopped: {"<n>": median ms}. The compute a batch of n costs whatever the server does."""
@@ -184,6 +303,10 @@ def main() -> None:
     parser.add_argument("--max_wait_ms", type=float, default=5.0, help="the server's batching window")
     parser.add_argument("--max_batch", type=int, default=32, help="the server's largest batch")
     parser.add_argument("--output", default=None, help="default: benchmarks/results/serve.json")
+    parser.add_argument(
+        "--oversized", action="store_true", help="16 robots (the most of --clients), one sending oversized images"
+    )
+    parser.add_argument("--oversized_shape", default="1,40000000,3", help="--oversized: that robot's image shape")
     args = parser.parse_args()
     from mosvla_jax import MoSVLAPolicy
     from mosvla_jax.data.loading import load_split
@@ -193,6 +316,9 @@ def main() -> None:
     config = MoSVLAPolicy.load(args.workdir).config
     frames = load_split(config, [LAB], "train")[0]
     counts = comma_separated(args.clients, int)
+    if args.oversized:
+        report_oversized(args, frames, max(counts), tuple(comma_separated(args.oversized_shape, int)))
+        return
     results, trials = measure(
         args.workdir, frames, counts, args.requests, args.max_seconds, args.max_wait_ms, args.max_batch, args.trials
     )
@@ -240,6 +366,62 @@ def main() -> None:
             "machine": machine_info(),
             "clients": results,
             "every_trial": trials,
+        },
+    )
+
+
+def report_oversized(args: argparse.Namespace, frames, robots: int, shape: tuple[int, ...]) -> None:
+    """--oversized: measure, print the table and write benchmarks/results/serve_oversized.json."""
+    figures = measure_oversized(
+        args.workdir,
+        frames,
+        robots,
+        shape,
+        args.requests,
+        args.max_seconds,
+        args.trials,
+        args.max_wait_ms,
+        args.max_batch,
+    )
+    without, with_it, robot = figures["without"], figures["with"], figures["oversized_robot"]
+    ratio = with_it["p99_ms"] / without["p99_ms"]
+    met = ratio <= OVERSIZED_TARGET
+    described = f"trained run {args.workdir}"
+    image = " x ".join(map(str, shape))
+    print(
+        f"\n{described}, batching window {args.max_wait_ms} ms, {robots} robots, up to {args.requests} actions per "
+        f"robot in {args.max_seconds} s, medians of {args.trials} trials; figures of the other {robots - 1} robots"
+    )
+    print("| the last robot | others p50 / p99 / max (ms) | others actions/s |")
+    print("|---|---:|---:|")
+    for label, row in (("acts like the others", without), (f"sends {image} images", with_it)):
+        latency = f"{row['p50_ms']:.1f} / {row['p99_ms']:.1f} / {row['max_ms']:.0f}"
+        print(f"| {label} | {latency} | {row['actions_per_s']:.0f} |")
+    print(
+        f"\nothers' p99 with the oversized robot against without: x{ratio:.2f} (target <= {OVERSIZED_TARGET}): "
+        f"{'met' if met else 'NOT met'}"
+    )
+    print(
+        f"the oversized robot: {robot['refused']} of {robot['requests']} requests refused "
+        f"({robot['message_mb']:.0f} MB each), mean round trip {robot['mean_ms']:.0f} ms; the reply: {robot['error']!r}"
+    )
+    rss = figures["server_peak_rss_mb"]
+    if rss["before"] is not None:
+        print(f"server peak RSS: {rss['before']:.0f} MB before the oversized requests, {rss['after']:.0f} MB after")
+    write_json(
+        args.output or RESULTS_DIR / "serve_oversized.json",
+        {
+            "model": described,
+            "max_wait_ms": args.max_wait_ms,
+            "requests_per_client": args.requests,
+            "max_seconds": args.max_seconds,
+            "trials": args.trials,
+            "robots": robots,
+            "oversized_shape": list(shape),
+            "p99_ratio": ratio,
+            "target_met": met,
+            "machine": machine_info(),
+            **figures,
         },
     )
 

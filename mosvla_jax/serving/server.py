@@ -54,6 +54,7 @@ from mosvla_jax.serving.skill_store import SkillStore
 log = logging.getLogger(__name__)
 HEALTH_PATH = "/healthz"
 UNEXPECTED_LOG_INTERVAL_S = 10.0  # at most one log record (with its traceback) per this many seconds
+WARM_UP_INSTRUCTION = "go"  # short enough for any run's prompt length (prompts are padded to it: one shape)
 IMAGE_FIELDS = {"act": ("image", 3), "adapt": ("images", 4)}  # each verb's camera images and their dims
 
 
@@ -99,7 +100,7 @@ class PolicyServer:
         skill = self.policy.datasets[0]
         sizes = sorted({bucket(n, self.policy.forward_batch) for n in range(1, self.batcher.max_batch + 1)})
         for n in sizes:
-            self.policy.act(np.zeros((n, height, width, 3), np.uint8), ["warm up"] * n, skill)
+            self.policy.act(np.zeros((n, height, width, 3), np.uint8), [WARM_UP_INSTRUCTION] * n, skill)
         return len(sizes)
 
     def hello(self) -> dict[str, Any]:
