@@ -59,7 +59,7 @@ def success_chart(rows: list[ClosedLoopRow], path: Path) -> None:
     episodes = sorted({r.episodes for r in rows})
     ax.set_title(f"One-shot closed loop in robosuite, {'/'.join(map(str, episodes))} episodes per bar")
     ax.grid(axis="y", alpha=0.3, zorder=0)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.0, 1.0))  # beside the bars, never over one
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
