@@ -9,7 +9,9 @@ metadata JSON, as the training loop does:
   - blocking (the reference: orbax with `enable_async_checkpointing=False`): the loop waits for the whole save;
   - asynchronous (the project's default): "blocked" is how long `save` holds the loop (orbax copies the arrays
     to host memory and starts the write), "total" is until `wait_until_finished()` returns (the write done);
-  - restore: `checkpoints.restore` into the abstract state (what a resumed run does), arrays on the device.
+  - seal: the digest (sha256 of every file) a training run writes once a save has finished;
+  - restore: `checkpoints.restore` into the abstract state (what a resumed run does), arrays on the device,
+    which checks the digest first ("of it digest": that check alone).
 Each figure is the median of --repeats saves of distinct steps (the manager keeps the last 2, as training
 does). Also recorded: parameter and state bytes, the bytes on disk of one checkpoint, and the load the machine
 had (`benchmarks.cpu_contention.contention`). Checkpoints go to a temporary folder under --dir (default: the system's
@@ -43,6 +45,7 @@ from ml_collections import ConfigDict
 from benchmarks.common import MB, RESULTS_DIR, comma_separated, directory_bytes, machine_info, write_json
 from benchmarks.cpu_contention import contention
 from benchmarks.model_configs import small_config, tiny_config
+from mosvla_jax import file_digest
 from mosvla_jax.training import checkpoints
 from mosvla_jax.training.state import abstract_train_state, create_train_state
 
@@ -83,13 +86,20 @@ def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
     """Blocking and asynchronous save times, restore time and sizes of `config`'s train state.
 
     Returns {"params", "param_bytes", "state_bytes", "disk_bytes", "blocking_s", "async_blocked_s",
-    "async_total_s", "restore_s" (medians over `repeats`), "samples": {name: [seconds, ...]}}.
+    "async_total_s", "seal_s", "verify_s", "restore_s" (medians over `repeats`), "samples": {name: [seconds, ...]}}.
     """
     config.workdir = str(folder)
     state = _like_trained(create_train_state(config).state)
     table = np.ones((8, config.model.head.num_basis), np.float32)
     meta = {"config": config.to_json(), "step": 0}
-    samples: dict[str, list[float]] = {"blocking_s": [], "async_blocked_s": [], "async_total_s": [], "restore_s": []}
+    samples: dict[str, list[float]] = {
+        "blocking_s": [],
+        "async_blocked_s": [],
+        "async_total_s": [],
+        "seal_s": [],
+        "verify_s": [],
+        "restore_s": [],
+    }
     for asynchronous, name in ((False, "blocking"), (True, "async")):
         workdir = folder / name
         manager = checkpoints.make_manager(workdir, config.train, asynchronous=asynchronous)
@@ -104,12 +114,18 @@ def measure(config: ConfigDict, folder: Path, repeats: int) -> dict[str, Any]:
             if asynchronous:
                 samples["async_blocked_s"].append(returned - start)
                 samples["async_total_s"].append(done - start)
+                start = time.perf_counter()  # the seal a training run adds once the save has finished
+                file_digest.write_digest(checkpoints.checkpoint_dir(workdir) / str(step), {"finite": True})
+                samples["seal_s"].append(time.perf_counter() - start)
             else:
                 samples["blocking_s"].append(done - start)
         if asynchronous:
             abstract = abstract_train_state(config).state
             for _ in range(repeats):
                 start = time.perf_counter()
+                file_digest.verify_digest(checkpoints.checkpoint_dir(workdir) / str(manager.latest_step()))
+                samples["verify_s"].append(time.perf_counter() - start)
+                start = time.perf_counter()  # the restore checks the digest again: verify_s is part of it
                 restored, _, _ = checkpoints.restore(manager, manager.latest_step(), abstract)
                 jax.block_until_ready(restored)
                 samples["restore_s"].append(time.perf_counter() - start)
@@ -130,14 +146,14 @@ def print_table(rows: dict[str, Any]) -> None:
     """One line per model: sizes, blocking save, asynchronous blocked / total, restore."""
     print(
         f"\n{'model':<8}{'params':>10}{'state MB':>10}{'disk MB':>9}{'blocking':>10}{'async: blocked':>16}"
-        f"{'total':>9}{'hidden':>8}{'restore':>9}"
+        f"{'total':>9}{'hidden':>8}{'seal':>8}{'restore':>9}{'of it digest':>13}"
     )
     for name, r in rows.items():
         hidden = 1 - r["async_blocked_s"] / r["blocking_s"]
         print(
             f"{name:<8}{r['params'] / 1e6:>9.2f}M{r['state_bytes'] / MB:>10.1f}{r['disk_bytes'] / MB:>9.1f}"
             f"{r['blocking_s']:>9.3f}s{r['async_blocked_s']:>15.3f}s{r['async_total_s']:>8.3f}s{hidden:>8.0%}"
-            f"{r['restore_s']:>8.3f}s"
+            f"{r['seal_s']:>7.3f}s{r['restore_s']:>8.3f}s{r['verify_s']:>12.3f}s"
         )
     print("(hidden: the share of the blocking save's time the loop no longer waits for)")
 

@@ -30,6 +30,8 @@ def test_benchmark_tiny(tmp_path: Path) -> None:
         "blocking_s",
         "async_blocked_s",
         "async_total_s",
+        "seal_s",
+        "verify_s",
         "restore_s",
     ):
         assert _positive(row[key]), key
