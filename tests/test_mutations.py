@@ -31,6 +31,8 @@ class Mutant:
     tests: tuple[str, ...]
 
 
+MIXED_BATCH = "tests/policy/test_mixed_batches.py::test_each_row_of_a_mixed_batch_is_that_row_acted_alone"
+
 MUTANTS = (
     Mutant(
         "gram term subtracted",
@@ -125,6 +127,27 @@ MUTANTS = (
         "        if self.augment:\n",
         "        if False:\n",
         ("tests/training/test_memory_augment.py::test_memory_source_augments_reproducibly_and_only_the_pixels",),
+    ),
+    Mutant(
+        "every row of a forward on the first row's instruction",
+        "mosvla_jax/policy/policy.py",
+        "rows = np.array([prompts.index(i) for i in instructions])",
+        "rows = np.array([prompts.index(instructions[0]) for i in instructions])",
+        (MIXED_BATCH,),
+    ),
+    Mutant(
+        "every row un-normalised with the first row's statistics",
+        "mosvla_jax/policy/policy.py",
+        "for row, stats in enumerate(statistics or []):",
+        "for row, stats in enumerate([(statistics or [None])[0]] * len(statistics or [])):",
+        (MIXED_BATCH,),
+    ),
+    Mutant(
+        "a checkpoint's digest compares sizes only",
+        "mosvla_jax/file_digest.py",
+        'if actual[name]["sha256"] != expected[name].get("sha256"):',
+        "if False:",
+        ("tests/training/test_checkpoint_integrity.py::test_a_digest_finds_any_change_to_any_file",),
     ),
 )
 
