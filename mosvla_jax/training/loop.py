@@ -153,7 +153,7 @@ def _train_in_workdir(
         sealed = saver.newest_sealed()
         if sealed is None:
             return f"No checkpoint in {where} is sealed (verified)"
-        return f"The last sealed (verified) checkpoint is step {sealed} in {where}"
+        return f"The last good (sealed) checkpoint is intact in {where} (step {sealed})"
 
     guard = DivergenceGuard(config.train.max_bad_steps_in_a_row, last_good_checkpoint)
     interval = IntervalMetrics(config.train.batch_size, start_time)
