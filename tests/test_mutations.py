@@ -32,6 +32,7 @@ class Mutant:
 
 
 MIXED_BATCH = "tests/policy/test_mixed_batches.py::test_each_row_of_a_mixed_batch_is_that_row_acted_alone"
+MIXED_REQUESTS = "tests/serving/test_mixed_requests.py::test_each_robot_gets_the_action_of_its_own_request"
 
 MUTANTS = (
     Mutant(
@@ -133,7 +134,7 @@ MUTANTS = (
         "mosvla_jax/policy/policy.py",
         "rows = np.array([prompts.index(i) for i in instructions])",
         "rows = np.array([prompts.index(instructions[0]) for i in instructions])",
-        (MIXED_BATCH,),
+        (MIXED_REQUESTS,),
     ),
     Mutant(
         "every row un-normalised with the first row's statistics",
