@@ -16,8 +16,9 @@ and p99 at 16 robots <= 2 x one robot's p99. Writes benchmarks/results/serve.jso
     python benchmarks/serve.py --oversized                  # 16 robots, one of them sending oversized images
 
 --oversized: one batching server and 16 robots; in every trial the 16th robot first acts like the others, then
-sends, in a closed loop of its own process, act requests with a 1 x 40,000,000 x 3 image (120 MB, under the
-message limit: --oversized_shape), which the server refuses from the array's header. The table gives the other
+sends, in a closed loop of its own process, act requests with the largest image a message within the server's
+limit carries (--oversized_shape: another shape; one over twice the limit gets its connection closed, and the
+robot connects again), which the server refuses from the array's header. The table gives the other
 15 robots' latency in both runs. Target: their p99 with the oversized robot <= 2 x their p99 without it.
 Writes benchmarks/results/serve_oversized.json.
 """
@@ -172,8 +173,10 @@ def oversized_robot(
     url: str, shape: tuple[int, ...], skill: str, instruction: str, ready: Event, stop: Event, out: Queue
 ) -> None:
     """A robot (in its own process) that acts with uint8 images of `shape` in a closed loop until `stop` is set:
-    one message, encoded once, sent again as soon as its reply comes. Sets `ready` once connected; puts
-    {"requests", "refused", "mean_ms", "message_mb", "error"} (the first reply's error) on the queue `out`."""
+    one message, encoded once, sent again as soon as its reply comes, or on a new connection when the server
+    closed the last one (a message over twice its limit). Sets `ready` once connected; puts {"requests",
+    "refused", "closed", "mean_ms", "message_mb", "error"} (the first reply's error) on the queue `out`."""
+    from websockets.exceptions import ConnectionClosed
     from websockets.sync.client import connect
 
     from mosvla_jax.serving.protocol import decode, encode
@@ -181,26 +184,39 @@ def oversized_robot(
     image = np.zeros(shape, np.uint8)
     message = encode({"verb": "act", "image": image, "instruction": instruction, "skill": skill, "id": 0})
     del image
-    took, refused, error = [], 0, ""
-    with connect(url, max_size=None, compression=None, open_timeout=60) as raw:
-        ready.set()
-        while not stop.is_set():
-            start = time.perf_counter()
-            raw.send(message)
-            answer = decode(raw.recv(timeout=120))
-            took.append(time.perf_counter() - start)
-            refused += not answer["ok"]
-            error = error or str(answer.get("error", ""))
+    took, refused, closed, error = [], 0, 0, ""
+    while not stop.is_set():
+        with connect(url, max_size=None, compression=None, open_timeout=60) as raw:
+            ready.set()
+            while not stop.is_set():
+                start = time.perf_counter()
+                try:
+                    raw.send(message)
+                    answer = decode(raw.recv(timeout=120))
+                except ConnectionClosed as reason:
+                    took.append(time.perf_counter() - start)
+                    closed += 1
+                    error = error or f"connection closed: {reason}"
+                    break
+                took.append(time.perf_counter() - start)
+                refused += not answer["ok"]
+                error = error or str(answer.get("error", ""))
     mean_ms = float(np.mean(took) * 1000) if took else float("nan")
     out.put(
         {
             "requests": len(took),
             "refused": refused,
+            "closed": closed,
             "mean_ms": mean_ms,
             "message_mb": len(message) / 1e6,
             "error": error,
         }
     )
+
+
+def largest_image_shape(max_message_bytes: int) -> tuple[int, int, int]:
+    """The (1, W, 3) image whose act message is the largest a server with this limit reads (4 KB to spare)."""
+    return (1, (max_message_bytes - 4096) // 3, 3)
 
 
 def peak_rss_mb(pid: int) -> float | None:
@@ -217,7 +233,7 @@ def measure_oversized(
     workdir: str,
     frames,
     robots: int,
-    shape: tuple[int, ...],
+    shape: tuple[int, ...] | None,
     requests: int,
     max_seconds: float,
     trials: int,
@@ -225,7 +241,8 @@ def measure_oversized(
     max_batch: int,
 ) -> dict:
     """One batching server; every trial runs `robots` robots for `max_seconds` (the last acting like the others),
-    then the same with the last one sending images of `shape` from its own process. Returns {"without",
+    then the same with the last one sending images of `shape` (None: the largest a message within the server's
+    limit carries) from its own process. Returns {"shape", "max_message_bytes", "without",
     "with": medians over trials of the other robots' figures, "every_trial", "oversized_robot": its figures
     (summed requests and refusals, mean round trip), "server_peak_rss_mb": {"before", "after"} oversized images}."""
     from mosvla_jax.serving.client import PolicyClient
@@ -241,6 +258,8 @@ def measure_oversized(
         try:
             with PolicyClient(url) as setup:
                 skills = [setup.adapt(*demo)["skill_id"] for demo in demos]
+                limit = int(setup.hello()["max_message_bytes"])
+            shape = shape or largest_image_shape(limit)
             load(url, skills, demos, min(requests, 5), max_seconds)  # the clients' own first calls
             rss = {"before": peak_rss_mb(process.pid)}
             for _ in tqdm(range(trials), desc="trials", unit="trial"):
@@ -264,11 +283,19 @@ def measure_oversized(
     robot_figures = {
         "requests": sum(s["requests"] for s in sender),
         "refused": sum(s["refused"] for s in sender),
+        "closed": sum(s["closed"] for s in sender),
         "mean_ms": float(np.mean([s["mean_ms"] for s in sender])),
         "message_mb": sender[0]["message_mb"],
         "error": sender[0]["error"],
     }
-    return {**medians, "every_trial": every, "oversized_robot": robot_figures, "server_peak_rss_mb": rss}
+    return {
+        "shape": list(shape),
+        "max_message_bytes": limit,
+        **medians,
+        "every_trial": every,
+        "oversized_robot": robot_figures,
+        "server_peak_rss_mb": rss,
+    }
 
 
 def forward_ms(workdir: str, frames, counts: list[int], repeats: int = 50) -> dict[str, float]:
@@ -306,7 +333,11 @@ def main() -> None:
     parser.add_argument(
         "--oversized", action="store_true", help="16 robots (the most of --clients), one sending oversized images"
     )
-    parser.add_argument("--oversized_shape", default="1,40000000,3", help="--oversized: that robot's image shape")
+    parser.add_argument(
+        "--oversized_shape",
+        default="largest",
+        help="--oversized: that robot's image shape, e.g. 1,40000000,3 (default: the largest a message can carry)",
+    )
     args = parser.parse_args()
     from mosvla_jax import MoSVLAPolicy
     from mosvla_jax.data.loading import load_split
@@ -317,7 +348,8 @@ def main() -> None:
     frames = load_split(config, [LAB], "train")[0]
     counts = comma_separated(args.clients, int)
     if args.oversized:
-        report_oversized(args, frames, max(counts), tuple(comma_separated(args.oversized_shape, int)))
+        shape = None if args.oversized_shape == "largest" else tuple(comma_separated(args.oversized_shape, int))
+        report_oversized(args, frames, max(counts), shape)
         return
     results, trials = measure(
         args.workdir, frames, counts, args.requests, args.max_seconds, args.max_wait_ms, args.max_batch, args.trials
@@ -370,7 +402,7 @@ def main() -> None:
     )
 
 
-def report_oversized(args: argparse.Namespace, frames, robots: int, shape: tuple[int, ...]) -> None:
+def report_oversized(args: argparse.Namespace, frames, robots: int, shape: tuple[int, ...] | None) -> None:
     """--oversized: measure, print the table and write benchmarks/results/serve_oversized.json."""
     figures = measure_oversized(
         args.workdir,
@@ -387,7 +419,7 @@ def report_oversized(args: argparse.Namespace, frames, robots: int, shape: tuple
     ratio = with_it["p99_ms"] / without["p99_ms"]
     met = ratio <= OVERSIZED_TARGET
     described = f"trained run {args.workdir}"
-    image = " x ".join(map(str, shape))
+    image = " x ".join(map(str, figures["shape"]))
     print(
         f"\n{described}, batching window {args.max_wait_ms} ms, {robots} robots, up to {args.requests} actions per "
         f"robot in {args.max_seconds} s, medians of {args.trials} trials; figures of the other {robots - 1} robots"
@@ -402,8 +434,9 @@ def report_oversized(args: argparse.Namespace, frames, robots: int, shape: tuple
         f"{'met' if met else 'NOT met'}"
     )
     print(
-        f"the oversized robot: {robot['refused']} of {robot['requests']} requests refused "
-        f"({robot['message_mb']:.0f} MB each), mean round trip {robot['mean_ms']:.0f} ms; the reply: {robot['error']!r}"
+        f"the oversized robot: {robot['refused']} of {robot['requests']} requests refused, {robot['closed']} "
+        f"connections closed ({robot['message_mb']:.1f} MB each), mean round trip {robot['mean_ms']:.0f} ms; "
+        f"the reply: {robot['error']!r}"
     )
     rss = figures["server_peak_rss_mb"]
     if rss["before"] is not None:
@@ -417,7 +450,7 @@ def report_oversized(args: argparse.Namespace, frames, robots: int, shape: tuple
             "max_seconds": args.max_seconds,
             "trials": args.trials,
             "robots": robots,
-            "oversized_shape": list(shape),
+            "oversized_shape": figures["shape"],
             "p99_ratio": ratio,
             "target_met": met,
             "machine": machine_info(),

@@ -10,8 +10,6 @@ import gc
 import os
 import tempfile
 
-from mosvla_jax.serving.protocol import DEFAULT_MAX_MESSAGE_BYTES
-
 
 def main() -> None:
     """Parse the flags, load the policy, serve until interrupted."""
@@ -32,7 +30,12 @@ def main() -> None:
     parser.add_argument(
         "--warm_up", type=int, nargs=2, metavar=("H", "W"), default=None, help="compile every batch size first"
     )
-    parser.add_argument("--max_message_mb", type=float, default=DEFAULT_MAX_MESSAGE_BYTES / 2**20)
+    parser.add_argument(
+        "--max_message_mb",
+        type=float,
+        default=None,
+        help="largest request (default: a 512-frame demonstration at the model's resolution, 8 to 128 MB)",
+    )
     parser.add_argument(
         "--max_image_side", type=int, default=None, help="largest camera image side (default: 16x the model's)"
     )
@@ -40,6 +43,8 @@ def main() -> None:
         "--max_image_pixels", type=int, default=None, help="largest camera image (default: 64x the model's pixels)"
     )
     args = parser.parse_args()
+    if args.max_message_mb is not None and not args.max_message_mb > 0:
+        parser.error(f"--max_message_mb must be a positive number of megabytes, got {args.max_message_mb}")
     from mosvla_jax.cli import run_main
     from mosvla_jax.policy import MoSVLAPolicy
     from mosvla_jax.serving.servable import ServablePolicy, ServedOpenVLA
@@ -61,7 +66,7 @@ def main() -> None:
             policy,
             skills_dir,
             token=os.environ.get("MOSVLA_SERVE_TOKEN") or None,
-            max_message_bytes=int(args.max_message_mb * 2**20),
+            max_message_bytes=None if args.max_message_mb is None else int(args.max_message_mb * 2**20),
             max_image_side=args.max_image_side,
             max_image_pixels=args.max_image_pixels,
             max_batch=args.max_batch,

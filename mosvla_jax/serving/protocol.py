@@ -25,7 +25,13 @@ ARRAY_EXT = 42  # the msgpack extension code of a numpy array
 DTYPES = ("bool", "uint8", "int32", "int64", "float32", "float64")  # what an array in a message may be
 MAX_DIMS = 6
 MAX_DEPTH = 8  # nesting of maps and lists
-DEFAULT_MAX_MESSAGE_BYTES = 128 * 2**20  # a 300-step demonstration of 256 x 256 images is ~60 MB
+DEFAULT_MAX_MESSAGE_BYTES = 128 * 2**20  # the most any message may take (a client's replies; a server's cap)
+# A server's own limit comes from its model (`max_message_bytes_for_model`): a demonstration of this many frames at
+# the model's resolution, within [MIN_MESSAGE_BYTES, DEFAULT_MAX_MESSAGE_BYTES]. Every byte a server accepts is
+# copied and unmasked by websockets on its event loop before anyone looks at it (~5 ms per MB on 2 busy cores), so
+# a limit far above what the model can use lets one client stall every robot (benchmarks/README.md, "Policy server").
+DEMO_FRAMES_PER_MESSAGE = 512
+MIN_MESSAGE_BYTES = 8 * 2**20
 VERBS = ("hello", "health", "adapt", "act")
 MAX_REQUEST_VALUES = 1024  # values in one request, nested ones included (its fields are arrays, strings, numbers)
 MAX_SMALL_FIELD_BYTES = 4096  # the most a verb, id or token may take: `Envelope.field` decodes nothing larger
@@ -124,7 +130,10 @@ def _check_frame(data: Any, max_bytes: int) -> None:
     if not isinstance(data, bytes | bytearray | memoryview):
         raise ProtocolError("a message must be a binary frame of msgpack, not text")
     if len(data) > max_bytes:
-        raise ProtocolError(f"a message of {len(data)} bytes is over the server's limit of {max_bytes} bytes")
+        raise ProtocolError(
+            f"a message of {len(data)} bytes is over the server's limit of {max_bytes} bytes; send camera images "
+            "at the model's resolution (hello's image_size), or start the server with a larger --max_message_mb"
+        )
 
 
 def decode(data: Any, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> dict[str, Any]:
@@ -291,6 +300,14 @@ def peek(data: Any, max_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> Envelope:
     if pos != len(view):
         raise ProtocolError(f"not a msgpack message ({len(view) - pos} bytes after the map)")
     return Envelope(data, view, spans, max_bytes)
+
+
+def max_message_bytes_for_model(image_size: int) -> int:
+    """The default message limit of a server whose model sees image_size x image_size images: room for a
+    DEMO_FRAMES_PER_MESSAGE-frame demonstration at that resolution (and 1 MiB of the rest), clipped to
+    [MIN_MESSAGE_BYTES, DEFAULT_MAX_MESSAGE_BYTES]. 8 MiB for a 32 px model, ~74 MiB for a 224 px one."""
+    need = DEMO_FRAMES_PER_MESSAGE * int(image_size) ** 2 * 3 + 2**20
+    return int(min(max(need, MIN_MESSAGE_BYTES), DEFAULT_MAX_MESSAGE_BYTES))
 
 
 @dataclasses.dataclass(frozen=True)

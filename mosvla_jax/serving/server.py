@@ -39,11 +39,11 @@ from mosvla_jax.policy.inputs import check_camera_images
 from mosvla_jax.policy.policy import bucket
 from mosvla_jax.serving.batcher import ActBatcher
 from mosvla_jax.serving.protocol import (
-    DEFAULT_MAX_MESSAGE_BYTES,
     Envelope,
     ImageLimit,
     Request,
     error_reply,
+    max_message_bytes_for_model,
     parse_request,
     peek,
     reply,
@@ -62,7 +62,8 @@ class PolicyServer:
     """Serves `policy` (a MoSVLAPolicy, or a converted OpenVLA as a ServedOpenVLA) with the skills in `skills_dir`.
 
     token: when set, every request must carry it ("token"; any text, compared as UTF-8 bytes); max_message_bytes:
-    the largest message decoded (websockets closes the connection, code 1009, on a message over twice that);
+    the largest message decoded (default: protocol.max_message_bytes_for_model of the policy's image_size; a larger
+    message gets an error reply, and websockets closes the connection, code 1009, on one over twice that);
     max_image_side / max_image_pixels: the largest camera image taken (default: ImageLimit.for_model of the
     policy's image_size, 16x its side and 64x its pixels; hello reports them); max_batch / max_wait_ms:
     act batching (`batching=False`: one forward per request); max_in_flight: requests of one connection being
@@ -76,7 +77,7 @@ class PolicyServer:
         skills_dir: str | Path,
         *,
         token: str | None = None,
-        max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+        max_message_bytes: int | None = None,
         max_image_side: int | None = None,
         max_image_pixels: int | None = None,
         max_batch: int = 32,
@@ -84,7 +85,8 @@ class PolicyServer:
         batching: bool = True,
         max_in_flight: int = 8,
     ):
-        self.policy, self.token, self.max_message_bytes = policy, token, max_message_bytes
+        self.policy, self.token = policy, token
+        self.max_message_bytes = int(max_message_bytes or max_message_bytes_for_model(int(policy.image_size)))
         self._token = None if token is None else _token_bytes(token)
         self.image_limit = ImageLimit.for_model(int(policy.image_size), max_image_side, max_image_pixels)
         self.max_in_flight = max_in_flight

@@ -7,21 +7,22 @@ and no Server header (no versions) on /healthz."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import threading
-import time
 import tracemalloc
 import urllib.request
 from typing import Any
 
 import numpy as np
 import pytest
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.serving.client import PolicyClient, ServerError
-from mosvla_jax.serving.protocol import decode, encode
+from mosvla_jax.serving.protocol import decode, encode, max_message_bytes_for_model
 from mosvla_jax.serving.server import PolicyServer, ServerThread
 
 pytestmark = [pytest.mark.slow, pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")]
@@ -40,25 +41,34 @@ def _act(image: np.ndarray, instruction: str, skill: str, request_id: int = 0, *
 
 
 def test_an_oversized_image_is_refused_at_once_while_another_robot_is_served(served, policy, frames, caplog):
-    """The issue's request: act with a 1 x 40,000,000 x 3 image (120 MB, under the 128 MB message limit, no
-    token) once made the server allocate 15 GB for 71 s while every robot waited. It gets an error reply naming
-    the limit and the fix, within seconds, while another robot's acts are answered with the right actions; an
-    image within the limit (hello says it) is served."""
+    """The issue's request: act with a 1 x 40,000,000 x 3 image (120 MB, then under the 128 MB message limit, no
+    token) once made the server allocate 15 GB for 71 s while every robot waited. The message limit now comes
+    from the model (8 MiB for its 32 px): that message is not read at all (websockets closes the connection,
+    code 1009, at the frame's header); the largest image a message can carry gets an error reply naming the image
+    limit and the fix; all the while another robot's acts are answered with the right actions; an image within
+    the limit (hello says it) is served."""
     caplog.set_level(logging.DEBUG, logger="mosvla_jax")
     name, instruction = policy.datasets[0], frames.instructions[0]
     with PolicyClient(served.url) as client:
         info = client.hello()
     assert (info["max_image_side"], info["max_image_pixels"]) == (16 * 32, 64 * 32**2)
+    assert info["max_message_bytes"] == max_message_bytes_for_model(32) == 8 * 2**20
     huge = _act(np.zeros((1, 40_000_000, 3), np.uint8), instruction, name, 7)
-    assert len(huge) < info["max_message_bytes"]
+    largest = _act(np.zeros((1, (info["max_message_bytes"] - 4096) // 3, 3), np.uint8), instruction, name, 8)
+    assert len(huge) > 2 * info["max_message_bytes"]
+    assert len(largest) <= info["max_message_bytes"]
     answers: dict[str, Any] = {}
 
     def oversized_robot() -> None:
         with connect(served.url, max_size=None, compression=None) as raw:
-            start = time.perf_counter()
-            raw.send(huge)
-            answers["huge"] = decode(raw.recv(timeout=120))
-            answers["huge_s"] = time.perf_counter() - start
+            with contextlib.suppress(ConnectionClosed):  # the server may close before all 120 MB are sent
+                raw.send(huge)
+            with pytest.raises(ConnectionClosed) as closed:
+                raw.recv(timeout=120)
+            answers["huge"] = closed.value.rcvd
+        with connect(served.url, max_size=None, compression=None) as raw:
+            raw.send(largest)
+            answers["largest"] = decode(raw.recv(timeout=120))
 
     sender = threading.Thread(target=oversized_robot)
     sender.start()
@@ -70,11 +80,12 @@ def test_an_oversized_image_is_refused_at_once_while_another_robot_is_served(ser
                 atol=1e-6,
             )
     sender.join(timeout=120)
-    answer = answers["huge"]
-    assert (answer["ok"], answer["id"]) == (False, 7)
-    assert "1 x 40000000 pixels is over this server's limit of 512 pixels a side" in answer["error"]
+    assert answers["huge"] is not None
+    assert answers["huge"].code == 1009  # "message too big", decided from the frame's header
+    answer = answers["largest"]
+    assert (answer["ok"], answer["id"]) == (False, 8)
+    assert "pixels is over this server's limit of 512 pixels a side" in answer["error"]
     assert "resize it on the robot" in answer["error"]
-    assert answers["huge_s"] < 30  # the transfer of 120 MB on a loaded machine; refusing it is microseconds
     with PolicyClient(served.url) as client:
         wide = np.zeros((8, 512, 3), np.uint8)  # within the limit: at most 512 a side, 65536 pixels
         assert client.act(wide, instruction, name).shape == (7,)
@@ -87,7 +98,8 @@ def test_refusals_are_decided_before_anything_is_decoded(policy, tmp_path):
     """answer() on an act with a 12-MB oversized image, and on a 12-MB adapt without the token or with a wrong
     one, allocates under 1 MB (msgpack's buffer for the reply is 256 KB): the image limit and the token are read
     from the envelope alone."""
-    server = PolicyServer(policy, tmp_path / "skills", token=TOKEN)
+    # a message limit above the 12 MB (the model's own, 8 MiB, would refuse them by their size alone)
+    server = PolicyServer(policy, tmp_path / "skills", token=TOKEN, max_message_bytes=32 * 2**20)
     images = np.zeros((4, 1000, 1000, 3), np.uint8)  # 12 MB of frames of 1000 x 1000, over 65536 pixels
     demo = {"verb": "adapt", "images": images, "actions": np.zeros((4, 7), np.float32), "instruction": "go"}
     cases = {
