@@ -6,8 +6,9 @@
 A held-out setting differs from the training settings in its convention (turn, gain, gripper sign) and may have a
 camera of its own (`tint`, `camera_shift`). Each variant below changes one of these and keeps the setting's name,
 so it acts in the same seeded scenes as eval.py's closed loop (the "as_is" variant is eval.py's row, episode for
-episode); "demos_<k>" keeps the setting and fits each episode's skill to k demonstrations (the expert's episodes
-in the k scenes after it) instead of one. Per variant: the expert's success, one-shot MoS-VLA's success and the
+episode); "camera_of_<other setting>" gives the setting the other's tint and camera shift; "demos_<k>" keeps
+the setting and fits each episode's skill to k demonstrations (the expert's episodes in the k scenes after it)
+instead of one. Per variant: the expert's success, one-shot MoS-VLA's success and the
 median relative residual of its fits. Writes benchmarks/results/robosuite_ablation_<setting>_<task>.json.
 """
 
@@ -51,6 +52,14 @@ def variant_setting(setting: Any, overrides: dict[str, Any]) -> Any:
     return changed
 
 
+def overrides_of(variant: str, datasets: Any) -> dict[str, Any]:
+    """The fields variant `variant` overrides; "camera_of_<name>" takes `datasets[name]`'s tint and shift."""
+    if variant.startswith("camera_of_"):
+        other = datasets[variant.removeprefix("camera_of_")]
+        return {"tint": tuple(other.tint), "camera_shift": tuple(other.camera_shift)}
+    return VARIANTS[variant]
+
+
 def demos_of(name: str) -> int:
     """How many demonstrations variant `name` fits each skill to (1 unless it is "demos_<k>")."""
     return int(name.split("_", 1)[1]) if name.startswith("demos_") else 1
@@ -75,7 +84,8 @@ def run_variant(workdir: str, setting_name: str, task_name: str, variant: str, e
     policy = _POLICIES[workdir]
     config = policy.config.copy_and_resolve_references()
     with config.unlocked():
-        config.data.datasets[setting_name] = variant_setting(config.data.datasets[setting_name], VARIANTS[variant])
+        overrides = overrides_of(variant, config.data.datasets)
+        config.data.datasets[setting_name] = variant_setting(config.data.datasets[setting_name], overrides)
     setting, generator = config.data.datasets[setting_name], config.data.generator
     k = demos_of(variant)
     scene = TaskScene(task_name, int(config.data.image_size), scene_camera(generator, task_name))
@@ -105,10 +115,10 @@ def run_variant(workdir: str, setting_name: str, task_name: str, variant: str, e
         )
         successes.append(ok)
     scene.close()
-    overrides = {key: setting[key] for key in VARIANTS[variant]}
     return {
         "variant": variant,
-        "overrides": {key: list(v) if isinstance(v, tuple) else v for key, v in overrides.items()},
+        "overrides": {key: list(v) if isinstance(v, tuple) else v for key, v in overrides.items() if v is not None}
+        | {key: bool(setting[key]) for key, v in overrides.items() if v is None},
         "demos": k,
         "expert": float(np.mean([r.success for r in experts[:episodes]])),
         "mos_vla": float(np.mean(successes)),
@@ -124,12 +134,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--setting", default="heldout_rot135_inverted")
     parser.add_argument("--task", default="lift")
     parser.add_argument("--episodes", type=int, default=50)
-    parser.add_argument("--variants", default=",".join(VARIANTS), help=f"comma-separated, of {list(VARIANTS)}")
+    parser.add_argument(
+        "--variants", default=",".join(VARIANTS), help=f"comma-separated, of {list(VARIANTS)} and camera_of_<setting>"
+    )
     parser.add_argument("--workers", type=int, default=2, help="variants acted at once, one process each")
     parser.add_argument("--output", default=None, help="JSON file (default: results/robosuite_ablation_...)")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     variants = [v for v in args.variants.split(",") if v]
-    unknown = [v for v in variants if v not in VARIANTS]
+    unknown = [v for v in variants if v not in VARIANTS and not v.startswith("camera_of_")]
     if unknown:
         parser.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     from tqdm import tqdm

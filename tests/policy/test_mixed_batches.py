@@ -14,10 +14,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mosvla_jax import MoSVLAPolicy, Skill
-from mosvla_jax.data.world.scene import COLORS, TASKS
+from tests.mixed_rows import INSTRUCTIONS, random_statistics
 
-# prompts of the generated world (its tokenizer's), of different tasks and colours, and so of different tokens
-INSTRUCTIONS = tuple(task.format(color=color) for task, color in zip(TASKS, list(COLORS)[::-1], strict=True))
 pytestmark = [
     pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning"),
     pytest.mark.slow,  # a dozen batches, each forwarded whole, padded and row by row
@@ -27,19 +25,6 @@ pytestmark = [
 @pytest.fixture(scope="module")
 def policy(trained_runs):
     return MoSVLAPolicy.load(trained_runs["mos_vla"]["workdir"])
-
-
-def _statistics(rng: np.random.Generator, action_dim: int) -> dict[str, list]:
-    low = rng.uniform(-2.0, 0.0, action_dim)
-    high = low + rng.uniform(0.1, 3.0, action_dim)
-    mask = [bool(m) for m in rng.integers(0, 2, action_dim)]
-    return {
-        "q01": low.tolist(),
-        "q99": high.tolist(),
-        "min": (low - 1).tolist(),
-        "max": (high + 1).tolist(),
-        "mask": mask,
-    }
 
 
 def _rows(policy: MoSVLAPolicy, seed: int, count: int, normalising: bool):
@@ -52,7 +37,7 @@ def _rows(policy: MoSVLAPolicy, seed: int, count: int, normalising: bool):
         coefficients = (
             policy.coefficients[int(rng.integers(len(policy.datasets)))] + rng.normal(0, 0.3, policy.num_basis)
         ).astype(np.float32)
-        statistics = _statistics(rng, policy.action_dim) if normalising else None
+        statistics = random_statistics(rng, policy.action_dim) if normalising else None
         skills.append(Skill(model_id=policy.model_id, coefficients=coefficients, action_statistics=statistics))
     return images, instructions, skills
 

@@ -11,10 +11,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from mosvla_jax import Skill
-from mosvla_jax.data.world.scene import COLORS, TASKS
 from mosvla_jax.serving.batcher import ActBatcher
+from tests.mixed_rows import INSTRUCTIONS, random_statistics
 
-INSTRUCTIONS = tuple(task.format(color=color) for task, color in zip(TASKS, list(COLORS)[::-1], strict=True))
 pytestmark = pytest.mark.slow  # several batches, each checked row by row against the policy
 
 
@@ -32,18 +31,7 @@ def _requests(policy, seed: int, count: int, normalising: bool):
             coefficients = policy.coefficients[int(rng.integers(len(policy.datasets)))] + rng.normal(
                 0, 0.3, policy.num_basis
             )
-            statistics = None
-            if normalising:
-                low = rng.uniform(-2.0, 0.0, policy.action_dim)
-                high = low + rng.uniform(0.1, 3.0, policy.action_dim)
-                mask = [bool(m) for m in rng.integers(0, 2, policy.action_dim)]
-                statistics = {
-                    "q01": list(low),
-                    "q99": list(high),
-                    "min": list(low - 1),
-                    "max": list(high + 1),
-                    "mask": mask,
-                }
+            statistics = random_statistics(rng, policy.action_dim) if normalising else None
             skill = Skill(policy.model_id, coefficients.astype(np.float32), action_statistics=statistics)
         requests.append((image, instruction, skill))
     return requests
