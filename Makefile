@@ -13,27 +13,30 @@ export TF_CPP_MIN_LOG_LEVEL := 2
 export PYTHONUNBUFFERED := 1
 
 SEEDS ?= 0 1 2
+# the tested versions of every package (README, "Versions"); `make constraints` refreshes it
+CONSTRAINTS := constraints.txt
+PIP := $(PY) -m pip install --quiet -c $(CONSTRAINTS)
 
-.PHONY: run test test-fast venv venv-test venv-sim data train eval lint clean seeds table1 table1-seeds
+.PHONY: run test test-fast venv venv-test venv-sim data train eval lint clean seeds table1 table1-seeds constraints
 
 # make run needs the package's own dependencies only; make test adds the [test] extras (the PyTorch references
 # of the parity tests, pytest, ruff, the notebook runner), which would double the download of a fresh make run
-$(VENV)/.installed: pyproject.toml
+$(VENV)/.installed: pyproject.toml $(CONSTRAINTS)
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -m pip install --quiet -e . 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) -e . 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import mosvla_jax, jax, flax, tensorflow_datasets, cvxpy"
 	touch $@
 
 $(VENV)/.installed-test: $(VENV)/.installed
-	$(PY) -m pip install --quiet -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) -e '.[test]' 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "import pytest, hypothesis; import tests.parity.torch_setup"  # timm needs the torchvision workaround there
 	touch $@
 
 # robosuite (the sim extra): its dependencies from the extra, robosuite itself without its numpy < 2 pin of mink
 $(VENV)/.installed-sim: $(VENV)/.installed
-	$(PY) -m pip install --quiet -e '.[sim]' 2>&1 | grep -v "^WARNING: Location" || true
-	$(PY) -m pip install --quiet --no-deps robosuite==1.5.2 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) -e '.[sim]' 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) --no-deps robosuite==1.5.2 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "from mosvla_jax.sim.robosuite.install import import_robosuite; import_robosuite()"
 	touch $@
 
@@ -96,6 +99,18 @@ test: lint
 # multi-process, kill-and-resume, benchmark, notebook, mutation and long training tests), which make test runs
 test-fast: lint
 	$(PY) -m pytest -q -m "not slow"
+
+# refresh constraints.txt: every extra installed from pyproject's ranges alone into a scratch venv, then frozen
+# (local version labels such as torch's +cpu dropped, so the same pins serve any index); run `make test` after it
+constraints:
+	rm -rf .venv-constraints
+	$(PYTHON) -m venv .venv-constraints
+	.venv-constraints/bin/python -m pip install --quiet --upgrade pip
+	.venv-constraints/bin/python -m pip install --quiet -e '.[test,sim]'
+	.venv-constraints/bin/python -m pip install --quiet --no-deps robosuite==1.5.2
+	{ echo "# The tested versions (make constraints; README, \"Versions\"). pyproject.toml keeps the ranges."; \
+	  .venv-constraints/bin/python -m pip freeze --exclude-editable | sed 's/+[a-z0-9.]*$$//'; } > $(CONSTRAINTS)
+	rm -rf .venv-constraints
 
 clean:
 	rm -rf $(RUNS) data/generated $(TABLE1) data/robosuite

@@ -13,11 +13,12 @@ and then imports `benchmarks.common` and everything else as usual. The module im
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import os
 import platform
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -51,9 +52,28 @@ def cpu_name() -> str:
     return platform.processor() or platform.machine()
 
 
+# the packages whose versions a result records (constraints.txt pins what `make` installs)
+VERSIONED = (
+    "jax", "jaxlib", "flax", "optax", "orbax-checkpoint", "tensorflow-cpu", "tensorflow-datasets", "numpy",
+    "scipy", "cvxpy", "torch", "mujoco", "robosuite", "websockets",
+)  # fmt: skip
+
+
+def package_versions(names: Sequence[str] = VERSIONED) -> dict[str, str | None]:
+    """{distribution name: installed version, or None where it is not installed}, read from the installed
+    metadata (nothing is imported)."""
+    versions: dict[str, str | None] = {}
+    for name in names:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def machine_info() -> dict[str, Any]:
     """What a result was measured on: {"platform", "processor" (`cpu_name()`), "cpu_count", "jax_device" (the
-    device kind of jax's first device), "jax" (its version)}. Imports jax."""
+    device kind of jax's first device), "jax" (its version), "versions" (`package_versions()`)}. Imports jax."""
     import jax
 
     return {
@@ -62,6 +82,7 @@ def machine_info() -> dict[str, Any]:
         "cpu_count": os.cpu_count(),
         "jax_device": str(jax.devices()[0].device_kind),
         "jax": jax.__version__,
+        "versions": package_versions(),
     }
 
 
@@ -84,7 +105,11 @@ def display_path(path: str | Path) -> str:
 
 def write_json(path: str | Path, result: Any, *, indent: int = 2) -> Path:
     """Write `result` as JSON (`indent` spaces, a final newline) to `path`, creating its folder, and print
-    "wrote <path>" after an empty line. Returns the path written."""
+    "wrote <path>" after an empty line. A dict result without "versions" (its own or its "machine"'s) gets
+    `package_versions()` under "versions": every result says which stack it was measured with. Returns the
+    path written."""
+    if isinstance(result, dict) and "versions" not in result and "versions" not in result.get("machine", {}):
+        result = {**result, "versions": package_versions()}
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(result, indent=indent) + "\n")

@@ -6,10 +6,11 @@
 A held-out setting differs from the training settings in its convention (turn, gain, gripper sign) and may have a
 camera of its own (`tint`, `camera_shift`). Each variant below changes one of these and keeps the setting's name,
 so it acts in the same seeded scenes as eval.py's closed loop (the "as_is" variant is eval.py's row, episode for
-episode); "camera_of_<other setting>" gives the setting the other's tint and camera shift; "demos_<k>" keeps
-the setting and fits each episode's skill to k demonstrations (the expert's episodes in the k scenes after it)
-instead of one. Per variant: the expert's success, one-shot MoS-VLA's success and the
-median relative residual of its fits. Writes benchmarks/results/robosuite_ablation_<setting>_<task>.json.
+episode). "camera_of_<other setting>" gives the setting the other's tint and camera shift;
+"shift_<dx>_<dy>_<dz>" gives it that camera shift (metres); "demos_<k>" keeps the setting and fits each
+episode's skill to k demonstrations (the expert's episodes in the k scenes after it) instead of one. Per
+variant: the expert's success, one-shot MoS-VLA's success and the median relative residual of its fits.
+Writes benchmarks/results/robosuite_ablation_<setting>_<task>.json.
 """
 
 from __future__ import annotations
@@ -54,6 +55,8 @@ def variant_setting(setting: Any, overrides: dict[str, Any]) -> Any:
 
 def overrides_of(variant: str, datasets: Any) -> dict[str, Any]:
     """The fields variant `variant` overrides; "camera_of_<name>" takes `datasets[name]`'s tint and shift."""
+    if variant.startswith("shift_"):  # shift_<dx>_<dy>_<dz>, metres
+        return {"camera_shift": tuple(float(v) for v in variant.removeprefix("shift_").split("_"))}
     if variant.startswith("camera_of_"):
         other = datasets[variant.removeprefix("camera_of_")]
         return {"tint": tuple(other.tint), "camera_shift": tuple(other.camera_shift)}
@@ -135,13 +138,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--task", default="lift")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument(
-        "--variants", default=",".join(VARIANTS), help=f"comma-separated, of {list(VARIANTS)} and camera_of_<setting>"
+        "--variants",
+        default=",".join(VARIANTS),
+        help=f"comma-separated, of {list(VARIANTS)}, camera_of_<setting>, shift_<dx>_<dy>_<dz>",
     )
     parser.add_argument("--workers", type=int, default=2, help="variants acted at once, one process each")
     parser.add_argument("--output", default=None, help="JSON file (default: results/robosuite_ablation_...)")
     args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
     variants = [v for v in args.variants.split(",") if v]
-    unknown = [v for v in variants if v not in VARIANTS and not v.startswith("camera_of_")]
+    unknown = [v for v in variants if v not in VARIANTS and not v.startswith(("camera_of_", "shift_"))]
     if unknown:
         parser.error(f"unknown variants {unknown}; choose from {list(VARIANTS)}")
     from tqdm import tqdm

@@ -20,9 +20,14 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
 from pathlib import Path
 
 import pytest
+from hypothesis import Phase, settings
 from ml_collections import ConfigDict
 
 from configs.tiny import get_config
+
+# The mutation check (tests/test_mutations.py) only needs to know that a test fails on its mutant, not the
+# smallest failing example: shrinking a failing property test's example took minutes per mutant.
+settings.register_profile("mutation_check", phases=[Phase.explicit, Phase.reuse, Phase.generate])
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 

@@ -33,6 +33,12 @@ class Mutant:
 
 MIXED_BATCH = "tests/policy/test_mixed_batches.py::test_each_row_of_a_mixed_batch_is_that_row_acted_alone"
 MIXED_REQUESTS = "tests/serving/test_mixed_requests.py::test_each_robot_gets_the_action_of_its_own_request"
+MIXED_ROLLOUTS = (
+    "tests/evaluation/test_mixed_rollouts.py::test_each_episode_of_a_mixed_lockstep_rollout_is_that_episode_alone"
+)
+MIXED_OPENVLA = (
+    "tests/policy/test_mixed_openvla_batches.py::test_each_row_of_a_mixed_openvla_batch_is_that_row_predicted_alone"
+)
 
 MUTANTS = (
     Mutant(
@@ -144,6 +150,20 @@ MUTANTS = (
         (MIXED_BATCH,),
     ),
     Mutant(
+        "every episode of a lockstep rollout acts with the first episode's coefficients",
+        "mosvla_jax/evaluation/closed_loop_eval.py",
+        "coefficients = np.stack([alphas[id(w)] for w in worlds])",
+        "coefficients = np.stack([alphas[id(worlds[0])] for w in worlds])",
+        (MIXED_ROLLOUTS,),
+    ),
+    Mutant(
+        "the OpenVLA decode reads its first logits at the padded length, not each row's last prompt token",
+        "mosvla_jax/models/token_actions.py",
+        "last = S - 1 - jnp.argmax(valid[:, ::-1], axis=1)",
+        "last = jnp.full((B,), S - 1)",
+        (MIXED_OPENVLA,),
+    ),
+    Mutant(
         "a checkpoint's digest compares sizes only",
         "mosvla_jax/file_digest.py",
         'if actual[name]["sha256"] != expected[name].get("sha256"):',
@@ -180,7 +200,10 @@ def test_the_tests_named_for_a_bug_catch_it(mutant: Mutant, tmp_path: Path) -> N
     )
     assert probe.stdout.strip().startswith(str(copy)), probe.stdout + probe.stderr
     result = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *mutant.tests],
+        [
+            *(sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider"),
+            *("--hypothesis-profile", "mutation_check", *mutant.tests),
+        ],
         cwd=copy,
         capture_output=True,
         text=True,
