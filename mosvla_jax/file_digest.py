@@ -41,13 +41,17 @@ def _sha256(path: Path) -> str:
     return digest.hexdigest()
 
 
+def _sha256s(folder: Path, names: list[str]) -> list[str]:
+    """The sha256 (hex) of each of `names` under `folder`, hashed in parallel threads (hashlib releases the GIL)."""
+    with ThreadPoolExecutor(max_workers=min(8, max(1, len(names)))) as pool:
+        return list(pool.map(lambda name: _sha256(folder / name), names))
+
+
 def folder_digest(folder: str | Path) -> dict[str, dict[str, int | str]]:
-    """{relative path: {"size": bytes, "sha256": hex}} of every file under `folder` but the digest file (files
-    hashed in parallel threads: hashlib releases the GIL)."""
+    """{relative path: {"size": bytes, "sha256": hex}} of every file under `folder` but the digest file."""
     folder = Path(folder)
     names = _files(folder)
-    with ThreadPoolExecutor(max_workers=min(8, max(1, len(names)))) as pool:
-        hashes = list(pool.map(lambda name: _sha256(folder / name), names))
+    hashes = _sha256s(folder, names)
     return {name: {"size": (folder / name).stat().st_size, "sha256": h} for name, h in zip(names, hashes, strict=True)}
 
 
@@ -101,8 +105,7 @@ def verify_digest(folder: str | Path) -> dict:
         size = (folder / name).stat().st_size
         if size != entry.get("size"):
             raise DigestMismatchError(f"file {name!r} has {size} bytes, {entry.get('size')} were written")
-    actual = folder_digest(folder)
-    for name in present:
-        if actual[name]["sha256"] != expected[name].get("sha256"):
+    for name, sha256 in zip(present, _sha256s(folder, present), strict=True):
+        if sha256 != expected[name].get("sha256"):
             raise DigestMismatchError(f"the bytes of file {name!r} changed after it was written")
     return facts

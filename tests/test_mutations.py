@@ -166,7 +166,7 @@ MUTANTS = (
     Mutant(
         "a checkpoint's digest compares sizes only",
         "mosvla_jax/file_digest.py",
-        'if actual[name]["sha256"] != expected[name].get("sha256"):',
+        'if sha256 != expected[name].get("sha256"):',
         "if False:",
         ("tests/training/test_checkpoint_integrity.py::test_a_digest_finds_any_change_to_any_file",),
     ),
