@@ -36,6 +36,11 @@ MIXED_REQUESTS = "tests/serving/test_mixed_requests.py::test_each_robot_gets_the
 MIXED_ROLLOUTS = (
     "tests/evaluation/test_mixed_rollouts.py::test_each_episode_of_a_mixed_lockstep_rollout_is_that_episode_alone"
 )
+MIXED_TABLE_FIT = "tests/training/test_mixed_calibration.py::test_each_row_of_a_table_fit_is_that_dataset_fitted_alone"
+MIXED_EVALUATION = (
+    "tests/evaluation/test_mixed_evaluation.py::"
+    "test_each_dataset_and_run_of_an_evaluation_is_that_dataset_and_that_run_evaluated_alone"
+)
 MIXED_OPENVLA = (
     "tests/policy/test_mixed_openvla_batches.py::test_each_row_of_a_mixed_openvla_batch_is_that_row_predicted_alone"
 )
@@ -162,6 +167,20 @@ MUTANTS = (
         "last = S - 1 - jnp.argmax(valid[:, ::-1], axis=1)",
         "last = jnp.full((B,), S - 1)",
         (MIXED_OPENVLA,),
+    ),
+    Mutant(
+        "every dataset of a calibration fit reads dataset 0's rows",
+        "mosvla_jax/training/calibration.py",
+        "[rows_of(d) for d in datasets],",
+        "[rows_of(datasets[0]) for d in datasets],",
+        (MIXED_TABLE_FIT,),
+    ),
+    Mutant(
+        "every run's rows of an evaluation labelled as the first run",
+        "mosvla_jax/evaluation/evaluate.py",
+        "rows.append(dataclasses.replace(result_row(name, held_out, run.method, result), run=label))",
+        "rows.append(dataclasses.replace(result_row(name, held_out, run.method, result), run=labels[0]))",
+        (MIXED_EVALUATION,),
     ),
     Mutant(
         "a checkpoint's digest compares sizes only",

@@ -8,6 +8,7 @@ some or all rows of the table from them.
 
 from __future__ import annotations
 
+import re
 from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any
@@ -17,6 +18,7 @@ import numpy as np
 
 from mosvla_jax.data.batch import Batch
 from mosvla_jax.data.frame_set import FrameSet
+from mosvla_jax.errors import InvalidInputError, SolverError
 from mosvla_jax.skills import solve_coefficients
 
 Rows = tuple[np.ndarray, np.ndarray, np.ndarray]  # basis (m, k, d_a), targets (m, d_a), mask (m,) bool
@@ -81,12 +83,24 @@ def weight_dimensions(
 
 
 def _solve(
-    rows: list[Rows], *, solver: str, warm_start: np.ndarray | None, dim_weights: np.ndarray | None
+    rows: list[Rows],
+    *,
+    solver: str,
+    warm_start: np.ndarray | None,
+    dim_weights: np.ndarray | None,
+    table_rows: Sequence[int],
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """One fit per entry of `rows` (same m each): (coefficients (n, k) float32, objective (n,), relative residual
-    (n,))."""
+    """One fit per entry of `rows` (same m each), entry i being the coefficient table's row `table_rows[i]`:
+    (coefficients (n, k) float32, objective (n,), relative residual (n,)). A solver's error names the table row."""
     basis, targets = weight_dimensions(np.stack([r[0] for r in rows]), np.stack([r[1] for r in rows]), dim_weights)
-    result = solve_coefficients(basis, targets, np.stack([r[2] for r in rows]), solver=solver, warm_start=warm_start)
+    try:
+        result = solve_coefficients(
+            basis, targets, np.stack([r[2] for r in rows]), solver=solver, warm_start=warm_start
+        )
+    except (InvalidInputError, SolverError) as error:
+        # the solver numbers the fits it was given 0..n-1; a partial or split fit gives it a subset of the rows
+        message = re.sub(r"\bdataset (\d+)", lambda m: f"dataset {table_rows[int(m.group(1))]}", str(error))
+        raise type(error)(message) from None
     return (
         np.asarray(result.coefficients, np.float32),
         np.asarray(result.objective),
@@ -138,6 +152,7 @@ def fit_table(
         solver=solver,
         warm_start=None if start is None else start[list(datasets)],
         dim_weights=dim_weights,
+        table_rows=list(datasets),
     )
     fitted = {d: (coefficients[i], objective[i], residual[i]) for i, d in enumerate(datasets)}
     return _merged(start, num_datasets, fitted)
@@ -180,6 +195,7 @@ def fit_table_across_processes(
             solver=solver,
             warm_start=None if start is None else start[mine],
             dim_weights=dim_weights,
+            table_rows=mine,
         )
         for padded, values in zip((coefficients, objective, residual), solved, strict=True):
             padded[: len(mine)] = values

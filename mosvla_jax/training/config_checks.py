@@ -411,6 +411,14 @@ def validate_against_devices(config: ConfigDict, device_count: int, process_coun
         )
     if batch % process_count:
         raise InvalidInputError(f"config.train.batch_size={batch} does not split over {process_count} processes")
+    training = sum(not bool(entry.get("held_out", False)) for entry in config.data.datasets.values())
+    if config.method == "mos_vla" and not config.calibration.on_device and process_count > training:
+        # each process calibrates the training datasets d with d % process_count == its index
+        raise InvalidInputError(
+            f"{process_count} processes but {training} training datasets: the host calibration splits the "
+            "datasets over the processes, so each needs at least one; run on at most "
+            f"{training} processes, or set config.calibration.on_device=True"
+        )
     check_batch_memory(config, process_count, device_count=device_count)
 
 

@@ -95,6 +95,23 @@ def test_the_batch_must_split_over_devices_and_processes():
     validate_against_devices(config, 2, 2)
 
 
+def test_the_host_calibration_needs_a_training_dataset_per_process():
+    """The host calibration splits the training datasets over the processes (d % P): with more processes than
+    training datasets one process would host none, which once failed with an IndexError at the first
+    calibration; it is refused before any data, naming both counts and two ways out."""
+    config = get_config()
+    training = sum(not bool(entry.held_out) for entry in config.data.datasets.values())
+    config.train.batch_size = 2 * (training + 1) * 4
+    with pytest.raises(InvalidInputError, match=rf"{training + 1} processes but {training} training datasets"):
+        validate_against_devices(config, training + 1, training + 1)
+    validate_against_devices(config, training, training)
+    config.calibration.on_device = True  # the on-device calibration fits every dataset on every process
+    validate_against_devices(config, training + 1, training + 1)
+    baseline = get_config("baseline")
+    baseline.train.batch_size = config.train.batch_size
+    validate_against_devices(baseline, training + 1, training + 1)  # no coefficients to calibrate
+
+
 def test_a_workdir_that_is_a_file_is_refused(tmp_path):
     config = get_config()
     (tmp_path / "file").write_text("x")
