@@ -95,7 +95,8 @@ def evaluate_runs(
     cache: dict[tuple, FrameSet] = {}
 
     def frames(run: MoSVLAPolicy, name: str, split: str) -> FrameSet:
-        key = (run.config.data.data_dir, name, split, run.config.model.image_size, run.config.data.max_prompt_tokens)
+        # every data setting can change the frames read (units, tokens, skipped records), so all of them key it
+        key = (run.config.data.to_json(sort_keys=True), name, split, run.config.model.image_size)
         if key not in cache:
             cache[key] = load_split(run.config, [name], split)[0]
         return cache[key]

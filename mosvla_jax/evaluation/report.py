@@ -71,32 +71,47 @@ def largest_sample_set(calibrations) -> str | None:
     return max(samples, key=lambda c: int(c[len("samples") :])) if samples else None
 
 
+def _diagnostic_columns(fitted: dict[tuple[str, str, str], ResultRow]) -> list[tuple[str, str, str, str]]:
+    """The span diagnostics' columns of `markdown_table`, each (header, run, calibration, ResultRow field): per
+    run with fits in `fitted` ({(dataset, run, calibration): row}), the one-shot residual and the unexplained
+    share of its one-shot fits and of its own largest sample set's. With several such runs each header starts
+    with the run's label, as the variant columns do."""
+    runs = list(dict.fromkeys(run for _, run, _ in fitted))
+    columns = []
+    for run in runs:
+        present = {c for _, r, c in fitted if r == run}
+        diagnosed = [c for c in ("one_shot", largest_sample_set(present)) if c in present]
+        prefix = f"{run} " if len(runs) > 1 else ""
+        if "one_shot" in diagnosed:
+            columns.append((f"{prefix}one-shot residual", run, "one_shot", "relative_residual"))
+        columns += [(f"{prefix}unexplained ({c})", run, c, "unexplained") for c in diagnosed]
+    return columns
+
+
 def markdown_table(rows: list[ResultRow], calibrations: tuple[str, ...] | None = TABLE_CALIBRATIONS) -> str:
     """A markdown table: one line per dataset, one column per method variant (only the `calibrations` given,
-    None for all), median L1 (lower is better), then the span diagnostics (medians over the draws): the relative
-    residual sum|r| / sum|y| of the one-shot fits, and the unexplained share sum|r| / sum|y - median(y)| of the
-    one-shot fits and of the largest sample set's (skills.fits.unexplained_share: high when a lab does not lie
-    in the learned span; one straight demonstration cannot show a reflection, many samples can)."""
+    None for all), median L1 (lower is better), then the span diagnostics (medians over the draws) of each run
+    with fits: the relative residual sum|r| / sum|y| of its one-shot fits, and the unexplained share
+    sum|r| / sum|y - median(y)| of its one-shot fits and of its largest sample set's
+    (skills.fits.unexplained_share: high when a lab does not lie in the learned span; one straight
+    demonstration cannot show a reflection, many samples can). With several runs with fits, each run's
+    diagnostic columns are headed with its label."""
     if calibrations is not None:
         rows = [r for r in rows if r.calibration in calibrations]
     variants = list(dict.fromkeys(_variant(r) for r in rows))
     datasets = list(dict.fromkeys(r.dataset for r in sorted(rows, key=lambda r: (r.held_out, r.dataset))))
     value = {(r.dataset, _variant(r)): r.l1 for r in rows}
     held = {r.dataset: r.held_out for r in rows}
-    fitted = {(r.dataset, r.calibration): r for r in rows if r.fit != "none"}
-    present = {c for _, c in fitted}
-    diagnosed = [c for c in ("one_shot", largest_sample_set(present)) if c in present]
-    header = [
-        *variants,
-        *(["one-shot residual"] if "one_shot" in diagnosed else []),
-        *(f"unexplained ({c})" for c in diagnosed),
-    ]
+    fitted = {(r.dataset, r.run, r.calibration): r for r in rows if r.fit != "none"}
+    diagnostics = _diagnostic_columns(fitted)
+    header = [*variants, *(column for column, *_ in diagnostics)]
     lines = ["| dataset | held out | " + " | ".join(header) + " |", "|---|---|" + "---|" * len(header)]
     for name in datasets:
         cells = [f"{value[(name, v)]:.4f}" if (name, v) in value else "" for v in variants]
-        if "one_shot" in diagnosed:
-            cells.append(f"{fitted[(name, 'one_shot')].relative_residual:.3f}" if (name, "one_shot") in fitted else "")
-        cells += [f"{fitted[(name, c)].unexplained:.3f}" if (name, c) in fitted else "" for c in diagnosed]
+        cells += [
+            f"{getattr(fitted[(name, run, c)], field):.3f}" if (name, run, c) in fitted else ""
+            for _, run, c, field in diagnostics
+        ]
         lines.append(f"| {name} | {'yes' if held[name] else 'no'} | " + " | ".join(cells) + " |")
     for label, keep in (("mean (training labs)", False), ("mean (held-out labs)", True)):
         cells = []
@@ -129,30 +144,54 @@ def fit_ablation_table(rows: list[ResultRow]) -> str:
     return "\n".join(lines)
 
 
+RUN_MARKERS = ("o", "s", "^", "D", "v", "P", "X")  # calibration_plot: one per MoS-VLA run, in order
+BASELINE_STYLES = ("--", ":", "-.", (0, (5, 1)))  # calibration_plot: one per baseline run, in order
+
+
+def baseline_l1s(rows: list[ResultRow]) -> dict[str, dict[str, float]]:
+    """{run: {dataset: L1}} of the baseline runs among `rows` (OpenVLA's rows left out), runs in row order."""
+    out: dict[str, dict[str, float]] = {}
+    for r in rows:
+        if r.fit == "none" and r.method != "openvla":
+            out.setdefault(r.run, {})[r.dataset] = r.l1
+    return out
+
+
 def calibration_plot(rows: list[ResultRow], path: Path) -> None:
-    """L1 against the number of calibration samples, one line per lab (median over draws, quartile band),
-    held-out labs drawn solid and training labs thin; the baseline as dashed horizontal lines."""
+    """L1 against the number of calibration samples, one line per (MoS-VLA run, lab) (median over draws,
+    quartile band), held-out labs drawn solid and training labs thin, a lab's lines in one colour; the baseline
+    as dashed horizontal lines on the held-out labs. With several runs each MoS-VLA run has its own marker and
+    its label in the legend, and each baseline run its own line style (and a legend entry: its label)."""
     mos = [r for r in rows if r.fit != "none"]
-    base = {r.dataset: r.l1 for r in rows if r.fit == "none" and r.method != "openvla"}
+    baselines = baseline_l1s(rows)
+    runs = list(dict.fromkeys(r.run for r in mos))
     fig, ax = plt.subplots(figsize=(7.5, 4.5))
     datasets = list(dict.fromkeys(r.dataset for r in sorted(mos, key=lambda r: (r.held_out, r.dataset))))
     colors = plt.cm.tab20(np.linspace(0, 1, max(len(datasets), 2)))
     for color, name in zip(colors, datasets, strict=False):
-        lab = sorted((r for r in mos if r.dataset == name), key=lambda r: r.num_calib)
-        held = lab[0].held_out
-        x = [r.num_calib for r in lab]
-        ax.plot(
-            x,
-            [r.l1 for r in lab],
-            marker="o",
-            lw=2.0 if held else 0.8,
-            color=color,
-            label=f"{name}{' (held out)' if held else ''}",
-        )
+        held = next(r.held_out for r in mos if r.dataset == name)
+        for i, run in enumerate(runs):
+            lab = sorted((r for r in mos if r.dataset == name and r.run == run), key=lambda r: r.num_calib)
+            if not lab:
+                continue
+            x = [r.num_calib for r in lab]
+            ax.plot(
+                x,
+                [r.l1 for r in lab],
+                marker=RUN_MARKERS[i % len(RUN_MARKERS)],
+                lw=2.0 if held else 0.8,
+                color=color,
+                label=f"{run + ': ' if len(runs) > 1 else ''}{name}{' (held out)' if held else ''}",
+            )
+            if held:
+                ax.fill_between(x, [r.l1_q25 for r in lab], [r.l1_q75 for r in lab], color=color, alpha=0.15)
         if held:
-            ax.fill_between(x, [r.l1_q25 for r in lab], [r.l1_q75 for r in lab], color=color, alpha=0.15)
-            if name in base:
-                ax.axhline(base[name], color=color, ls="--", lw=1.0)
+            for j, base in enumerate(baselines.values()):
+                if name in base:
+                    ax.axhline(base[name], color=color, ls=BASELINE_STYLES[j % len(BASELINE_STYLES)], lw=1.0)
+    if len(baselines) > 1:
+        for j, run in enumerate(baselines):
+            ax.plot([], [], color="0.4", ls=BASELINE_STYLES[j % len(BASELINE_STYLES)], lw=1.0, label=run)
     ax.set_xscale("log")
     ax.set_xlabel("calibration samples (one_shot, 2/4/8 demos, then random samples)")
     ax.set_ylabel("median val L1 (lower is better)")
@@ -236,8 +275,10 @@ def write_report(
         text += ["", "## Closed-loop success", "", closed_loop_markdown(closed_loop)]
     if rollouts:
         # the held-out lab that lies best in the learned span by the largest sample set's fits (the mirror lab
-        # lies outside it; a single demonstration cannot tell, see markdown_table)
-        fitted = [r for r in main if r.fit != "none"]
+        # lies outside it; a single demonstration cannot tell, see markdown_table) of the MoS-VLA run that acted
+        # in the closed loop: the first one (evaluate_runs), whose rows come first
+        acted = next((r.run for r in main if r.fit != "none"), None)
+        fitted = [r for r in main if r.fit != "none" and r.run == acted]
         largest = largest_sample_set({r.calibration for r in fitted})
         unexplained = {r.dataset: r.unexplained for r in fitted if r.calibration == largest}
         name = min(sorted(rollouts), key=lambda n: unexplained.get(n, np.inf))

@@ -54,6 +54,12 @@ from mosvla_jax.serving.skill_store import SkillStore
 log = logging.getLogger(__name__)
 HEALTH_PATH = "/healthz"
 UNEXPECTED_LOG_INTERVAL_S = 10.0  # at most one log record (with its traceback) per this many seconds
+# A connection whose requests keep being refused is read ever more slowly: after n refusals in a row the server
+# waits REFUSAL_PAUSE_S * 2 ** (n - 1) seconds (at most MAX_REFUSAL_PAUSE_S) before it reads the next message.
+# Reading a message costs the event loop ~5 ms per MB whatever it holds, so a client sending oversized images
+# as fast as it can would otherwise take that time from every robot (benchmarks/README.md, "Policy server").
+REFUSAL_PAUSE_S = 0.01
+MAX_REFUSAL_PAUSE_S = 2.0
 WARM_UP_INSTRUCTION = "go"  # short enough for any run's prompt length (prompts are padded to it: one shape)
 IMAGE_FIELDS = {"act": ("image", 3), "adapt": ("images", 4)}  # each verb's camera images and their dims
 
@@ -178,6 +184,10 @@ class PolicyServer:
     async def answer(self, message: Any, client: Any = None) -> bytes:
         """The reply to one message from `client` (any key of the connection; never raises: problems become an
         error reply). Checks, in order: size and map (peek), id, token, camera image sizes; then decodes."""
+        return (await self._answer(message, client))[0]
+
+    async def _answer(self, message: Any, client: Any) -> tuple[bytes, bool]:
+        """(the reply to `message`, whether the request was refused as the client's to fix)."""
         request_id = None
         try:
             envelope = peek(message, self.max_message_bytes)
@@ -186,13 +196,13 @@ class PolicyServer:
             self.authorise(envelope)
             self.check_images(envelope)
             request = parse_request(envelope.decode())
-            return reply(request_id, **await self._dispatch(request, client))
+            return reply(request_id, **await self._dispatch(request, client)), False
         except InvalidInputError as error:  # the client's to fix: its reply says what; one short line here
             log.debug("refused a request: %.200s", error)
-            return error_reply(str(error), request_id)
+            return error_reply(str(error), request_id), True
         except Exception as error:  # a bug must cost one reply, not the server (nor its log)
             self._log_unexpected(error)
-            return error_reply(f"internal error: {type(error).__name__}: {error}", request_id)
+            return error_reply(f"internal error: {type(error).__name__}: {error}", request_id), False
 
     def _log_unexpected(self, error: Exception) -> None:
         now = time.monotonic()
@@ -211,10 +221,13 @@ class PolicyServer:
     async def _connection(self, connection: ServerConnection) -> None:
         tasks: set[asyncio.Task] = set()
         in_flight = asyncio.Semaphore(self.max_in_flight)
+        refused_in_a_row = 0
 
         async def respond(message: Any) -> None:
+            nonlocal refused_in_a_row
             try:
-                answer = await self.answer(message, id(connection))
+                answer, refused = await self._answer(message, id(connection))
+                refused_in_a_row = refused_in_a_row + 1 if refused else 0
                 with contextlib.suppress(ConnectionClosed):  # the client went away; nothing else waits on this reply
                     await connection.send(answer)
             finally:
@@ -226,6 +239,9 @@ class PolicyServer:
                 task = asyncio.create_task(respond(message))
                 tasks.add(task)
                 task.add_done_callback(tasks.discard)
+                await asyncio.sleep(0)  # a refusal is decided at once: let it count before the next read
+                if refused_in_a_row:
+                    await asyncio.sleep(refusal_pause_s(refused_in_a_row))
         except ConnectionClosed:
             pass
         self.batcher.forget(id(connection))
@@ -252,6 +268,11 @@ class PolicyServer:
     async def close(self) -> None:
         """Stop batching (the websockets server is closed by its owner)."""
         await self.batcher.close()
+
+
+def refusal_pause_s(refused_in_a_row: int) -> float:
+    """How long a connection is not read after `refused_in_a_row` >= 1 refused requests in a row (seconds)."""
+    return min(MAX_REFUSAL_PAUSE_S, REFUSAL_PAUSE_S * 2 ** min(refused_in_a_row - 1, 30))
 
 
 def _token_bytes(token: str) -> bytes:

@@ -220,3 +220,15 @@ def test_replies_carry_the_request_id():
     assert decode(reply(5, action=np.ones(7, np.float32)))["id"] == 5
     failed = decode(error_reply("unknown skill 'x'", "r1"))
     assert failed == {"ok": False, "id": "r1", "error": "unknown skill 'x'"}
+
+
+@given(st.integers(1, 200))
+def test_a_connection_refused_again_and_again_is_read_ever_more_slowly(refused: int) -> None:
+    """The pause before the server reads a connection's next message: REFUSAL_PAUSE_S after one refusal,
+    doubling with each refusal in a row, never more than MAX_REFUSAL_PAUSE_S (which ten refusals reach)."""
+    from mosvla_jax.serving.server import MAX_REFUSAL_PAUSE_S, REFUSAL_PAUSE_S, refusal_pause_s
+
+    assert refusal_pause_s(1) == REFUSAL_PAUSE_S
+    assert refusal_pause_s(refused) <= refusal_pause_s(refused + 1) <= MAX_REFUSAL_PAUSE_S
+    assert refusal_pause_s(refused) == min(MAX_REFUSAL_PAUSE_S, REFUSAL_PAUSE_S * 2 ** (refused - 1))
+    assert refusal_pause_s(10) == MAX_REFUSAL_PAUSE_S
