@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from mosvla_jax.errors import WorkdirLockedError
+from mosvla_jax.file_digest import DIGEST_FILE
 from mosvla_jax.policy import MoSVLAPolicy
 from mosvla_jax.policy.trained_run import load_trained_run
 from mosvla_jax.training import checkpoints
@@ -215,6 +216,28 @@ def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tm
 
     _, table, _ = checkpoints.restore(manager, STEPS // 2, abstract_train_state(restored.config).state)
     np.testing.assert_array_equal(restored.coefficients, table)
+
+
+@pytest.mark.parametrize("sealed", [True, False])
+def test_eval_past_a_flipped_checkpoint_warns_once_and_no_traceback(finished_run, tmp_path, sealed):
+    """The issue's case: eval.py past a checkpoint with 16 flipped bytes printed the right warning, then 118
+    "Exception ignored" tracebacks. Through the real CLI, for a sealed checkpoint (its digest finds the flip
+    before orbax reads anything) and for one without a digest (an older run's: the restored NaN finds it), eval
+    falls back to the older checkpoint with one warning, evaluates, and prints no traceback."""
+    run = _copy(finished_run, tmp_path)
+    _damage(run, STEPS, "flipped")
+    if not sealed:
+        (checkpoints.checkpoint_dir(run) / str(STEPS) / DIGEST_FILE).unlink()
+    name = next(iter(load_trained_run(finished_run).config.data.datasets))
+    command = [sys.executable, "eval.py", f"--workdirs={run}", f"--datasets={name}", "--calibration=samples"]
+    result = subprocess.run(
+        [*command, f"--output_dir={tmp_path / 'eval'}"], cwd=ROOT, capture_output=True, text=True, timeout=600
+    )
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "Traceback" not in result.stderr, result.stderr[-3000:]
+    assert "Exception ignored" not in result.stderr, result.stderr[-3000:]
+    assert result.stderr.count(f"checkpoint step {STEPS} in") == 1, result.stderr[-3000:]
+    assert (tmp_path / "eval" / "results.csv").is_file()
 
 
 @pytest.mark.parametrize("how", ["removed", "flipped"])
