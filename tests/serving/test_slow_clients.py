@@ -75,9 +75,9 @@ def test_one_connection_has_at_most_max_in_flight_requests_answered_at_once(poli
     max_in_flight (3) are being answered at any moment, and all ten are answered."""
     server = PolicyServer(policy, tmp_path / "skills", max_in_flight=3)
     answering, most = [0], [0]
-    plain_answer = server.answer
+    plain_answer = server._answer  # what the connection loop calls: (reply, refused)
 
-    async def slow_answer(message, client=None):
+    async def slow_answer(message, client):
         answering[0] += 1
         most[0] = max(most[0], answering[0])
         await asyncio.sleep(0.05)
@@ -86,7 +86,7 @@ def test_one_connection_has_at_most_max_in_flight_requests_answered_at_once(poli
         finally:
             answering[0] -= 1
 
-    server.answer = slow_answer  # type: ignore[method-assign]
+    server._answer = slow_answer  # type: ignore[method-assign]
     running = ServerThread(server)
     try:
         with connect(running.url) as raw:
