@@ -16,6 +16,8 @@ SEEDS ?= 0 1 2
 # the tested versions of every package (README, "Versions"); `make constraints` refreshes it
 CONSTRAINTS := constraints.txt
 PIP := $(PY) -m pip install --quiet -c $(CONSTRAINTS)
+# robosuite itself, installed with --no-deps (see venv-sim)
+ROBOSUITE := robosuite==1.5.2
 
 .PHONY: run test test-fast venv venv-test venv-sim data train eval lint clean seeds table1 table1-seeds constraints
 
@@ -36,7 +38,7 @@ $(VENV)/.installed-test: $(VENV)/.installed
 # robosuite (the sim extra): its dependencies from the extra, robosuite itself without its numpy < 2 pin of mink
 $(VENV)/.installed-sim: $(VENV)/.installed
 	$(PIP) -e '.[sim]' 2>&1 | grep -v "^WARNING: Location" || true
-	$(PIP) --no-deps robosuite==1.5.2 2>&1 | grep -v "^WARNING: Location" || true
+	$(PIP) --no-deps $(ROBOSUITE) 2>&1 | grep -v "^WARNING: Location" || true
 	$(PY) -c "from mosvla_jax.sim.robosuite.install import import_robosuite; import_robosuite()"
 	touch $@
 
@@ -107,7 +109,7 @@ constraints:
 	$(PYTHON) -m venv .venv-constraints
 	.venv-constraints/bin/python -m pip install --quiet --upgrade pip
 	.venv-constraints/bin/python -m pip install --quiet -e '.[test,sim]'
-	.venv-constraints/bin/python -m pip install --quiet --no-deps robosuite==1.5.2
+	.venv-constraints/bin/python -m pip install --quiet --no-deps $(ROBOSUITE)
 	{ echo "# The tested versions (make constraints; README, \"Versions\"). pyproject.toml keeps the ranges."; \
 	  .venv-constraints/bin/python -m pip freeze --exclude-editable | sed 's/+[a-z0-9.]*$$//'; } > $(CONSTRAINTS)
 	rm -rf .venv-constraints
