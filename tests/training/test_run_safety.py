@@ -222,8 +222,8 @@ def test_eval_falls_back_to_the_newest_checkpoint_that_restores(finished_run, tm
 def test_eval_past_a_flipped_checkpoint_warns_once_and_no_traceback(finished_run, tmp_path, sealed):
     """The issue's case: eval.py past a checkpoint with 16 flipped bytes printed the right warning, then 118
     "Exception ignored" tracebacks. Through the real CLI, for a sealed checkpoint (its digest finds the flip
-    before orbax reads anything) and for one without a digest (an older run's: the restored NaN finds it), eval
-    falls back to the older checkpoint with one warning, evaluates, and prints no traceback."""
+    before orbax reads anything, and eval falls back to the older checkpoint with one warning) and for one without
+    a digest (an older run's: one warning that it is not verified), eval evaluates and prints no traceback."""
     run = _copy(finished_run, tmp_path)
     _damage(run, STEPS, "flipped")
     if not sealed:
@@ -236,7 +236,16 @@ def test_eval_past_a_flipped_checkpoint_warns_once_and_no_traceback(finished_run
     assert result.returncode == 0, result.stderr[-3000:]
     assert "Traceback" not in result.stderr, result.stderr[-3000:]
     assert "Exception ignored" not in result.stderr, result.stderr[-3000:]
-    assert result.stderr.count(f"checkpoint step {STEPS} in") == 1, result.stderr[-3000:]
+    if sealed:
+        assert result.stderr.count(f"checkpoint step {STEPS} in") == 1, result.stderr[-3000:]
+        assert "does not restore" in result.stderr, result.stderr[-3000:]
+    else:
+        # Without a digest nothing can tell the flip apart from other numbers unless it lands on an exponent and
+        # makes a NaN: where in the array file the 16 bytes fall depends on how orbax packed it, so the restore
+        # either finds the NaN and falls back (CI saw that) or evaluates the changed numbers (seen here). Either
+        # way: the one "has no digest" line, at most one fallback line, no traceback.
+        assert result.stderr.count("has no digest") == 1, result.stderr[-3000:]
+        assert result.stderr.count("does not restore") <= 1, result.stderr[-3000:]
     assert (tmp_path / "eval" / "results.csv").is_file()
 
 
