@@ -94,13 +94,18 @@ lint: venv-test venv-sim
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/pyright -p .  # this folder's pyproject.toml, not a pyrightconfig.json of a folder above
 
+# the suite's files shared between one worker per core (pytest-xdist); a file stays on one worker, so its module
+# fixtures are built once (benchmarks/README.md, "Test suite")
+TEST_WORKERS ?= auto
+PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+
 test: lint
-	$(PY) -m pytest -q
+	$(PYTEST)
 
 # the inner-loop tier (a few of the suite's ~20 minutes on 2 cores): every test not marked `slow` (parity,
 # multi-process, kill-and-resume, benchmark, notebook, mutation and long training tests), which make test runs
 test-fast: lint
-	$(PY) -m pytest -q -m "not slow"
+	$(PYTEST) -m "not slow"
 
 # refresh constraints.txt: every extra installed from pyproject's ranges alone into a scratch venv, then frozen
 # (local version labels such as torch's +cpu dropped, so the same pins serve any index); run `make test` after it
