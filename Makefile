@@ -94,10 +94,10 @@ lint: venv-test venv-sim
 	$(VENV)/bin/ruff format --check .
 	$(VENV)/bin/pyright -p .  # this folder's pyproject.toml, not a pyrightconfig.json of a folder above
 
-# the suite's files shared between one worker per core (pytest-xdist); a file stays on one worker, so its module
-# fixtures are built once (benchmarks/README.md, "Test suite")
+# the suite shared between one worker per core (pytest-xdist); a file stays on one worker, so its module fixtures
+# are built once, except the mutants (tests/conftest.py); session fixtures are built once for all workers
 TEST_WORKERS ?= auto
-PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile
+PYTEST := $(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadgroup
 
 test: lint
 	$(PYTEST)

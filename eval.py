@@ -11,6 +11,7 @@ from absl import app, flags
 
 from mosvla_jax.cli import output_folder, parse_flags, run_main
 from mosvla_jax.errors import InvalidInputError
+from mosvla_jax.evaluation.arguments import check_evaluation_arguments
 
 flags.DEFINE_list("workdirs", ["runs/tiny/mos_vla", "runs/tiny/baseline"], "Run directories to evaluate.")
 flags.DEFINE_enum(
@@ -52,19 +53,20 @@ flags.DEFINE_string("output_dir", None, "Where results go (default: <parent of f
 def main(argv: list[str]) -> None:
     """Evaluate, write the report, print the table and where everything went."""
     del argv
-    from mosvla_jax.evaluation.closed_loop import closed_loop_markdown
-    from mosvla_jax.evaluation.evaluate import evaluate_runs
-    from mosvla_jax.evaluation.report import main_rows, markdown_table, write_report
-
     f = flags.FLAGS
     workdirs = [w for w in f.workdirs if w.strip()]
     if not workdirs:
         raise InvalidInputError(
             "--workdirs names no run; pass one or more run folders, e.g. --workdirs runs/tiny/mos_vla"
         )
-    output_dir = output_folder(f.output_dir or Path(workdirs[0]).parent / "eval", "output_dir")  # before the work
     calibration = "one_shot" if f.one_shot else f.calibration
     calibrations = ("samples", "one_shot") if calibration == "both" else (calibration,)
+    check_evaluation_arguments(calibrations, f.closed_loop, f.source)  # at once, before jax and TensorFlow load
+    output_dir = output_folder(f.output_dir or Path(workdirs[0]).parent / "eval", "output_dir")  # before the work
+    from mosvla_jax.evaluation.closed_loop import closed_loop_markdown
+    from mosvla_jax.evaluation.evaluate import evaluate_runs
+    from mosvla_jax.evaluation.report import main_rows, markdown_table, write_report
+
     result = evaluate_runs(workdirs, calibrations, f.datasets, f.data_dir, closed_loop=f.closed_loop, source=f.source)
     fit = result.fit
     paths = write_report(result.rows, output_dir, fit, result.closed_loop, result.rollouts, result.weights)

@@ -18,9 +18,12 @@ config_flags.DEFINE_config_file(
 def main(argv: list[str]) -> None:
     """Train, then print where the checkpoints went."""
     del argv
-    from mosvla_jax.training.loop import train
+    from mosvla_jax.training.config_checks import validate_config
 
     config = flags.FLAGS.config
+    validate_config(config)  # a bad value is refused in a fraction of a second, before jax and TensorFlow load
+    from mosvla_jax.training.loop import train
+
     summary = train(config)
     if summary["already_complete"]:
         print(f"checkpoints: {summary['checkpoint_dir']}")

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import atexit
+import fcntl
+import json
 import os
 import shutil
 import tempfile
@@ -17,6 +19,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -30,6 +33,13 @@ from configs.tiny import get_config
 settings.register_profile("mutation_check", phases=[Phase.explicit, Phase.reuse, Phase.generate])
 
 SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def pytest_configure(config) -> None:
+    """With MOSVLA_SUITE_TIMING set, record where the suite's time goes (tests/suite_timing.py)."""
+    from tests import suite_timing
+
+    suite_timing.pytest_configure(config)
 
 
 def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
@@ -74,24 +84,73 @@ def small_config(method: str, data_dir: Path, workdir: Path) -> ConfigDict:
     return config
 
 
+def built_once(request, tmp_path_factory, name: str, build: Callable[[Path], None]) -> Path:
+    """A folder `name` that `build(folder)` fills once per test run: under pytest-xdist the first worker to ask
+    builds it and the others wait for it (a file lock in the run's shared temp folder), so a session fixture
+    costs one build, not one per worker. Returns the folder."""
+    if not hasattr(request.config, "workerinput"):  # one process (also a pytest run started by a test)
+        folder = tmp_path_factory.mktemp(name)
+        build(folder)
+        return folder
+    shared = tmp_path_factory.getbasetemp().parent  # this run's folder, above every worker's own
+    folder, done = shared / name, shared / f"{name}.done"
+    with (shared / f"{name}.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            shutil.rmtree(folder, ignore_errors=True)  # what a worker that failed half-way left
+            folder.mkdir()
+            build(folder)
+            done.touch()
+    return folder
+
+
 @pytest.fixture(scope="session")
-def data_dir(tmp_path_factory) -> Path:
-    """The default labs generated once per test session (small split sizes)."""
+def data_dir(request, tmp_path_factory) -> Path:
+    """The default labs generated once per test run (small split sizes)."""
     from mosvla_jax.data.world.generate import generate_default_dataset
 
-    root = tmp_path_factory.mktemp("generated")
-    generate_default_dataset(small_config("mos_vla", root, root).data)
-    return root
+    return built_once(
+        request,
+        tmp_path_factory,
+        "generated",
+        lambda root: generate_default_dataset(small_config("mos_vla", root, root).data),
+    )
+
+
+METHODS = ("mos_vla", "baseline")
 
 
 @pytest.fixture(scope="session")
-def trained_runs(data_dir, tmp_path_factory) -> dict[str, dict]:
-    """Short training runs of both methods: {"mos_vla": summary, "baseline": summary} (see training.loop.train)."""
+def trained_runs(request, data_dir, tmp_path_factory) -> dict[str, dict]:
+    """Short training runs of both methods, trained once per test run: {"mos_vla": summary, "baseline": summary}
+    (see training.loop.train), each summary with its "config" added."""
     from mosvla_jax.training.loop import train
 
-    runs = {}
-    for method in ("mos_vla", "baseline"):
-        workdir = tmp_path_factory.mktemp(f"run_{method}")
-        config = small_config(method, data_dir, workdir)
-        runs[method] = {"config": config, **train(config.copy_and_resolve_references())}
-    return runs
+    def build(root: Path) -> None:
+        for method in METHODS:
+            config = small_config(method, data_dir, root / f"run_{method}")
+            summary = train(config.copy_and_resolve_references())
+            (root / f"{method}.json").write_text(json.dumps(summary, default=float))
+
+    root = built_once(request, tmp_path_factory, "trained_runs", build)
+    return {
+        method: {
+            "config": small_config(method, data_dir, root / f"run_{method}"),
+            **json.loads((root / f"{method}.json").read_text()),
+        }
+        for method in METHODS
+    }
+
+
+# test files whose tests share nothing built per module, so that pytest-xdist may spread them over the workers
+SPREAD_FILES = ("tests/test_mutations.py",)
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    """Under pytest-xdist (`--dist loadgroup`, as make test runs it) each test file is one group, kept on one
+    worker so that its module fixtures are built once; the files of SPREAD_FILES (the mutation check's mutants,
+    each in its own subprocess) are spread over the workers test by test."""
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        if path not in SPREAD_FILES:
+            item.add_marker(pytest.mark.xdist_group(path))

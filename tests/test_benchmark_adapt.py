@@ -14,6 +14,9 @@ import pytest
 from benchmarks.adapt import demonstration, lab_frames, time_demo
 from mosvla_jax import MoSVLAPolicy
 
+# slow: it acts through the shared short trained runs (tests/conftest.py), ~2 min to train: make test runs it
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[1]
 FIGURES = ("forward_s", "solve_s", "adapt_s", "batched_forward_s", "one_by_one_s")
 

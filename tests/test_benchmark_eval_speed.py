@@ -11,6 +11,7 @@ from mosvla_jax import MoSVLAPolicy
 FIGURES = ("read_s", "forward_s", "fits_s")
 
 
+@pytest.mark.slow  # it acts through the shared short trained runs (tests/conftest.py)
 def test_both_sources_are_timed_on_the_frames_they_forward(trained_runs):
     policy = MoSVLAPolicy.load(trained_runs["mos_vla"]["workdir"])
     policy.config.eval.sample_counts, policy.config.eval.demo_counts = (16,), (1,)

@@ -7,6 +7,7 @@ Only each mutant's own tests run (in a subprocess, on the copy), so the whole ch
 from __future__ import annotations
 
 import dataclasses
+import os
 import shutil
 import subprocess
 import sys
@@ -209,24 +210,19 @@ def _mutated_copy(mutant: Mutant, folder: Path) -> Path:
 @pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
 def test_the_tests_named_for_a_bug_catch_it(mutant: Mutant, tmp_path: Path) -> None:
     copy = _mutated_copy(mutant, tmp_path / "repo")
-    # the copy comes first on sys.path (pytest's pythonpath = ["."]), ahead of the editable install
-    probe = subprocess.run(
-        [sys.executable, "-c", "import mosvla_jax; print(mosvla_jax.__file__)"],
-        cwd=copy,
-        capture_output=True,
-        text=True,
-        timeout=120,
+    # One subprocess checks that the copy comes first on sys.path (pytest's pythonpath = ["."] puts it ahead of
+    # the editable install; exit 99 if not), then runs the mutant's tests. The timing records of an outer run
+    # (tests/suite_timing.py) are not the mutant's to write.
+    env = {key: value for key, value in os.environ.items() if key != "MOSVLA_SUITE_TIMING"}
+    arguments = ["-q", "-x", "-p", "no:cacheprovider", "--hypothesis-profile", "mutation_check", *mutant.tests]
+    script = (
+        "import sys, mosvla_jax, pytest\n"
+        f"if not mosvla_jax.__file__.startswith({str(copy)!r}):\n"
+        "    print('not the mutated copy:', mosvla_jax.__file__); sys.exit(99)\n"
+        f"sys.exit(int(pytest.main({arguments!r})))\n"
     )
-    assert probe.stdout.strip().startswith(str(copy)), probe.stdout + probe.stderr
     result = subprocess.run(
-        [
-            *(sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider"),
-            *("--hypothesis-profile", "mutation_check", *mutant.tests),
-        ],
-        cwd=copy,
-        capture_output=True,
-        text=True,
-        timeout=900,
+        [sys.executable, "-c", script], cwd=copy, env=env, capture_output=True, text=True, timeout=900
     )
     assert result.returncode == 1, (
         f"{mutant.name}: expected a test failure (exit 1), got exit {result.returncode}\n{result.stdout[-3000:]}"

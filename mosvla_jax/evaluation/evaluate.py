@@ -11,6 +11,7 @@ from mosvla_jax.data.frame_set import FrameSet
 from mosvla_jax.data.loading import check_dataset_names, dataset_names, load_split
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.evaluation.adaptation import CalibrationSet, calibration_sets, draw_count
+from mosvla_jax.evaluation.arguments import CALIBRATIONS, check_evaluation_arguments
 from mosvla_jax.evaluation.closed_loop import ClosedLoopRow, Rollouts
 from mosvla_jax.evaluation.closed_loop_eval import closed_loop_demo_draws, closed_loop_for_lab
 from mosvla_jax.evaluation.l1_table import LabBasis, ResultRow, adapt, baseline_row, result_row
@@ -18,9 +19,6 @@ from mosvla_jax.evaluation.openvla_rows import openvla_row
 from mosvla_jax.evaluation.robosuite_closed_loop import OneShotFits, robosuite_closed_loop
 from mosvla_jax.policy import MoSVLAPolicy
 from mosvla_jax.policy.openvla import PretrainedPolicy
-
-CALIBRATIONS = ("samples", "one_shot")  # sample sets, demonstration sets
-SOURCES = ("memory", "stream")  # config.data.source
 
 
 @dataclasses.dataclass
@@ -77,16 +75,7 @@ def evaluate_runs(
       openvla: a converted OpenVLA checkpoint (mosvla_jax.convert.openvla): adds one "openvla" row per dataset,
         its predict_action on the same scored val frames, in the first run's action space (openvla_rows).
     """
-    for calibration in calibrations:
-        if calibration not in CALIBRATIONS:
-            raise InvalidInputError(f"unknown calibration {calibration!r}; choose from {CALIBRATIONS}")
-    if closed_loop and "one_shot" not in calibrations:
-        raise InvalidInputError(
-            "closed loop acts with one-shot coefficients: evaluate with the demonstration sets too "
-            "(--calibration both or one_shot)"
-        )
-    if source is not None and source not in SOURCES:
-        raise InvalidInputError(f"unknown source {source!r}; choose from {SOURCES}")
+    check_evaluation_arguments(calibrations, closed_loop, source)
     runs = [MoSVLAPolicy.load(w, data_dir=data_dir) for w in workdirs]
     labels = run_labels([r.method for r in runs], workdirs)
     data_config = runs[0].config.data

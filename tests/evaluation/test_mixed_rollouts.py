@@ -21,8 +21,12 @@ from mosvla_jax.data.world.scene import ACTION_DIM, TASKS, TOUCH_Z, View, WorldS
 from mosvla_jax.evaluation.closed_loop import Policy, Rollouts, rollout_lockstep, sample_scenes
 from mosvla_jax.evaluation.closed_loop_eval import model_policy
 
-# not slow: ~8 s for its 8 batches (each rolled out together, then episode by episode) besides trained_runs
-pytestmark = pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")
+# slow: ~8 s for its 8 batches (each rolled out together, then episode by episode), but it acts through the shared
+# short trained runs (tests/conftest.py), ~2 min to train, which make test-fast leaves out
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning"),
+]
 
 PAD_TO = 8  # the closed loop's forward batch: every call, batched or alone, runs the one compiled shape
 MAX_STEPS = 30  # the tiny config's eval.closed_loop_max_steps

@@ -37,6 +37,7 @@ def test_streamed_evaluation_equals_the_in_memory_one(trained_runs):
         )
 
 
+@pytest.mark.slow  # it acts through the shared short trained runs (tests/conftest.py)
 def test_streamed_lab_decodes_only_the_picked_frames(trained_runs, monkeypatch):
     """On a lab whose val split is larger than eval.max_val_samples, the streamed lab decodes the scored val
     frames and the frames its draws pick, never a whole split: what it holds is bounded by the picks and the

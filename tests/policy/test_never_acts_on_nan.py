@@ -12,6 +12,9 @@ from mosvla_jax import MoSVLAPolicy
 from mosvla_jax.errors import InvalidInputError, NonFiniteActionError
 from mosvla_jax.policy.skill import MAX_COEFFICIENT
 
+# slow: it acts through the shared short trained runs (tests/conftest.py), ~2 min to train: make test runs it
+pytestmark = pytest.mark.slow
+
 
 @pytest.fixture(scope="module")
 def policy(trained_runs):

@@ -25,7 +25,11 @@ from mosvla_jax.skills.fits import fit_alpha
 LAB = "heldout_rot45"
 # the 80-step fixture model fits real demonstrations poorly (relative residual ~0.9, against 0.15-0.3 for the make-run
 # model), so adapt warns on them; test_a_demo_outside_the_span_warns checks the warning itself
-pytestmark = pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning")
+# slow: it acts through the shared short trained runs (tests/conftest.py), ~2 min to train: make test runs it
+pytestmark = [
+    pytest.mark.slow,
+    pytest.mark.filterwarnings("ignore::mosvla_jax.policy.policy.PoorFitWarning"),
+]
 
 
 @pytest.fixture(scope="module")

@@ -9,6 +9,8 @@ import pytest
 from mosvla_jax.sim.robosuite.settings import default_settings
 from tests.sim.conftest import require_robosuite, small_robosuite_config
 
+pytestmark = pytest.mark.slow  # robosuite scenes, its datasets and a short training in it (~2.5 min): make test runs it
+
 
 @pytest.fixture(scope="module")
 def scenes():
