@@ -19,7 +19,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 import pytest
@@ -104,11 +104,18 @@ def built_once(request, tmp_path_factory, name: str, build: Callable[[Path], Non
     return folder
 
 
+# Set by tests/test_mutations.py for a mutant that cannot change what these fixtures build (its module lies outside
+# the generator's or the training's imports): the outer run's generated labs, and {method: folder} of its runs.
+REUSE_DATA_DIR, REUSE_TRAINED_RUNS = "MOSVLA_TEST_REUSE_DATA_DIR", "MOSVLA_TEST_REUSE_TRAINED_RUNS"
+
+
 @pytest.fixture(scope="session")
 def data_dir(request, tmp_path_factory) -> Path:
     """The default labs generated once per test run (small split sizes)."""
     from mosvla_jax.data.world.generate import generate_default_dataset
 
+    if os.environ.get(REUSE_DATA_DIR):
+        return Path(os.environ[REUSE_DATA_DIR])
     return built_once(
         request,
         tmp_path_factory,
@@ -120,26 +127,54 @@ def data_dir(request, tmp_path_factory) -> Path:
 METHODS = ("mos_vla", "baseline")
 
 
+class TrainedRuns(Mapping[str, dict]):
+    """{"mos_vla": summary, "baseline": summary} (see training.loop.train), each summary with its "config" added;
+    a run is trained (once per test run, see `built_once`) when it is first looked up, so a test that needs only
+    MoS-VLA (a mutant's, or the fast tier's) does not wait for the baseline, and two workers that need both
+    train one each."""
+
+    def __init__(self, train_once: Callable[[str], dict]) -> None:
+        self._train_once = train_once
+        self._runs: dict[str, dict] = {}
+
+    def __getitem__(self, method: str) -> dict:
+        if method not in METHODS:
+            raise KeyError(method)
+        if method not in self._runs:
+            self._runs[method] = self._train_once(method)
+        return self._runs[method]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(METHODS)
+
+    def __len__(self) -> int:
+        return len(METHODS)
+
+
 @pytest.fixture(scope="session")
-def trained_runs(request, data_dir, tmp_path_factory) -> dict[str, dict]:
-    """Short training runs of both methods, trained once per test run: {"mos_vla": summary, "baseline": summary}
-    (see training.loop.train), each summary with its "config" added."""
-    from mosvla_jax.training.loop import train
+def trained_runs(request, data_dir, tmp_path_factory) -> TrainedRuns:
+    """Short training runs of both methods (small_config), each trained once per test run when first used."""
 
-    def build(root: Path) -> None:
-        for method in METHODS:
-            config = small_config(method, data_dir, root / f"run_{method}")
-            summary = train(config.copy_and_resolve_references())
-            (root / f"{method}.json").write_text(json.dumps(summary, default=float))
+    def train_once(method: str) -> dict:
+        from mosvla_jax.training.loop import train
 
-    root = built_once(request, tmp_path_factory, "trained_runs", build)
-    return {
-        method: {
-            "config": small_config(method, data_dir, root / f"run_{method}"),
-            **json.loads((root / f"{method}.json").read_text()),
-        }
-        for method in METHODS
-    }
+        def build(root: Path) -> None:
+            summary = train(small_config(method, data_dir, root / "run").copy_and_resolve_references())
+            (root / "summary.json").write_text(json.dumps(summary, default=float))
+
+        reused = json.loads(os.environ.get(REUSE_TRAINED_RUNS) or "{}")
+        root = (
+            Path(reused[method])
+            if method in reused
+            else built_once(request, tmp_path_factory, f"trained_{method}", build)
+        )
+        summary, run = json.loads((root / "summary.json").read_text()), root / "run"
+        # the summary names the folder the run was trained in; a reused copy answers for its own
+        trained_in = summary["workdir"]
+        summary |= {key: summary[key].replace(trained_in, str(run), 1) for key in ("workdir", "checkpoint_dir")}
+        return {"config": small_config(method, data_dir, run), **summary}
+
+    return TrainedRuns(train_once)
 
 
 # test files whose tests share nothing built per module, so that pytest-xdist may spread them over the workers

@@ -7,6 +7,7 @@ Only each mutant's own tests run (in a subprocess, on the copy), so the whole ch
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import shutil
 import subprocess
@@ -14,6 +15,9 @@ import sys
 from pathlib import Path
 
 import pytest
+
+from tests.conftest import REUSE_DATA_DIR, REUSE_TRAINED_RUNS
+from tests.import_closure import imported_modules, module_name
 
 pytestmark = pytest.mark.slow  # reruns tests on mutated copies of the code
 
@@ -207,13 +211,50 @@ def _mutated_copy(mutant: Mutant, folder: Path) -> Path:
     return folder
 
 
+GENERATOR, TRAINING = "mosvla_jax.data.world.generate", "mosvla_jax.training.loop"
+
+
+def _fixtures_named(mutant: Mutant) -> set[str]:
+    """Which of the shared session fixtures ("data_dir", "trained_runs") the mutant's test files or the conftest
+    files above them name (a superset of what its tests use)."""
+    texts = []
+    for test in mutant.tests:
+        path = ROOT / test.split("::")[0]
+        texts.append(path.read_text())
+        # the conftest files between the test file and tests/ (tests/conftest.py defines the fixtures, not uses them)
+        folders = [
+            folder for folder in path.parents if folder.is_relative_to(ROOT / "tests") and folder != ROOT / "tests"
+        ]
+        texts += [(folder / "conftest.py").read_text() for folder in folders if (folder / "conftest.py").is_file()]
+    return {name for name in ("data_dir", "trained_runs") if any(name in text for text in texts)}
+
+
+def _reuse(mutant: Mutant, request: pytest.FixtureRequest, folder: Path) -> dict[str, str]:
+    """The environment that hands the mutant's tests copies (in `folder`, so nothing the mutant writes reaches the
+    other tests) of this run's generated labs and short trained runs where the mutant cannot change them: its
+    module is not among those the generator (for the labs) or the generator and the training (for the runs)
+    import. Everything else the mutant's tests build again on the mutated copy."""
+    module, named = module_name(mutant.path), _fixtures_named(mutant)
+    if not named or module in imported_modules(GENERATOR):
+        return {}
+    data = shutil.copytree(request.getfixturevalue("data_dir"), folder / "data")
+    env = {REUSE_DATA_DIR: str(data)}
+    if "trained_runs" in named and module not in imported_modules(TRAINING):
+        runs = request.getfixturevalue("trained_runs")
+        copies = {m: shutil.copytree(Path(runs[m]["workdir"]).parent, folder / f"trained_{m}") for m in runs}
+        env[REUSE_TRAINED_RUNS] = json.dumps({m: str(copy) for m, copy in copies.items()})
+    return env
+
+
 @pytest.mark.parametrize("mutant", MUTANTS, ids=[m.name for m in MUTANTS])
-def test_the_tests_named_for_a_bug_catch_it(mutant: Mutant, tmp_path: Path) -> None:
+def test_the_tests_named_for_a_bug_catch_it(mutant: Mutant, tmp_path: Path, request: pytest.FixtureRequest) -> None:
     copy = _mutated_copy(mutant, tmp_path / "repo")
     # One subprocess checks that the copy comes first on sys.path (pytest's pythonpath = ["."] puts it ahead of
     # the editable install; exit 99 if not), then runs the mutant's tests. The timing records of an outer run
     # (tests/suite_timing.py) are not the mutant's to write.
-    env = {key: value for key, value in os.environ.items() if key != "MOSVLA_SUITE_TIMING"}
+    env = {key: value for key, value in os.environ.items() if key != "MOSVLA_SUITE_TIMING"} | _reuse(
+        mutant, request, tmp_path / "reused"
+    )
     arguments = ["-q", "-x", "-p", "no:cacheprovider", "--hypothesis-profile", "mutation_check", *mutant.tests]
     script = (
         "import sys, mosvla_jax, pytest\n"
