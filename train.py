@@ -18,10 +18,13 @@ config_flags.DEFINE_config_file(
 def main(argv: list[str]) -> None:
     """Train, then print where the checkpoints went."""
     del argv
-    from mosvla_jax.training.config_checks import validate_config
+    from mosvla_jax.training.config_checks import check_before_loading, validate_config
 
     config = flags.FLAGS.config
-    validate_config(config)  # a bad value is refused in a fraction of a second, before jax and TensorFlow load
+    # a bad value, a missing data directory or a batch whose images cannot fit is refused in a fraction of a
+    # second, before jax and TensorFlow load
+    validate_config(config)
+    check_before_loading(config)
     from mosvla_jax.training.loop import train
 
     summary = train(config)

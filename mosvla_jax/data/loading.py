@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.data_dir import GENERATE_HINT, require_data_dir
 from mosvla_jax.data.frame_set import FrameSet, materialise
 from mosvla_jax.data.pipeline.config import PipelineConfig
 from mosvla_jax.data.pipeline.trajectories import dataset_statistics
 from mosvla_jax.data.prompts import TOKENIZER_FILE, PromptEncoder, Tokenizer
-from mosvla_jax.data.rlds import GENERATE_HINT, check_datasets, require_data_dir
+from mosvla_jax.data.rlds import check_datasets
 from mosvla_jax.data.samples import episode_index, steps_of_frames
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError, UnknownDatasetError
 

@@ -10,24 +10,13 @@ from typing import Any
 import numpy as np
 from google.protobuf import json_format
 
+from mosvla_jax.data.data_dir import GENERATE_HINT, require_data_dir
 from mosvla_jax.data.tf_setup import tf, tfds
 from mosvla_jax.errors import DataNotFoundError, InvalidInputError
 
-GENERATE_HINT = "generate the default dataset with `make data` (python -m mosvla_jax.data.world.generate --config ...)"
 METADATA_FILES = ("dataset_info.json", "features.json")  # what TFDS rebuilds a dataset's builder from
 # what TFDS raises on metadata it cannot parse (protobuf's json_format.Error for dataset_info.json)
 _PARSE_ERRORS = (ValueError, TypeError, KeyError, AttributeError, IndexError, RecursionError, json_format.Error)
-
-
-def require_data_dir(data_dir: str | Path) -> Path:
-    """Return `data_dir` as a Path; raise DataNotFoundError (saying how to fill it) if it is missing or empty."""
-    root = Path(data_dir)
-    if not root.is_dir() or not any(root.iterdir()):
-        raise DataNotFoundError(
-            f"data directory {str(root)!r} is missing or empty; {GENERATE_HINT}, "
-            "or point config.data.data_dir at a TFDS data_dir"
-        )
-    return root
 
 
 def dataset_path(data_dir: str | Path, name: str) -> Path:

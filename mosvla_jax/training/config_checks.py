@@ -16,6 +16,7 @@ from typing import Any, NoReturn
 
 from ml_collections import ConfigDict
 
+from mosvla_jax.data.data_dir import require_data_dir
 from mosvla_jax.errors import InvalidInputError
 
 METHODS = ("mos_vla", "baseline")
@@ -392,6 +393,33 @@ def validate_eval_config(config: ConfigDict) -> None:
     fits = _lookup(config, "eval.ablation_fits")
     if not isinstance(fits, list | tuple) or any(fit not in FITS for fit in fits):
         _fail("eval.ablation_fits", fits, f"a tuple of fits from {FITS}")
+
+
+def check_before_loading(config: ConfigDict) -> None:
+    """The checks of a training config that read the machine but need neither jax nor TensorFlow, so that train.py
+    refuses in a second what the training loop would find only after loading both, in the loop's order: one
+    batch's images (this process's share) fit in host memory, the workdir can be created (it is, as training would
+    a moment later), and the data directory is there. The images are a lower bound of what a batch needs on any
+    devices; `validate_against_devices` checks the activations too once jax knows the devices.
+
+    Raises:
+      InvalidInputError naming config.train.batch_size when its images alone cannot fit in memory, or
+      config.workdir when it cannot be created; DataNotFoundError for a missing or empty config.data.data_dir
+      (saying how to generate it).
+    """
+    check_batch_memory(config, max(int(config.distributed.num_processes), 1), devices_share_host_memory=False)
+    try:
+        Path(config.workdir).mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise unwritable_workdir_error(config.workdir, error) from None
+    require_data_dir(config.data.data_dir)
+
+
+def unwritable_workdir_error(workdir: str | os.PathLike[str], error: OSError) -> InvalidInputError:
+    """The error for a config.workdir that cannot be created or locked (`error`: what the OS said)."""
+    return InvalidInputError(
+        f"config.workdir={str(workdir)!r} cannot be written ({error.strerror or error}); choose a writable directory"
+    )
 
 
 def validate_against_devices(config: ConfigDict, device_count: int, process_count: int) -> None:

@@ -13,11 +13,11 @@ from ml_collections import ConfigDict
 from tqdm import tqdm
 
 from mosvla_jax.data.tf_setup import tf
-from mosvla_jax.errors import InvalidInputError, TrainingDivergedError
+from mosvla_jax.errors import TrainingDivergedError
 from mosvla_jax.training import checkpoints, distributed
 from mosvla_jax.training.calibrators import CoefficientTable, make_calibrator
 from mosvla_jax.training.config_changes import check_resume_config
-from mosvla_jax.training.config_checks import validate_against_devices, validate_config
+from mosvla_jax.training.config_checks import unwritable_workdir_error, validate_against_devices, validate_config
 from mosvla_jax.training.data_source import TrainingData, make_training_data
 from mosvla_jax.training.monitoring import DivergenceGuard, IntervalMetrics
 from mosvla_jax.training.sharding import batch_sharding, make_mesh, replicated, shard_batch, state_shardings
@@ -62,10 +62,7 @@ def train(
         workdir.mkdir(parents=True, exist_ok=True)
         lock = WorkdirLock(workdir, process_index).acquire()
     except OSError as error:
-        raise InvalidInputError(
-            f"config.workdir={str(workdir)!r} cannot be written ({error.strerror or error}); "
-            "choose a writable directory"
-        ) from None
+        raise unwritable_workdir_error(workdir, error) from None
     try:
         if lock.previous_holder and process_index == 0:
             tqdm.write(

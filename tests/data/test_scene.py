@@ -117,9 +117,9 @@ def test_gripper_camera_centres_the_gripper_and_keeps_directions(x, y, seed):
     image = render(world, 64, _gripper_view())
     rows, cols = np.nonzero(np.all(image == 245, axis=-1))
     np.testing.assert_allclose([rows.mean(), cols.mean()], [31.5, 31.5], atol=0.5)
-    red = _block_centre(image, "red")
     offset = world.blocks[0, :2] - world.gripper[:2]
-    if np.linalg.norm(offset) > 0.3:  # far enough to be outside the gripper square
+    if np.linalg.norm(offset) > 0.3:  # far enough to be outside the gripper square (nearer, it may be hidden)
+        red = _block_centre(image, "red")
         seen = np.array([red[1] - 31.5, 31.5 - red[0]])  # image x to the right, y up, as on the table
         cosine = seen @ offset / np.linalg.norm(seen) / np.linalg.norm(offset)
         assert cosine > 0.99
