@@ -1,9 +1,11 @@
-"""Which of the package's modules a module can run: the static closure of its imports (tests/test_mutations.py
-uses it to know when a mutant cannot change the shared generated labs or trained runs)."""
+"""The package's imports read statically: what a file imports (tests/test_layering.py checks the layers with it),
+and which modules a module can run, the closure of its imports (tests/test_mutations.py uses it to know when a
+mutant cannot change the shared generated labs or trained runs)."""
 
 from __future__ import annotations
 
 import ast
+import functools
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -19,7 +21,24 @@ def module_file(name: str, root: Path = ROOT) -> Path | None:
     return None
 
 
-def imported_modules(entry: str, root: Path = ROOT) -> set[str]:
+def imports_of(path: Path, top_level_only: bool, *, with_submodules: bool = False) -> set[str]:
+    """The mosvla_jax modules `path` imports (module level only, or anywhere in the file). With `with_submodules`,
+    `from mosvla_jax.a import b` also gives "mosvla_jax.a.b" (a module or not: the caller tells by its file)."""
+    tree = ast.parse(path.read_text())
+    nodes = tree.body if top_level_only else list(ast.walk(tree))
+    found = set()
+    for node in nodes:
+        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith(PACKAGE):
+            found.add(node.module)
+            if with_submodules:
+                found.update(f"{node.module}.{alias.name}" for alias in node.names)
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names if a.name.startswith(PACKAGE))
+    return found
+
+
+@functools.cache
+def imported_modules(entry: str, root: Path = ROOT) -> frozenset[str]:
     """Every module of the package that importing `entry` can run: `entry`, every package module named by an import
     statement anywhere in a reached file (inside functions too), the packages above each one (their __init__ runs
     first), and so on. A superset of what runs, since an import inside a function counts whether or not the
@@ -39,15 +58,8 @@ def imported_modules(entry: str, root: Path = ROOT) -> set[str]:
             continue
         parts = name.split(".")
         todo += [".".join(parts[:i]) for i in range(1, len(parts))]
-        for node in ast.walk(ast.parse(path.read_text())):
-            if isinstance(node, ast.Import):
-                names = [alias.name for alias in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module, *(f"{node.module}.{alias.name}" for alias in node.names)]
-            else:
-                continue
-            todo += [n for n in names if n == PACKAGE or n.startswith(PACKAGE + ".")]
-    return seen
+        todo += imports_of(path, top_level_only=False, with_submodules=True)
+    return frozenset(seen)
 
 
 def module_name(path: str) -> str:

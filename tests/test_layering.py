@@ -4,10 +4,11 @@ evaluation reaches trained runs only through policy/."""
 
 from __future__ import annotations
 
-import ast
 from pathlib import Path
 
 import pytest
+
+from tests.import_closure import imports_of
 
 PACKAGE = Path(__file__).resolve().parents[1] / "mosvla_jax"
 
@@ -51,19 +52,6 @@ ALLOWED = {
 }
 # models/ is used by training and conversion; only its command-line entry point reads a run config
 MODELS_ALLOWED = ("mosvla_jax.models", "mosvla_jax.errors")
-
-
-def imports_of(path: Path, top_level_only: bool) -> set[str]:
-    """The mosvla_jax modules `path` imports (module level only, or anywhere in the file)."""
-    tree = ast.parse(path.read_text())
-    nodes = tree.body if top_level_only else list(ast.walk(tree))
-    found = set()
-    for node in nodes:
-        if isinstance(node, ast.ImportFrom) and node.module and node.module.startswith("mosvla_jax"):
-            found.add(node.module)
-        elif isinstance(node, ast.Import):
-            found.update(a.name for a in node.names if a.name.startswith("mosvla_jax"))
-    return found
 
 
 def module_name(path: Path) -> str:
