@@ -17,10 +17,11 @@ from __future__ import annotations
 import dataclasses
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import jax
 import numpy as np
 
 from mosvla_jax.data.batch import Batch
@@ -37,6 +38,10 @@ from mosvla_jax.skills import combine
 from mosvla_jax.skills.fits import FITS, fit_alpha, unexplained_share
 from mosvla_jax.training.calibration import evaluate_basis
 from mosvla_jax.training.config_checks import validate_config
+
+if TYPE_CHECKING:  # growing builds on this module; it is imported where it is used
+    from mosvla_jax.growing.demonstrations import Demonstration
+    from mosvla_jax.growing.new_head import GrowSettings
 
 SkillLike = Skill | str | None  # a Skill, a training dataset's name (its table row), or None (the baseline)
 
@@ -85,17 +90,27 @@ class MoSVLAPolicy:
         data_dir: str | None = None,
         tokenizer: str | Path | None = None,
         forward_batch: int | None = None,
+        parent: str | Path | None = None,
     ) -> MoSVLAPolicy:
-        """Restore a run (its newest checkpoint that restores, or `<workdir>/checkpoints/<step>`).
+        """Restore a run (its newest checkpoint that restores, or `<workdir>/checkpoints/<step>`), or a grown run
+        (a folder written by `grow`; its parent is restored from where it was, or from `parent`).
 
         Args:
           data_dir / tokenizer: where the run's prompt tokenizer is when it is not where training read it
             (`<data_dir>/tokenizer.model`, or the sentencepiece file `tokenizer`).
         Raises:
-          CheckpointNotFoundError / CheckpointError when nothing restores; DataNotFoundError naming the tokenizer
+          CheckpointNotFoundError / CheckpointError when nothing restores (or a grown run's files changed, or its
+            parent is not the model it grew from); DataNotFoundError naming the tokenizer
           path and these two arguments when it is missing; InvalidInputError when the stored config is invalid.
         """
-        run = load_trained_run(workdir_or_checkpoint, step=step, data_dir=data_dir)
+        from mosvla_jax.growing.grown_run import is_grown_run, load_grown_run
+
+        if is_grown_run(workdir_or_checkpoint):
+            if step is not None:
+                raise InvalidInputError("a grown run has one state; load it without step=")
+            run = load_grown_run(workdir_or_checkpoint, parent=parent, data_dir=data_dir)
+        else:
+            run = load_trained_run(workdir_or_checkpoint, step=step, data_dir=data_dir)
         validate_config(run.config)
         if tokenizer is not None:
             run.config.data.tokenizer = str(tokenizer)
@@ -166,6 +181,14 @@ class MoSVLAPolicy:
         return self._forward(pixels, list(instructions), pad_to)
 
     def _forward(self, pixels: np.ndarray, instructions: list[str], pad_to: int | None = None) -> np.ndarray:
+        return self.batched_forward(self.run.basis, pixels, instructions, pad_to)
+
+    def batched_forward(
+        self, function: Callable[[Batch], Any], pixels: np.ndarray, instructions: list[str], pad_to: int | None = None
+    ) -> Any:
+        """`function` (a jitted batch -> array or tuple of arrays, leading axis the batch's) over N rows of pixels
+        (N, S, S, 3) uint8 at the model's resolution and N instructions, in `forward_batches` of at most
+        forward_batch (or of exactly `pad_to` rows); returns its outputs for the N rows as numpy arrays."""
         count = len(pixels)
         if pad_to is None:
             batches = forward_batches(count, self.forward_batch)
@@ -184,9 +207,9 @@ class MoSVLAPolicy:
                 actions=np.zeros((width, self.action_dim), np.float32),  # not read by the basis forward
                 dataset_id=np.zeros(width, np.int32),
             )
-            outputs.append(np.asarray(self.run.basis(batch), np.float32)[:size])
+            outputs.append(jax.tree.map(lambda x, size=size: np.asarray(x, np.float32)[:size], function(batch)))
             start += size
-        return np.concatenate(outputs)
+        return jax.tree.map(lambda *parts: np.concatenate(parts), *outputs)
 
     def frame_basis(self, frames: FrameSet, indices: np.ndarray) -> np.ndarray:
         """Basis outputs (len(indices), k, d_a) of frames already at the model's resolution and prompt length
@@ -239,7 +262,7 @@ class MoSVLAPolicy:
         mask = np.ones(len(images), bool)
         start = time.perf_counter()
         alpha, residual = fit_alpha(
-            basis, targets, mask, fit, self.coefficients, float(self.config.eval.prior_weight), solver
+            basis, targets, mask, fit, self.run.fit_table, float(self.config.eval.prior_weight), solver
         )
         solve_s = time.perf_counter() - start
         skill = Skill(
@@ -266,6 +289,49 @@ class MoSVLAPolicy:
                 stacklevel=2,
             )
         return skill
+
+    def _combine(self, coefficients: np.ndarray, basis: np.ndarray) -> np.ndarray:
+        """alpha . g(s) per row: (B, d_a) float32 from coefficients (B, K) and basis (B, K, d_a). In a grown model
+        the parent's functions and the new ones are combined apart, and a row whose new coefficients are all zero
+        gets the parent's combination alone: an old skill acts bit for bit as it did in the parent, even where a
+        new function's output is not finite (0 * inf would make it NaN)."""
+        k = self.run.parent_num_basis
+        if not k:
+            return np.asarray(combine(coefficients, basis), np.float32)
+        old = np.asarray(combine(coefficients[:, :k], basis[:, :k]), np.float32)
+        new = np.asarray(combine(coefficients[:, k:], basis[:, k:]), np.float32)
+        uses_new = (coefficients[:, k:] != 0).any(axis=1)
+        return np.where(uses_new[:, None], old + new, old)
+
+    # ------------------------------------------------------------------ growing
+    def grow(
+        self,
+        demos: list[Demonstration],
+        folder: str | Path,
+        settings: GrowSettings | None = None,
+        progress: bool = True,
+        **fields: Any,
+    ) -> MoSVLAPolicy:
+        """Grow the skill space by m basis functions from a few demonstrations of new settings (growing/grow.py):
+        the trunk and the k functions stay frozen, so every skill of this model acts as before.
+
+        Args:
+          demos: Demonstration(images, instruction, actions, setting) episodes of one or more new settings;
+          folder: a new folder the grown run is saved in (MoSVLAPolicy.load(folder) restores it);
+          settings / fields: a GrowSettings, or its fields by name (new_basis=2, steps=1500, ...).
+        Returns:
+          The grown policy (k + m functions; the new settings are datasets of it, with their coefficient rows).
+        """
+        from mosvla_jax.growing.grow import grow_policy
+        from mosvla_jax.growing.new_head import GrowSettings
+
+        if settings is not None and fields:
+            raise InvalidInputError("pass either settings=GrowSettings(...) or its fields, not both")
+        try:
+            chosen = settings or GrowSettings(**fields)
+        except TypeError as error:
+            raise InvalidInputError(f"grow: {error}; the fields are those of GrowSettings") from None
+        return grow_policy(self, demos, folder, chosen, progress)
 
     def _normalised_targets(self, actions: np.ndarray, statistics: str | dict | None) -> tuple[dict | None, np.ndarray]:
         if not self.normalizes:
@@ -312,21 +378,34 @@ class MoSVLAPolicy:
         )
 
     def load_skill(self, path: str | Path) -> Skill:
-        """Read a skill file and check that it belongs to this model (InvalidInputError otherwise)."""
+        """Read a skill file and check that it belongs to this model (InvalidInputError otherwise). A grown
+        model reads the skills of the model it grew from too, zero-padded on the new functions."""
         skill = Skill.load(path)
         self.check_skill(skill, repr(str(path)))
-        return skill
+        return self.lift_skill(skill)
+
+    def lift_skill(self, skill: Skill) -> Skill:
+        """`skill` as a skill of this model: unchanged when fitted for it; a skill of the model this one grew from
+        gets zeros for the new functions and this model's id (the same policy: alpha_new . g_new = 0)."""
+        if skill.model_id == self.model_id or skill.model_id not in self.run.lineage:
+            return skill
+        padded = np.pad(np.asarray(skill.coefficients, np.float32), (0, self.num_basis - len(skill.coefficients)))
+        return dataclasses.replace(skill, model_id=self.model_id, coefficients=padded)
 
     def check_skill(self, skill: Skill, where: str = "the skill") -> None:
-        """Raise InvalidInputError unless `skill` was fitted for this model (same model id and k)."""
-        if skill.model_id != self.model_id:
+        """Raise InvalidInputError unless `skill` was fitted for this model (same model id and k), or, for a grown
+        model, for the model it grew from (that model's k)."""
+        parent = skill.model_id in self.run.lineage
+        if skill.model_id != self.model_id and not parent:
+            grown = f", nor for the model it grew from ({', '.join(self.run.lineage)})" if self.run.lineage else ""
             raise InvalidInputError(
                 f"{where} was fitted for model {skill.model_id}, but this policy is model {self.model_id} "
-                f"(step {self.run.step}); adapt again with this model"
+                f"(step {self.run.step}){grown}; adapt again with this model"
             )
-        if len(skill.coefficients) != self.num_basis:
+        expected = self.run.parent_num_basis if parent else self.num_basis
+        if len(skill.coefficients) != expected:
             raise InvalidInputError(
-                f"{where} has {len(skill.coefficients)} coefficients; this model has k={self.num_basis}"
+                f"{where} has {len(skill.coefficients)} coefficients; model {skill.model_id} has k={expected}"
             )
         check_coefficients(skill.coefficients, where)
         if skill.action_statistics is not None:
@@ -335,7 +414,7 @@ class MoSVLAPolicy:
     def _resolve(self, skill: SkillLike) -> Skill:
         if isinstance(skill, Skill):
             self.check_skill(skill)
-            return skill
+            return self.lift_skill(skill)
         if isinstance(skill, str):
             return self.dataset_skill(skill)
         if skill is not None:
@@ -403,7 +482,7 @@ class MoSVLAPolicy:
         """
         pixels = resize_images(np.asarray(images), int(self.config.model.image_size))
         basis = self._forward(pixels, instructions, pad_to)
-        actions = np.asarray(combine(np.asarray(coefficients, np.float32), basis), np.float32)
+        actions = self._combine(np.asarray(coefficients, np.float32), basis)
         for row, stats in enumerate(statistics or []):
             if stats is not None:
                 actions[row] = unnormalize_bounds_q99(actions[row], stats, np.asarray(stats["mask"], bool))

@@ -24,7 +24,11 @@ class TrainedRun:
     """config: the training config; step: checkpoint step; datasets: training dataset names (rows of
     `coefficients` (D, k)); basis: batch -> basis outputs (B, k, d_a); statistics: {dataset: OpenVLA-format
     statistics} of the training datasets (actions are normalised with them when `config.data.normalize_actions`
-    is on); model_id: a fingerprint of the checkpoint (see `model_fingerprint`)."""
+    is on); model_id: a fingerprint of the checkpoint (see `model_fingerprint`); model_parts: (graphdef, train
+    state) of the restored model, for what builds on it (growing); parent_num_basis: for a grown run (growing/),
+    the k of the model it grew from, whose functions come first (0: not grown); lineage: the model ids of the
+    models it grew from, oldest first; workdir: the run folder it was restored from ("" if none); span_table:
+    rows (R, k) the fits use instead of the coefficient table (see `fit_table`), or None."""
 
     config: ConfigDict
     step: int
@@ -33,6 +37,22 @@ class TrainedRun:
     basis: Callable[[Batch], jax.Array]
     statistics: dict[str, Any] = dataclasses.field(default_factory=dict)
     model_id: str = ""
+    model_parts: tuple[Any, Any] | None = None
+    parent_num_basis: int = 0
+    lineage: tuple[str, ...] = ()
+    workdir: str = ""
+    span_table: np.ndarray | None = None
+
+    @property
+    def fit_table(self) -> np.ndarray:
+        """The rows whose mean and affine span the one-shot fits use (skills.fits): the coefficient table, or for a
+        grown run whose new functions transform the old ones, that table and every training lab transformed."""
+        return self.coefficients if self.span_table is None else self.span_table
+
+    @property
+    def num_basis(self) -> int:
+        """The number of basis functions (k, or k + m for a grown run)."""
+        return int(self.coefficients.shape[1])
 
     @property
     def method(self) -> str:
@@ -100,6 +120,8 @@ def load_trained_run(workdir: str | Path, step: int | None = None, data_dir: str
         basis=bind_basis_fn(abstract.graphdef, state),
         statistics=dict(meta.get("dataset_statistics") or {}),
         model_id=model_fingerprint(meta, coefficients, state),
+        model_parts=(abstract.graphdef, state),
+        workdir=str(workdir),
     )
 
 
@@ -119,6 +141,7 @@ def untrained_run(config: ConfigDict, datasets: list[str]) -> TrainedRun:
         coefficients=coefficients,
         basis=bind_basis_fn(state.graphdef, state.state),
         model_id=model_fingerprint(meta, coefficients, state.state),
+        model_parts=(state.graphdef, state.state),
     )
 
 

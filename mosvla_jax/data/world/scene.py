@@ -341,9 +341,11 @@ class Episode:
     instruction: str
 
 
-def rollout(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, image_size: int) -> Episode:
+def rollout(
+    rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, image_size: int, task: int | None = None
+) -> Episode:
     """Run the expert in a fresh random scene and view until the task is done (or
-    `generator.max_episode_steps`); record every step.
+    `generator.max_episode_steps`); record every step. `task` (index into TASKS) fixes the task (default: drawn).
 
     With `generator.execution_noise` > 0 the robot executes each expert action with Gaussian noise of that std
     added to its xyz part (in action units, before the [-1, 1] clip), and the next label is the corrective
@@ -351,7 +353,7 @@ def rollout(rng: np.random.Generator, lab: ConfigDict, generator: ConfigDict, im
     then shows how to return to the path, which a policy that never leaves it exactly has to know. Without
     noise the plain `expert_action` acts (its path is exact, and the data as generated before the option).
     """
-    world = sample_world(rng)
+    world = sample_world(rng, task=task)
     view = sample_view(rng, lab, generator)
     execution_noise = float(generator.execution_noise)
     expert = corrective_expert_action if execution_noise > 0 else expert_action
