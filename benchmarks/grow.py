@@ -161,29 +161,32 @@ def training_labs(mos: MoSVLAPolicy, grown: MoSVLAPolicy, measure: Measure, l1_d
     return out
 
 
+def baseline_figures(policy: MoSVLAPolicy, measure: Measure, l1_demos: int) -> dict[str, Any]:
+    """A one-head policy on heldout_mirror and the training labs: success per lab, and the L1 on held-out expert
+    episodes of each training lab."""
+    ones = np.ones(1, np.float32)
+    e = measure.episodes
+    labs, l1 = {}, {}
+    for name in policy.datasets:
+        lab_config = policy.config.data.datasets[name]
+        labs[name] = mean(measure.success(policy, name, lab_config, fixed_alphas(ones, e)))
+        l1[name] = skill_l1(policy, measure.demos(name, lab_config, l1_demos, EVAL_DEMO_SEED), ones)
+    mirror = policy.config.data.datasets[NEW_SETTING]
+    return {
+        "new_setting": mean(measure.success(policy, NEW_SETTING, mirror, fixed_alphas(ones, e))),
+        "training_labs": float(np.mean(list(labs.values()))),
+        "per_lab": labs,
+        "training_l1": float(np.mean(list(l1.values()))),
+    }
+
+
 def finetuned_baseline(
     baseline: MoSVLAPolicy, growth_demos: list, measure: Measure, settings: FinetuneSettings, l1_demos: int
 ) -> dict[str, Any]:
-    """The baseline before, and after fine-tuning on the growth demonstrations: heldout_mirror and the training
-    labs (success per lab and the L1 on held-out expert episodes)."""
+    """The baseline after fine-tuning on the growth demonstrations (`baseline_figures`), with the seconds the
+    fine-tuning took and its settings."""
     tuned, seconds = finetune_policy(baseline, growth_demos, settings, progress=False)
-    ones = np.ones(1, np.float32)
-    mirror = baseline.config.data.datasets[NEW_SETTING]
-    e = measure.episodes
-    out: dict[str, Any] = {"seconds": seconds, "settings": dataclasses.asdict(settings)}
-    for label, policy in (("before", baseline), ("after", tuned)):
-        labs, l1 = {}, {}
-        for name in baseline.datasets:
-            lab_config = baseline.config.data.datasets[name]
-            labs[name] = mean(measure.success(policy, name, lab_config, fixed_alphas(ones, e)))
-            l1[name] = skill_l1(policy, measure.demos(name, lab_config, l1_demos, EVAL_DEMO_SEED), ones)
-        out[label] = {
-            "new_setting": mean(measure.success(policy, NEW_SETTING, mirror, fixed_alphas(ones, e))),
-            "training_labs": float(np.mean(list(labs.values()))),
-            "per_lab": labs,
-            "training_l1": float(np.mean(list(l1.values()))),
-        }
-    return out
+    return {"seconds": seconds, "settings": dataclasses.asdict(settings), **baseline_figures(tuned, measure, l1_demos)}
 
 
 def run_seed(seed: int, args: argparse.Namespace, settings: GrowSettings) -> dict[str, Any]:
@@ -202,16 +205,12 @@ def run_seed(seed: int, args: argparse.Namespace, settings: GrowSettings) -> dic
     assert reloaded.model_id == grown.model_id
     growth = measure_growth(mos, grown, growth_demos, measure, args.one_shot_demos)
     labs = training_labs(mos, grown, measure, args.l1_demos)
+    before = baseline_figures(baseline, measure, args.l1_demos)
     full = finetuned_baseline(
         baseline, growth_demos, measure, FinetuneSettings(steps=args.finetune_steps, seed=seed), args.l1_demos
     )
-    lora = finetuned_baseline(
-        baseline,
-        growth_demos,
-        measure,
-        FinetuneSettings(steps=args.finetune_steps, lora_rank=8, learning_rate=1e-3, seed=seed),
-        args.l1_demos,
-    )
+    lora_settings = FinetuneSettings(steps=args.finetune_steps, lora_rank=8, learning_rate=1e-3, seed=seed)
+    lora = finetuned_baseline(baseline, growth_demos, measure, lora_settings, args.l1_demos)
     row = {
         "demos": args.demos,
         "grow_seconds": grow_seconds,
@@ -219,12 +218,13 @@ def run_seed(seed: int, args: argparse.Namespace, settings: GrowSettings) -> dic
         "training_labs": {k: float(np.mean(list(labs[k].values()))) for k in ("before", "after")},
         "unseen_of_grown_kind": {k: mean(v) for k, v in growth["unseen_of_grown_kind"].items()},
         "finetune_baseline": {
-            "new_setting": full["after"]["new_setting"],
-            "training_labs": full["after"]["training_labs"],
+            "new_setting": full["new_setting"],
+            "training_labs": full["training_labs"],
         },
         "detail": {
             "growth": growth,
             "training_labs": labs,
+            "baseline": before,
             "finetune_full": full,
             "finetune_lora": lora,
             "history": read_growth(folder).history,
@@ -237,7 +237,7 @@ def run_seed(seed: int, args: argparse.Namespace, settings: GrowSettings) -> dic
 def print_seed(seed: int, row: dict[str, Any]) -> None:
     """One seed's figures as a table."""
     growth, labs = row["detail"]["growth"], row["detail"]["training_labs"]
-    full, lora = row["detail"]["finetune_full"], row["detail"]["finetune_lora"]
+    before, full, lora = (row["detail"][key] for key in ("baseline", "finetune_full", "finetune_lora"))
     print(f"\nseed {seed}: grown from {row['demos']} demonstrations in {row['grow_seconds']:.1f} s")
     print("| measure | before | after |\n|---|---|---|")
     for key, label in (("new_setting", "heldout_mirror (demos' fit / grown row)"),
@@ -253,12 +253,10 @@ def print_seed(seed: int, row: dict[str, Any]) -> None:
     same = labs["bit_identical"]
     print(f"| training labs' actions bit-identical | | {sum(same.values())}/{len(same)} |")
     for label, tuned in (("baseline fine-tuned (all weights)", full), ("baseline fine-tuned (LoRA 8)", lora)):
-        print(
-            f"| {label}: heldout_mirror | {tuned['before']['new_setting']:.0%} | {tuned['after']['new_setting']:.0%} |"
-        )
-        before, after = tuned["before"], tuned["after"]
-        print(f"| {label}: training labs | {before['training_labs']:.0%} | {after['training_labs']:.0%} |")
-        print(f"| {label}: training L1 | {tuned['before']['training_l1']:.4f} | {tuned['after']['training_l1']:.4f} |")
+        mirror = f"{before['new_setting']:.0%} | {tuned['new_setting']:.0%}"
+        print(f"| {label}, {tuned['seconds']:.0f} s: heldout_mirror | {mirror} |")
+        print(f"| {label}: training labs | {before['training_labs']:.0%} | {tuned['training_labs']:.0%} |")
+        print(f"| {label}: training L1 | {before['training_l1']:.4f} | {tuned['training_l1']:.4f} |")
 
 
 def _tasks(rates: dict[str, float]) -> str:

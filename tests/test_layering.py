@@ -30,10 +30,22 @@ ALLOWED = {
     # a trained run as a policy: the only door from evaluation (and users) to checkpoints and the basis forward
     "mosvla_jax.policy": (
         "mosvla_jax.policy",
+        "mosvla_jax.growing",  # MoSVLAPolicy.grow and loading a grown run, imported where they are used
         "mosvla_jax.data",
         "mosvla_jax.models",
         "mosvla_jax.skills",
         "mosvla_jax.training",
+        "mosvla_jax.errors",
+    ),
+    # growing builds on a policy's trained run: its trunk, its head, its checkpoints' digests
+    "mosvla_jax.growing": (
+        "mosvla_jax.growing",
+        "mosvla_jax.policy",
+        "mosvla_jax.data",
+        "mosvla_jax.models",
+        "mosvla_jax.skills",
+        "mosvla_jax.training",
+        "mosvla_jax.file_digest",
         "mosvla_jax.errors",
     ),
     # evaluation acts through mosvla_jax.policy and never reaches into training/ or models/; it acts in the
@@ -41,6 +53,7 @@ ALLOWED = {
     "mosvla_jax.evaluation": (
         "mosvla_jax.evaluation",
         "mosvla_jax.policy",
+        "mosvla_jax.growing",
         "mosvla_jax.data",
         "mosvla_jax.sim",
         "mosvla_jax.skills",

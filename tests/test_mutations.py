@@ -194,6 +194,20 @@ MUTANTS = (
         "if False:",
         ("tests/training/test_checkpoint_integrity.py::test_a_digest_finds_any_change_to_any_file",),
     ),
+    Mutant(
+        "a grown model combines its old and new functions in one sum",
+        "mosvla_jax/policy/policy.py",
+        "return np.where(uses_new[:, None], old + new, old)",
+        "return np.asarray(combine(coefficients, basis), np.float32)",
+        ("tests/growing/test_grow_units.py::test_rows_without_new_coefficients_combine_bit_for_bit_as_the_parent",),
+    ),
+    Mutant(
+        "a grown run restores onto another parent",
+        "mosvla_jax/growing/grown_run.py",
+        "if parent_run.model_id != growth.parent_model_id:",
+        "if False:",
+        ("tests/growing/test_grow.py::test_a_changed_byte_or_another_parent_is_refused",),
+    ),
 )
 
 

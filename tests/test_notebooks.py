@@ -5,6 +5,7 @@ API adapts and acts in closed loop. Their committed outputs come from the make-r
 from __future__ import annotations
 
 import re
+import shutil
 from pathlib import Path
 
 import nbformat
@@ -39,6 +40,7 @@ def run_env(trained_runs) -> dict[str, str]:
 
 def test_all_notebooks_are_tested():
     assert sorted(p.name for p in FOLDER.glob("*.ipynb")) == [
+        "growing_the_skill_space.ipynb",
         "mixed_context_overfitting.ipynb",
         "one_shot_adaptation.ipynb",
         "skill_space.ipynb",
@@ -84,3 +86,18 @@ def test_one_shot_adaptation(trained_runs, monkeypatch):
     assert int(success["expert"]) >= 80
     assert re.search(r"saved to a \d{3}-byte file", text)
     assert images == 2  # the action comparison and the filmstrip
+
+
+def test_growing_the_skill_space(trained_runs, monkeypatch):
+    text, images = execute(
+        "growing_the_skill_space.ipynb", monkeypatch, {**run_env(trained_runs), "MOSVLA_EPISODES": "2"}
+    )
+    labs = len([d for d in trained_runs["mos_vla"]["config"].data.datasets.values() if not d.held_out])
+    assert f"old skills bit-identical: {labs}/{labs}" in text, text[-2000:]
+    assert re.search(r"grown from 8 demonstrations in \d+ s: k=16 \+ m=1", text), text[-2000:]
+    assert "same model True" in text
+    assert "PoorFitWarning: True" in text  # the mirror lab is flagged before growing
+    rates = re.findall(r"(before|after) (\d+)% \(pick up \d+%, touch \d+%, move above \d+%\)", text)
+    assert len(rates) == 4, text[-2000:]
+    assert images == 1
+    shutil.rmtree(Path(trained_runs["mos_vla"]["workdir"]).parent / "grown_mirror_notebook", ignore_errors=True)

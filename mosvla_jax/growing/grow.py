@@ -12,7 +12,6 @@ row of the grown coefficient table is the L1 fit over all k + m functions to its
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,13 +30,7 @@ from mosvla_jax.growing.demonstrations import (
 )
 from mosvla_jax.growing.forward import bind_features_fn
 from mosvla_jax.growing.grown_run import Growth, grown_model_id, grown_trained_run, save_grown_run
-from mosvla_jax.growing.new_head import (
-    GrowSettings,
-    TransformHead,
-    make_new_head,
-    train_new_head,
-    transform_rows,
-)
+from mosvla_jax.growing.new_head import GrowSettings, make_new_head, train_new_head
 from mosvla_jax.policy.skill import check_coefficients, statistics_record
 from mosvla_jax.skills.fits import fit_alpha
 
@@ -105,39 +98,30 @@ def grow_policy(
     )
 
     model, _ = nnx.merge(*policy.run.model_parts)
-    head = make_new_head(
-        model.head, policy.config.model.head, settings, str(policy.config.model.dtype), len(names), policy.coefficients
-    )
-    trained = dataclasses.replace(settings, one_hot_steps=settings.steps) if settings.kind == "transform" else settings
+    head = make_new_head(model.head, policy.config.model.head, settings, dtype=str(policy.config.model.dtype))
     history = train_new_head(
         head, features, parent_basis, np.tile(targets, (repeat, 1)), np.tile(setting_ids, repeat), len(names),
-        trained, progress,
+        settings, progress,
     )  # fmt: skip
 
-    k, frames = policy.num_basis, len(targets)  # the demonstrations' own frames come first
-    if settings.kind == "transform":  # setting s acts as T_s applied to its learned in-span policy
-        mix = np.asarray(head.mix, np.float32)
-        head = TransformHead(head.transform[...])
-        rows = transform_rows(mix, len(names))[:: len(names) + 1]  # row s: mix[s] on the block of s
-        rows = [check_coefficients(row, f"the fit of setting {name!r}") for row, name in zip(rows, names, strict=True)]
-    else:
-        new = head(features[:frames], parent_basis[:frames])
-        basis = np.concatenate([parent_basis[:frames], np.asarray(new, np.float32)], axis=1)
-        table = np.pad(policy.coefficients, ((0, 0), (0, basis.shape[1] - k)))
-        rows = []
-        for index, name in enumerate(names):
-            mine = setting_ids == index
-            alpha, _ = fit_alpha(
-                basis[mine], targets[mine], np.ones(int(mine.sum()), bool), "lad", table, 0.0,
-                str(policy.config.calibration.solver),
-            )  # fmt: skip
-            rows.append(check_coefficients(alpha, f"the fit of setting {name!r}"))
+    frames = len(targets)  # the demonstrations' own frames come first
+    new = head(features[:frames], parent_basis[:frames])
+    basis = np.concatenate([parent_basis[:frames], np.asarray(new, np.float32)], axis=1)
+    table = np.pad(policy.coefficients, ((0, 0), (0, settings.new_basis)))
+    rows = []
+    for index, name in enumerate(names):
+        mine = setting_ids == index
+        alpha, _ = fit_alpha(
+            basis[mine], targets[mine], np.ones(int(mine.sum()), bool), "lad", table, 0.0,
+            str(policy.config.calibration.solver),
+        )  # fmt: skip
+        rows.append(check_coefficients(alpha, f"the fit of setting {name!r}"))
     growth = Growth(
         parent=str(_parent_folder(policy)),
         parent_model_id=policy.model_id,
         parent_step=int(policy.run.step),
         parent_num_basis=policy.num_basis,
-        new_basis=len(rows[0]) - k,
+        new_basis=settings.new_basis,
         settings=names,
         coefficients=np.stack(rows),
         statistics={name: stats for name, stats in statistics.items() if stats is not None},

@@ -26,7 +26,7 @@ from flax import nnx
 from mosvla_jax.errors import CheckpointError, InvalidInputError
 from mosvla_jax.file_digest import DigestMismatchError, verify_digest, write_digest
 from mosvla_jax.growing.forward import bind_grown_basis_fn
-from mosvla_jax.growing.new_head import GrowSettings, saved_head, transform_rows
+from mosvla_jax.growing.new_head import GrowSettings, make_new_head
 from mosvla_jax.policy.trained_run import TrainedRun, load_trained_run
 
 GROWN_FORMAT = "mosvla_jax.grown_run"
@@ -138,16 +138,12 @@ def grown_trained_run(
     head_graphdef, head_state = nnx.split(head)
     padded = np.pad(parent.coefficients, ((0, 0), (0, growth.new_basis)))
     table = np.concatenate([padded, growth.coefficients]).astype(np.float32)
-    span = None
-    if growth.grow.get("kind") == "transform":  # fits see every training lab in each new convention too
-        span = np.concatenate([table, transform_rows(parent.coefficients, len(growth.settings))])
     statistics = dict(parent.statistics)
     statistics.update({name: {"action": stats} for name, stats in growth.statistics.items()})
     return dataclasses.replace(
         parent,
         datasets=[*parent.datasets, *growth.settings],
         coefficients=table,
-        span_table=span,
         basis=bind_grown_basis_fn(graphdef, state, head_graphdef, head_state),
         statistics=statistics,
         model_id=model_id,
@@ -179,9 +175,7 @@ def load_grown_run(folder: str | Path, parent: str | Path | None = None, data_di
         settings = GrowSettings(**growth.grow)
     except TypeError as error:
         raise CheckpointError(f"{str(folder / GROWN_FILE)!r} records unknown grow settings ({error})") from None
-    head = saved_head(
-        model.head, parent_run.config.model.head, settings, str(parent_run.config.model.dtype), len(growth.settings)
-    )
+    head = make_new_head(model.head, parent_run.config.model.head, settings, str(parent_run.config.model.dtype))
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype), nnx.state(head, nnx.Param))
     checkpointer = ocp.StandardCheckpointer()
     try:

@@ -28,7 +28,7 @@ from mosvla_jax.skills import gram_loss
 
 # what the new functions are: a change of convention of an in-span policy, linear maps of the parent's k functions,
 # or a head on the trunk's features
-KINDS = ("transform", "convention", "action_map", "mlp")
+KINDS = ("convention", "action_map", "mlp")
 INITS = ("copy", "scratch")  # an "mlp" head's body: the parent head's layers, or a fresh initialisation
 TRAINED = ("all", "readout")  # what of an "mlp" head is trained: all of it, or its output layers only
 
@@ -37,8 +37,7 @@ TRAINED = ("all", "readout")  # what of an "mlp" head is trained: all of it, or 
 class GrowSettings:
     """How a skill space is grown.
 
-    new_basis: m, the functions added (kind "transform" adds k per setting instead); kind: KINDS, what the new
-    functions are (see `make_new_head`); steps:
+    new_basis: m, the functions added; kind: KINDS, what the new functions are (see `make_new_head`); steps:
     Adam steps on the cached features (full batch); learning_rate; gram_weight: weight of the Gram regulariser
     over all k + m functions; one_hot_steps: the first steps with one-hot coefficients (needs m >= the number
     of settings when > 0); squared_steps: the first steps whose action term is the mean squared error instead
@@ -48,12 +47,12 @@ class GrowSettings:
     head); seed: the new head's initialisation and the augmentation's seeds.
     """
 
-    new_basis: int = 2
-    kind: str = "transform"
+    new_basis: int = 1
+    kind: str = "convention"
     steps: int = 1500
     learning_rate: float = 1e-3
     gram_weight: float = 1e-4
-    one_hot_steps: int = 500
+    one_hot_steps: int = 1500
     squared_steps: int = 0
     ridge: float = 1e-3
     augment_copies: int = 8
@@ -72,7 +71,7 @@ class GrowSettings:
             )
         if not (self.learning_rate > 0 and self.gram_weight >= 0 and self.ridge > 0):
             raise InvalidInputError("learning_rate and ridge must be > 0 and gram_weight >= 0")
-        if self.one_hot_steps and self.new_basis < settings and self.kind != "transform":
+        if self.one_hot_steps and self.new_basis < settings:
             raise InvalidInputError(
                 f"one-hot steps give each of the {settings} settings a new function of its own: new_basis must be "
                 f">= {settings} (got {self.new_basis}), or set one_hot_steps=0"
@@ -125,21 +124,6 @@ class ActionMapHead(nnx.Module):
         return out.reshape(parent_basis.shape[0], self.new_basis, self.action_dim)
 
 
-class TransformHead(nnx.Module):
-    """Every parent function seen through each new setting's action convention: g_new_(s,i)(s) = T_s g_i(s), for
-    S settings with (d_a, d_a) transforms T_s: S k new functions. Their span is T_s applied to the whole old span,
-    so every old skill, acted in the convention of setting s, is a skill of the grown model (its coefficients on
-    the block of s); a lab of the new kind that no demonstration showed is then adapted by the ordinary fit."""
-
-    def __init__(self, transforms: jax.Array):
-        self.transforms = nnx.Param(jnp.asarray(transforms, jnp.float32))  # (S, d_a, d_a)
-
-    def __call__(self, features: jax.Array, parent_basis: jax.Array) -> jax.Array:
-        """(B, S k, d_a) from the parent's basis (B, k, d_a), setting-major; the features are not read."""
-        out = jnp.einsum("sed,bkd->bske", self.transforms[...], parent_basis.astype(jnp.float32))
-        return out.reshape(out.shape[0], -1, out.shape[-1])
-
-
 class ConventionHead(nnx.Module):
     """New functions as a change of action convention of an in-span policy: g_new_j(s) = T_j (sum_i c_ji g_i(s))
     with T_j a (d_a, d_a) matrix and c_j (k,) coefficients of the parent's functions. A reflection, an axis swap
@@ -163,16 +147,12 @@ def make_new_head(
     parent_head_config: ConfigDict,
     settings: GrowSettings,
     dtype: str = "float32",
-    num_settings: int = 1,
 ) -> nnx.Module:
     """The new head of `settings.new_basis` functions, a module (features (B, F), parent basis (B, k, d_a)) ->
-    (B, m, d_a). kind "transform": the ConventionHead of one function per setting that growing trains (its
-    transforms then make the TransformHead that is saved, see growing/grow.py); "convention": a ConventionHead;
-    "action_map": an ActionMapHead (these start at zero: the grown model starts as its parent).
+    (B, m, d_a). kind "convention": a ConventionHead; "action_map": an ActionMapHead (both start at zero: the
+    grown model starts as its parent).
     kind "mlp": a BasisHead on the parent head's input; with init "copy" its layers before the output are the
     parent head's (copied) and the output layer starts at zero; with "scratch", all is drawn from settings.seed."""
-    if settings.kind == "transform":
-        return ConventionHead(parent_head.num_basis, num_settings, parent_head.action_dim)
     if settings.kind == "convention":
         return ConventionHead(parent_head.num_basis, settings.new_basis, parent_head.action_dim)
     if settings.kind == "action_map":
@@ -191,28 +171,6 @@ def make_new_head(
         head.fc2.kernel[...] = jnp.zeros_like(head.fc2.kernel[...])
         head.fc2.bias[...] = jnp.zeros_like(head.fc2.bias[...])
     return FeatureHead(head)
-
-
-def saved_head(
-    parent_head: BasisHead, parent_head_config: ConfigDict, settings: GrowSettings, dtype: str, num_settings: int
-) -> nnx.Module:
-    """A module of the structure a grown run saves for `settings` (its values to be restored): the TransformHead
-    of `num_settings` transforms for kind "transform", the head that was trained otherwise."""
-    if settings.kind == "transform":
-        size = parent_head.action_dim
-        return TransformHead(jnp.zeros((num_settings, size, size), jnp.float32))
-    return make_new_head(parent_head, parent_head_config, settings, dtype, num_settings)
-
-
-def transform_rows(table: np.ndarray, num_settings: int) -> np.ndarray:
-    """The rows (S * D, k + S k) of every row of `table` (D, k) acted in each new setting's convention: row r of
-    setting s holds table[r] on the block of s's transformed functions (the span a TransformHead adds)."""
-    rows, k = [], table.shape[1]
-    for s in range(num_settings):
-        block = np.zeros((len(table), k + num_settings * k), np.float32)
-        block[:, k + s * k : k + (s + 1) * k] = table
-        rows.append(block)
-    return np.concatenate(rows)
 
 
 def _trained_filter(settings: GrowSettings) -> Any:

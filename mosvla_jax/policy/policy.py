@@ -262,7 +262,7 @@ class MoSVLAPolicy:
         mask = np.ones(len(images), bool)
         start = time.perf_counter()
         alpha, residual = fit_alpha(
-            basis, targets, mask, fit, self.run.fit_table, float(self.config.eval.prior_weight), solver
+            basis, targets, mask, fit, self.coefficients, float(self.config.eval.prior_weight), solver
         )
         solve_s = time.perf_counter() - start
         skill = Skill(

@@ -27,8 +27,7 @@ class TrainedRun:
     is on); model_id: a fingerprint of the checkpoint (see `model_fingerprint`); model_parts: (graphdef, train
     state) of the restored model, for what builds on it (growing); parent_num_basis: for a grown run (growing/),
     the k of the model it grew from, whose functions come first (0: not grown); lineage: the model ids of the
-    models it grew from, oldest first; workdir: the run folder it was restored from ("" if none); span_table:
-    rows (R, k) the fits use instead of the coefficient table (see `fit_table`), or None."""
+    models it grew from, oldest first; workdir: the run folder it was restored from ("" if none)."""
 
     config: ConfigDict
     step: int
@@ -41,13 +40,6 @@ class TrainedRun:
     parent_num_basis: int = 0
     lineage: tuple[str, ...] = ()
     workdir: str = ""
-    span_table: np.ndarray | None = None
-
-    @property
-    def fit_table(self) -> np.ndarray:
-        """The rows whose mean and affine span the one-shot fits use (skills.fits): the coefficient table, or for a
-        grown run whose new functions transform the old ones, that table and every training lab transformed."""
-        return self.coefficients if self.span_table is None else self.span_table
 
     @property
     def num_basis(self) -> int:

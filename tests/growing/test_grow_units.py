@@ -142,7 +142,7 @@ def test_bad_demonstrations_get_one_error_naming_the_demonstration(demos, messag
 )
 def test_bad_grow_settings_name_the_field(fields, message) -> None:
     with pytest.raises(InvalidInputError, match=message):
-        GrowSettings(**fields).check(settings=2)
+        GrowSettings(**{"new_basis": 2, **fields}).check(settings=2)
     GrowSettings(new_basis=2).check(settings=2)
 
 
