@@ -157,7 +157,7 @@ def make_new_head(
         return ConventionHead(parent_head.num_basis, settings.new_basis, parent_head.action_dim)
     if settings.kind == "action_map":
         return ActionMapHead(parent_head.num_basis, settings.new_basis, parent_head.action_dim)
-    in_dim = int(parent_head.layer_norm1.scale.shape[0])
+    in_dim = int(parent_head.fc1.kernel.shape[0])
     head = BasisHead(
         in_dim,
         new_head_config(parent_head_config, settings.new_basis),
@@ -169,6 +169,7 @@ def make_new_head(
         for name in ("layer_norm1", "fc1", "blocks", "layer_norm2"):
             nnx.update(getattr(head, name), nnx.state(getattr(parent_head, name)))
         head.fc2.kernel[...] = jnp.zeros_like(head.fc2.kernel[...])
+        assert head.fc2.bias is not None  # nnx.Linear's default use_bias
         head.fc2.bias[...] = jnp.zeros_like(head.fc2.bias[...])
     return FeatureHead(head)
 

@@ -27,7 +27,7 @@ def _head(new_basis: int, kind: str = "mlp", init: str = "scratch") -> tuple[Bas
     return parent, make_new_head(parent, HEAD, GrowSettings(new_basis=new_basis, kind=kind, init=init, seed=1))
 
 
-@pytest.mark.parametrize("kind", ["mlp", "action_map"])
+@pytest.mark.parametrize("kind", ["convention", "mlp", "action_map"])
 def test_a_new_head_starts_as_zero_functions(kind) -> None:
     parent, head = _head(2, kind=kind, init="copy")
     x = jnp.asarray(np.random.default_rng(0).normal(size=(5, 12)), jnp.float32)
@@ -36,6 +36,17 @@ def test_a_new_head_starts_as_zero_functions(kind) -> None:
     assert np.all(np.asarray(out) == 0.0)  # the grown model starts as its parent
     if kind == "mlp":  # on the parent head's layers
         np.testing.assert_array_equal(head.head.fc1.kernel[...], parent.fc1.kernel[...])
+
+
+def test_a_convention_head_is_a_transform_of_an_in_span_policy() -> None:
+    """T (c . g): with c one parent function's indicator and T a reflection of x, that function reflected."""
+    parent, head = _head(1, kind="convention")
+    head.mix[...] = jnp.asarray([[0.0, 0.5, 0.0, 0.5]], jnp.float32)
+    head.transform[...] = jnp.diag(jnp.asarray([-1.0, 1.0, 1.0]))[None]
+    x = jnp.asarray(np.random.default_rng(2).normal(size=(4, 12)), jnp.float32)
+    basis = parent(x)
+    policy = 0.5 * (basis[:, 1] + basis[:, 3])
+    np.testing.assert_allclose(head(x, basis)[:, 0], policy * jnp.asarray([-1.0, 1.0, 1.0]), rtol=1e-5, atol=1e-6)
 
 
 def test_an_action_map_can_reflect_a_parent_function() -> None:
