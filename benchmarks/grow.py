@@ -23,7 +23,9 @@ Writes benchmarks/results/grow.json ({"seeds": {"<seed>": {"demos", "grow_second
 "after"}, "training_labs": {"before", "after"}, "unseen_of_grown_kind": {"before", "after"},
 "finetune_baseline": {"new_setting", "training_labs"}, "detail": {...}}}, "summary", "settings", "machine"}) and
 grow.png; with --ablation, each variant ("field=value,field=value", separated by ";") is grown on seed
-`--seeds`' first and measured on heldout_mirror and the unseen lab only, into grow_ablation.json.
+`--seeds`' first and measured on heldout_mirror and the unseen lab only, into grow_ablation.json; with
+--two_reflections, growing on heldout_mirror alone and on it and a second reflection (x and y swapped), then
+one-shot in a reflection about a third axis (rotated 45 degrees, gain 0.8), into grow_two_reflections.json.
 """
 
 from __future__ import annotations
@@ -334,6 +336,45 @@ def run_ablation(args: argparse.Namespace, base: GrowSettings) -> None:
     )
 
 
+SWAP_LAB = lab(rotation_deg=90, mirror_x=True, gain=1.0)  # (x, y) -> (y, x): the reflection about y = x
+THIRD_AXIS_LAB = lab(rotation_deg=45, mirror_x=True, gain=0.8)  # a reflection about a third axis, another gain
+
+
+def run_two_reflections(args: argparse.Namespace, base: GrowSettings) -> None:
+    """One-shot in a reflection about a third axis after growing on heldout_mirror alone (m = 1) and on it and
+    the swap reflection (m = 2), on the first seed, into grow_two_reflections.json."""
+    seed = comma_separated(args.seeds, int)[0]
+    root = Path(args.runs) / str(seed)
+    mos = MoSVLAPolicy.load(root / "mos_vla")
+    measure = Measure(mos, args.episodes or int(mos.config.eval.closed_loop_episodes))
+    mirror = measure.demos(NEW_SETTING, mos.config.data.datasets[NEW_SETTING], args.demos, DEMO_SEED)
+    swap = measure.demos("mirror_swap", SWAP_LAB, args.demos, DEMO_SEED)
+    third = measure.demos("mirror_rot45_g08", THIRD_AXIS_LAB, args.one_shot_demos, EVAL_DEMO_SEED)
+    e = measure.episodes
+    rows = {
+        "ungrown": {
+            "third_axis_one_shot": measure.success(
+                mos, "mirror_rot45_g08", THIRD_AXIS_LAB, one_shot_alphas(mos, third, e)
+            )
+        }
+    }
+    for label, demos, m in (("heldout_mirror", mirror, 1), ("heldout_mirror and mirror_swap", mirror + swap, 2)):
+        folder = root / "grown_two_reflections"
+        shutil.rmtree(folder, ignore_errors=True)
+        start = time.perf_counter()
+        grown = mos.grow(demos, folder, dataclasses.replace(base, new_basis=m), progress=False)
+        seconds = time.perf_counter() - start
+        rates = measure.success(grown, "mirror_rot45_g08", THIRD_AXIS_LAB, one_shot_alphas(grown, third, e))
+        rows[label] = {"seconds": seconds, "third_axis_one_shot": rates}
+        shutil.rmtree(folder, ignore_errors=True)
+    for label, row in rows.items():
+        print(f"| {label} | {mean(row['third_axis_one_shot']):.0%} {_tasks(row['third_axis_one_shot'])} |")
+    write_json(
+        Path(args.output).with_name("grow_two_reflections.json"),
+        {"seed": seed, "rows": rows, "machine": machine_info()},
+    )
+
+
 def main() -> None:
     """Parse the flags and run the seeds (or the ablation)."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -346,11 +387,15 @@ def main() -> None:
     parser.add_argument("--finetune_steps", type=int, default=300)
     parser.add_argument("--grow", default="", help="GrowSettings fields, e.g. new_basis=2,steps=1500")
     parser.add_argument("--ablation", default="", help="variants of --grow, separated by ';'")
+    parser.add_argument("--two_reflections", action="store_true", help="grow on one and two reflections instead")
     parser.add_argument("--output", default=str(RESULTS_DIR / "grow.json"))
     args = parser.parse_args()
     settings = GrowSettings(**parse_variant(args.grow))
     if args.ablation:
         run_ablation(args, settings)
+        return
+    if args.two_reflections:
+        run_two_reflections(args, settings)
         return
     result: dict[str, Any] = {"seeds": {}, "settings": settings.to_json()}
     for seed in comma_separated(args.seeds, int):

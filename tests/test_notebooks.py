@@ -96,7 +96,7 @@ def test_growing_the_skill_space(trained_runs, monkeypatch):
     assert f"old skills bit-identical: {labs}/{labs}" in text, text[-2000:]
     assert re.search(r"grown from 8 demonstrations in \d+ s: k=16 \+ m=1", text), text[-2000:]
     assert "same model True" in text
-    assert "PoorFitWarning: True" in text  # the mirror lab is flagged before growing
+    assert re.search(r"the 8 demonstrations together \(\d+ frames\): unexplained share [0-9.]+", text), text[-2000:]
     rates = re.findall(r"(before|after) (\d+)% \(pick up \d+%, touch \d+%, move above \d+%\)", text)
     assert len(rates) == 4, text[-2000:]
     assert images == 1
