@@ -2,8 +2,8 @@
 demonstrations while the trunk and the k old functions stay frozen (parameter isolation), so that every old
 skill is the same policy as before (zero coefficients on the new functions) and adaptation stays a fit.
 
-    grown = policy.grow(demos, "runs/tiny/mos_vla_grown", new_basis=2)   # demos: [Demonstration(...), ...]
-    skill = grown.adapt(images=..., instruction=..., actions=...)        # one demonstration, as before
+    grown = policy.grow(demos, "runs/tiny/mos_vla_grown")          # demos: [Demonstration(...), ...]
+    skill = grown.adapt(images=..., instruction=..., actions=...)  # one demonstration, as before
 
 The demonstrations' frames are forwarded through the frozen trunk once (with `augment_copies` augmented copies
 of each frame); the new head then trains on those cached features (growing/new_head.py). Each new setting's

@@ -1,12 +1,15 @@
-"""The new basis functions of a grown model: a head of m functions on the frozen trunk's features, trained on the
-cached features of the new settings' demonstrations while the parent's k functions stay fixed.
+"""The new basis functions of a grown model, m of them, trained on the cached features of the new settings'
+demonstrations while the parent's k functions stay fixed. What a new function is (KINDS): a change of action
+convention of an in-span policy (ConventionHead, the default), a linear map of the parent's functions
+(ActionMapHead), or a basis head on the trunk's features (FeatureHead); benchmarks/README.md, "Growing the skill
+space", measures them.
 
 The loss is the method's: the L1 error of each setting's coefficients times the k + m functions, plus the Gram
 regulariser over all k + m functions (so the new ones are pushed away from the old span and from each other).
-A setting's coefficients are, for the first `one_hot_steps`, one-hot on its own new function (the training
-loop's one-hot warm-up: each new function first learns its setting's actions), and then refitted at every step
-by ridge least squares over all k + m functions on that setting's samples (the function encoder's fit, through
-which the gradient flows), so the new functions learn what the old span leaves unexplained.
+A setting's coefficients are, for the first `one_hot_steps` (by default all), one-hot on its own new function
+(the training loop's one-hot warm-up: each new function learns its setting's actions), and after them refitted
+at every step by ridge least squares over all k + m functions on that setting's samples (the function encoder's
+fit, through which the gradient flows), so the new functions learn what the old span leaves unexplained.
 """
 
 from __future__ import annotations
