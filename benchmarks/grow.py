@@ -48,13 +48,12 @@ import numpy as np
 
 from benchmarks.common import RESULTS_DIR, comma_separated, machine_info, write_json
 from mosvla_jax.data.world.labs import lab
-from mosvla_jax.evaluation.growth import closed_loop_success, fixed_alphas, one_shot_alphas, skill_l1
+from mosvla_jax.evaluation.growth import closed_loop_success, fixed_alphas, joint_fit, one_shot_alphas, skill_l1
 from mosvla_jax.growing.finetune import FinetuneSettings, finetune_policy
 from mosvla_jax.growing.grown_run import read_growth
 from mosvla_jax.growing.new_head import GrowSettings
 from mosvla_jax.growing.world_demonstrations import expert_demonstrations
 from mosvla_jax.policy import MoSVLAPolicy
-from mosvla_jax.skills.fits import fit_alpha
 
 NEW_SETTING = "heldout_mirror"
 UNSEEN = "mirror_g06_inverted"  # the grown kind at another gain, gripper inverted: in no config
@@ -104,7 +103,7 @@ def measure_growth(
     """heldout_mirror (before: the parent's fit to the growth demonstrations; after: the grown row) and the
     unseen mirror lab one-shot, before and after."""
     mirror = mos.config.data.datasets[NEW_SETTING]
-    before_skill = _fit_all(mos, growth_demos)
+    before_skill, _ = joint_fit(mos, growth_demos)
     unseen_demos = measure.demos(UNSEEN, UNSEEN_LAB, one_shot_count, EVAL_DEMO_SEED)
     mirror_demos = measure.demos(NEW_SETTING, mirror, one_shot_count, EVAL_DEMO_SEED)
     e = measure.episodes
@@ -124,22 +123,6 @@ def measure_growth(
             "after": measure.success(grown, UNSEEN, UNSEEN_LAB, one_shot_alphas(grown, unseen_demos, e)),
         },
     }
-
-
-def _fit_all(policy: MoSVLAPolicy, demos: list) -> np.ndarray:
-    """One fit (the policy's eval fit) to all `demos` together: the coefficients (K,)."""
-    actions = np.concatenate([d.actions for d in demos])
-    basis = np.concatenate([policy.basis_outputs(d.images, [d.instruction] * len(d.images)) for d in demos])
-    alpha, _ = fit_alpha(
-        basis,
-        actions,
-        np.ones(len(actions), bool),
-        str(policy.config.eval.fit),
-        policy.coefficients,
-        float(policy.config.eval.prior_weight),
-        str(policy.config.calibration.solver),
-    )
-    return alpha
 
 
 def training_labs(mos: MoSVLAPolicy, grown: MoSVLAPolicy, measure: Measure, l1_demos: int) -> dict[str, Any]:

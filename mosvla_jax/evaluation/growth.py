@@ -12,6 +12,7 @@ from mosvla_jax.data.world.scene import TASKS, task_name
 from mosvla_jax.evaluation.closed_loop_eval import episode_alphas, model_policy, run_lab
 from mosvla_jax.growing.demonstrations import Demonstration
 from mosvla_jax.policy import MoSVLAPolicy, PoorFitWarning
+from mosvla_jax.skills.fits import fit_alpha, unexplained_share
 
 
 def demonstration_task(demo: Demonstration) -> str:
@@ -68,6 +69,20 @@ def one_shot_alphas(policy: MoSVLAPolicy, demos: list[Demonstration], episodes: 
             alphas.append(skill.coefficients)
             tasks.append(demonstration_task(demo))
     return episode_alphas(np.stack(alphas), tasks, episodes)
+
+
+def joint_fit(policy: MoSVLAPolicy, demos: list[Demonstration]) -> tuple[np.ndarray, float]:
+    """The policy's eval fit (config.eval.fit) to every frame of `demos` together: (coefficients (K,), the span
+    diagnostic `unexplained_share` of that fit)."""
+    config = policy.config
+    actions = np.concatenate([d.actions for d in demos])
+    basis = np.concatenate([policy.basis_outputs(d.images, [d.instruction] * len(d.images)) for d in demos])
+    mask = np.ones(len(actions), bool)
+    alpha, _ = fit_alpha(
+        basis, actions, mask, str(config.eval.fit), policy.coefficients, float(config.eval.prior_weight),
+        str(config.calibration.solver),
+    )  # fmt: skip
+    return alpha, unexplained_share(basis, actions, mask, alpha)
 
 
 def skill_l1(policy: MoSVLAPolicy, demos: list[Demonstration], alpha: np.ndarray) -> float:

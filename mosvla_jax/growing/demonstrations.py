@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from mosvla_jax.data.pipeline.frames import augment_images
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.policy.inputs import check_camera_images, check_demo_actions, check_instruction
 
@@ -56,6 +57,15 @@ def check_demonstrations(demos: Any, action_dim: int) -> list[Demonstration]:
             raise InvalidInputError(f"{where}: {error}") from None
         checked.append(Demonstration(images, instruction, actions, demo.setting))
     return checked
+
+
+def with_augmented_copies(pixels: np.ndarray, copies: int, rng: np.random.Generator) -> np.ndarray:
+    """pixels (N, S, S, 3) uint8 followed by `copies` augmented copies of every frame (the training's image
+    augmentation, data.pipeline.frames.augment_images, seeded from `rng`): (N * (copies + 1), S, S, 3)."""
+    if not copies:
+        return pixels
+    tiled = np.tile(pixels, (copies, 1, 1, 1))
+    return np.concatenate([pixels, augment_images(tiled, rng.integers(0, 2**31 - 1, size=(len(tiled), 2)))])
 
 
 def settings_of(demos: Sequence[Demonstration]) -> list[str]:

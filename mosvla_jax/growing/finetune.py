@@ -20,9 +20,14 @@ from flax import nnx
 from tqdm import tqdm
 
 from mosvla_jax.data.batch import Batch
-from mosvla_jax.data.pipeline.frames import augment_images, resize_images
+from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.errors import InvalidInputError
-from mosvla_jax.growing.demonstrations import Demonstration, check_demonstrations, demonstrations_fingerprint
+from mosvla_jax.growing.demonstrations import (
+    Demonstration,
+    check_demonstrations,
+    demonstrations_fingerprint,
+    with_augmented_copies,
+)
 from mosvla_jax.models.lora import add_lora, trainable_filter
 from mosvla_jax.training.step import bind_basis_fn, loss_terms
 
@@ -69,9 +74,7 @@ def finetune_policy(
     instructions = [d.instruction for d in demos for _ in range(len(d.images))]
     actions = np.concatenate([d.actions for d in demos]).astype(np.float32)
     rng = np.random.default_rng([settings.seed, 23])
-    if settings.augment_copies:
-        copies = np.tile(pixels, (settings.augment_copies, 1, 1, 1))
-        pixels = np.concatenate([pixels, augment_images(copies, rng.integers(0, 2**31 - 1, (len(copies), 2)))])
+    pixels = with_augmented_copies(pixels, settings.augment_copies, rng)
     repeat = settings.augment_copies + 1
     actions, instructions = np.tile(actions, (repeat, 1)), instructions * repeat
     prompts = sorted(set(instructions))

@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from flax import nnx
 
-from mosvla_jax.data.pipeline.frames import augment_images, resize_images
+from mosvla_jax.data.pipeline.frames import resize_images
 from mosvla_jax.data.pipeline.statistics import action_statistics, normalize_bounds_q99
 from mosvla_jax.errors import InvalidInputError
 from mosvla_jax.growing.demonstrations import (
@@ -27,6 +27,7 @@ from mosvla_jax.growing.demonstrations import (
     check_demonstrations,
     demonstrations_fingerprint,
     settings_of,
+    with_augmented_copies,
 )
 from mosvla_jax.growing.forward import bind_features_fn
 from mosvla_jax.growing.grown_run import Growth, grown_model_id, grown_trained_run, save_grown_run
@@ -71,6 +72,7 @@ def grow_policy(
         raise InvalidInputError("this policy holds no model parameters; load it with MoSVLAPolicy.load")
     if Path(folder).exists():
         raise InvalidInputError(f"{str(folder)!r} exists already; grow into a new folder (or delete that one first)")
+    parent_folder = _parent_folder(policy)
     demos = check_demonstrations(demos, policy.action_dim)
     names = settings_of(demos)
     clash = sorted(set(names) & set(policy.datasets))
@@ -86,11 +88,7 @@ def grow_policy(
     instructions = [d.instruction for d in demos for _ in range(len(d.images))]
     setting_ids = np.concatenate([np.full(len(d.images), names.index(d.setting), np.int32) for d in demos])
     targets = np.concatenate([_targets(d.actions, statistics[d.setting]) for d in demos])
-    if settings.augment_copies:
-        rng = np.random.default_rng([settings.seed, 17])
-        copies = np.tile(pixels, (settings.augment_copies, 1, 1, 1))
-        seeds = rng.integers(0, 2**31 - 1, size=(len(copies), 2))
-        pixels = np.concatenate([pixels, augment_images(copies, seeds)])
+    pixels = with_augmented_copies(pixels, settings.augment_copies, np.random.default_rng([settings.seed, 17]))
     repeat = settings.augment_copies + 1
     assert policy.run.model_parts is not None
     features, parent_basis = policy.batched_forward(
@@ -117,7 +115,7 @@ def grow_policy(
         )  # fmt: skip
         rows.append(check_coefficients(alpha, f"the fit of setting {name!r}"))
     growth = Growth(
-        parent=str(_parent_folder(policy)),
+        parent=str(parent_folder),
         parent_model_id=policy.model_id,
         parent_step=int(policy.run.step),
         parent_num_basis=policy.num_basis,
